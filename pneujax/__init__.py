@@ -1,0 +1,58 @@
+"""pneujax: a differentiable JAX simulator of a differential pneumatic piston and its controllers.
+
+Plant of J. Weist's thesis ch. 2 / App. A, the three controllers of ch. 3, and closed-loop
+simulation that jit-compiles, vmaps and differentiates.
+
+Precision: the library never changes JAX's configuration. Simulations are meant to run in
+float64; enable it once at the start of your program::
+
+    import jax
+    jax.config.update("jax_enable_x64", True)
+
+(or set the environment variable ``JAX_ENABLE_X64=1``). The ``pneujax`` command does this in its
+``main``.
+"""
+
+from .dynamics import b_coefficient, chamber_volumes, dynamics, gamma_bar, piston_force
+from .integrator import METHODS, advance, rk4_step, ros2_step
+from .open_loop import TS, OpenLoopResult, open_loop, rest_state
+from .params import P_ATM, PlantParams
+from .references import (
+    REFERENCES,
+    THESIS_TRAJECTORIES,
+    Reference,
+    get_reference,
+    register_reference,
+    rmse,
+)
+from .signals import APPENDIX_A_SIGNALS, appendix_a_signal
+from .valve import flow_function, mass_flows, orifice_flow
+
+__all__ = [
+    "APPENDIX_A_SIGNALS",
+    "METHODS",
+    "OpenLoopResult",
+    "P_ATM",
+    "PlantParams",
+    "REFERENCES",
+    "Reference",
+    "THESIS_TRAJECTORIES",
+    "TS",
+    "advance",
+    "appendix_a_signal",
+    "b_coefficient",
+    "chamber_volumes",
+    "dynamics",
+    "flow_function",
+    "gamma_bar",
+    "get_reference",
+    "mass_flows",
+    "open_loop",
+    "orifice_flow",
+    "piston_force",
+    "register_reference",
+    "rest_state",
+    "rk4_step",
+    "rmse",
+    "ros2_step",
+]

@@ -47,7 +47,9 @@ def flow_function(r, b, b_lam):
     s0 = 1.0 - b_lam
     c = (g * s0 - psi0) / (s0 * s0)
     a = g - 2.0 * c * s0
-    s = 1.0 - jnp.clip(r, b_lam, 1.0)
+    # Clip with `where`, not `jnp.clip`: the clip's gradient is 1/2 at its bounds, and r = 1
+    # exactly (equal pressures, e.g. a chamber settled at supply) would get half the slope.
+    s = 1.0 - jnp.where(r < b_lam, b_lam, jnp.where(r > 1.0, 1.0, r))
     psi_lam = s * (a + c * s)
     return jnp.where(r <= b, 1.0, jnp.where(r < b_lam, psi_sub, psi_lam))
 

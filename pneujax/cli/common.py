@@ -1,0 +1,137 @@
+"""Helpers shared by the subcommands: argument checks, output folders, atomic writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from ..controllers import CONTROLLERS
+from ..references import REFERENCES, THESIS_TRAJECTORIES
+
+
+class CLIError(Exception):
+    """A bad command-line input: reported as one line, exit code 2."""
+
+
+def parse_names(text: str, valid, what: str) -> list[str]:
+    """Comma-separated names, each checked against ``valid`` (``"all"`` means all of them)."""
+    valid = list(valid)
+    if text.strip() == "all":
+        return valid
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise CLIError(f"no {what} given; valid: {', '.join(valid)}")
+    for n in names:
+        if n not in valid:
+            raise CLIError(f"unknown {what} {n!r}; valid: {', '.join(valid)}")
+    if len(set(names)) != len(names):
+        raise CLIError(f"{what} listed twice in {text!r}")
+    return names
+
+
+def parse_controllers(text: str) -> list[str]:
+    return parse_names(text, CONTROLLERS, "controller")
+
+
+def parse_trajectories(text: str, thesis_only: bool = False) -> list[str]:
+    return parse_names(text, THESIS_TRAJECTORIES if thesis_only else REFERENCES, "trajectory")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0 (argparse reports a bad one with exit code 2)."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {v}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return v
+
+
+class OutputDir:
+    """An output folder written all-or-nothing.
+
+    Files are written into a hidden staging folder next to the target; :meth:`commit` moves them
+    into the target folder, and :meth:`discard` removes the staging folder (on an error), so a
+    failed run leaves no partial output. The target's parent must be writable: that is checked
+    up front, before any computation.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise CLIError(f"output folder {str(self.path)!r} exists and is not a folder")
+        parent = self.path.parent if str(self.path.parent) else Path(".")
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            self.stage = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=parent))
+        except OSError as err:
+            raise CLIError(f"cannot write output folder {str(self.path)!r}: {err}") from None
+        if self.path.exists() and not os.access(self.path, os.W_OK):
+            self.discard()
+            raise CLIError(f"cannot write output folder {str(self.path)!r}: permission denied")
+
+    def file(self, name: str) -> Path:
+        """Path of ``name`` inside the staging folder."""
+        p = self.stage / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def write_json(self, name: str, obj) -> Path:
+        p = self.file(name)
+        p.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+        return p
+
+    def write_text(self, name: str, text: str) -> Path:
+        p = self.file(name)
+        p.write_text(text, encoding="utf-8")
+        return p
+
+    def commit(self) -> Path:
+        """Move every staged file into the target folder (created if needed)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        for src in sorted(self.stage.rglob("*")):
+            if src.is_file():
+                dst = self.path / src.relative_to(self.stage)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+        shutil.rmtree(self.stage, ignore_errors=True)
+        return self.path
+
+    def discard(self) -> None:
+        shutil.rmtree(self.stage, ignore_errors=True)
+
+
+def progress(line: str) -> None:
+    """One progress line on stderr (overwritten in place on a terminal)."""
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line[:150].ljust(150))
+    else:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+def progress_done() -> None:
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+        sys.stderr.flush()

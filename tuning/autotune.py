@@ -1,0 +1,342 @@
+"""Gradient auto-tuning (optax) of one controller over several trajectories, both modes at once.
+
+:func:`autotune` minimises the normalised RMSE (5.7) of the exact closed-loop simulation by Adam
+on log-gains, projected onto a box (:mod:`tuning.space`). Per-trajectory gain sets (like
+Tables 5.1–5.3) and shared gain sets (one for all trajectories) are optimised together in one
+vmapped computation (:mod:`tuning.objective`), from the thesis' gains plus ``n_starts − 1``
+log-uniform random starts in the box; the best start is kept.
+
+Non-smooth parts (sign terms, saturation, end stops) make the loss piecewise smooth. The default
+strategy anneals smooth surrogates of sign and saturation (``smoothing``, see
+:mod:`pneujax.controllers._base`) geometrically to zero, and runs the last ``exact_fraction`` of
+the steps on the exact controllers. Whatever the strategy, every RMSE that is reported and every
+"best" gain set is measured on the **exact** controllers (``smoothing = 0``).
+
+NaN safety: a member whose loss or gradient is NaN/inf at its current gains goes back to its last
+finite gains and optimiser state, its step size is halved, and the event is counted in the
+history; its non-finite values never reach the gains or the optimiser.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pneujax.controllers import get_controller, thesis_gains
+from pneujax.params import PlantParams
+from pneujax.references import THESIS_TRAJECTORIES, get_reference
+
+from .objective import GRAD_METHODS, Problem, make_layout
+from .space import DEFAULT_BAND, make_space
+
+MODES = ("per_trajectory", "shared", "both")
+
+
+@dataclasses.dataclass
+class TuneConfig:
+    """Settings of one tuning run (all have defaults that suit the thesis' problem).
+
+    Attributes:
+        steps: Optimiser steps (> 0).
+        learning_rate: Adam step size in log-gain units (0.05 ≈ 5 % per step).
+        n_starts: Starts per member: the thesis' gains plus ``n_starts − 1`` random ones.
+        seed: Seed of the random starts (same seed, same result).
+        band: Box half-width as a factor on the thesis' gains.
+        smoothing: Initial smoothing of sign/saturation (0 disables the surrogate strategy).
+        exact_fraction: Fraction of the steps, at the end, run on the exact controllers.
+        eval_every: Steps between exact evaluations of the current gains (for the "best").
+        grad_method: ``"reverse"`` (checkpointed) or ``"forward"`` (sensitivities).
+        duration: Run length, s (None: the references' own, 20 s).
+        substeps: Integrator substeps per sample.
+    """
+
+    steps: int = 60
+    learning_rate: float = 0.05
+    n_starts: int = 3
+    seed: int = 0
+    band: float = DEFAULT_BAND
+    smoothing: float = 0.3
+    exact_fraction: float = 0.34
+    eval_every: int = 5
+    grad_method: str = "reverse"
+    duration: float | None = None
+    substeps: int = 2
+
+    def validate(self) -> None:
+        def bad(name, value, why):
+            raise ValueError(f"{name} must be {why}, got {value!r}")
+
+        if not isinstance(self.steps, int) or self.steps < 1:
+            bad("steps", self.steps, "a positive integer")
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            bad("learning_rate", self.learning_rate, "a finite number > 0")
+        if not isinstance(self.n_starts, int) or self.n_starts < 1:
+            bad("n_starts", self.n_starts, "a positive integer")
+        if not (np.isfinite(self.smoothing) and self.smoothing >= 0):
+            bad("smoothing", self.smoothing, "a finite number >= 0")
+        if not (0 <= self.exact_fraction <= 1):
+            bad("exact_fraction", self.exact_fraction, "in [0, 1]")
+        if not isinstance(self.eval_every, int) or self.eval_every < 1:
+            bad("eval_every", self.eval_every, "a positive integer")
+        if self.grad_method not in GRAD_METHODS:
+            bad("grad_method", self.grad_method, f"one of {list(GRAD_METHODS)}")
+        if self.duration is not None and not (np.isfinite(self.duration) and self.duration > 0):
+            bad("duration", self.duration, "a positive number of seconds")
+
+    def smoothing_at(self, step: int) -> float:
+        """Smoothing used at ``step``: geometric decay to 1 % of the start, then exactly 0."""
+        n_smooth = int(round(self.steps * (1.0 - self.exact_fraction)))
+        if self.smoothing == 0 or step >= n_smooth:
+            return 0.0
+        return float(self.smoothing * 0.01 ** (step / max(n_smooth - 1, 1)))
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """Outcome of :func:`autotune` for one controller.
+
+    Attributes:
+        controller: Controller name.
+        trajectories: Trajectory names, in order.
+        fields: Tuned gain fields.
+        per_trajectory: ``{trajectory: gains}`` best per-trajectory gains (exact RMSE), or {}.
+        shared: Best shared gains, or None.
+        rmse_thesis: ``{trajectory: RMSE m}`` of the thesis' gains in simulation.
+        rmse_per_trajectory: ``{trajectory: RMSE m}`` of the tuned per-trajectory gains.
+        rmse_shared: ``{trajectory: RMSE m}`` of the tuned shared gains.
+        at_box_edge: ``{"yd1": [fields...], "shared": [...]}``: tuned fields at a box bound.
+        history: One dict per step: step, smoothing, loss (per member), nan_events, best.
+        nan_events: Total rejected steps.
+        steps_done: Steps completed (less than requested if interrupted).
+        seconds: Wall time of the optimisation, s.
+    """
+
+    controller: str
+    trajectories: tuple[str, ...]
+    fields: tuple[str, ...]
+    per_trajectory: dict
+    shared: object
+    rmse_thesis: dict
+    rmse_per_trajectory: dict
+    rmse_shared: dict
+    at_box_edge: dict
+    history: list
+    nan_events: int
+    steps_done: int
+    seconds: float
+
+
+@dataclasses.dataclass
+class TuneState:
+    """Resumable optimiser state (plain numpy, saved by :mod:`tuning.checkpoint`)."""
+
+    step: int
+    theta: np.ndarray
+    good_theta: np.ndarray
+    opt_state: object
+    good_opt_state: object
+    lr_scale: np.ndarray
+    nan_count: np.ndarray
+    best_theta: np.ndarray
+    best_loss: np.ndarray
+    history: list
+
+
+def _members(mode: str, n_starts: int) -> tuple[int, int]:
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
+    n_per = n_starts if mode in ("per_trajectory", "both") else 0
+    n_shared = n_starts if mode in ("shared", "both") else 0
+    return n_per, n_shared
+
+
+def initial_theta(problem: Problem, n_per: int, n_shared: int, seed: int) -> np.ndarray:
+    """Start 0 of each member at the thesis' gains (shared: their geometric mean), the others
+    log-uniform in the box (``numpy.random.default_rng(seed)``)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = problem.space.log_lo, problem.space.log_hi
+    thesis = problem.thesis_theta()
+    n_traj = len(problem.trajectories)
+    rows = []
+    for r in range(n_per):
+        for j in range(n_traj):
+            rows.append(thesis[j] if r == 0 else rng.uniform(lo, hi))
+    for r in range(n_shared):
+        rows.append(thesis.mean(axis=0) if r == 0 else rng.uniform(lo, hi))
+    return np.clip(np.array(rows), lo, hi)
+
+
+def make_update(problem: Problem, optimizer: optax.GradientTransformation):
+    """The jitted NaN-safe step ``(state arrays, smoothing) -> (new arrays, loss, ok, rmse)``."""
+    lo = jnp.asarray(problem.space.log_lo)
+    hi = jnp.asarray(problem.space.log_hi)
+
+    def select(ok, new, old):
+        return jax.tree_util.tree_map(
+            lambda n, o: jnp.where(ok.reshape(ok.shape + (1,) * (n.ndim - 1)), n, o)
+            if n.ndim >= 1 and n.shape[0] == ok.shape[0] else n, new, old)
+
+    @jax.jit
+    def update(theta, good_theta, opt_state, good_opt_state, lr_scale, smoothing):
+        loss, grad, rmse = problem.value_and_grad(theta, smoothing)
+        ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad), axis=1)
+        # Bad member: back to its last finite point and optimiser state, half the step.
+        theta = jnp.where(ok[:, None], theta, good_theta)
+        opt_state = select(ok, opt_state, good_opt_state)
+        lr_scale = jnp.where(ok, lr_scale, 0.5 * lr_scale)
+        safe_grad = jnp.where(ok[:, None], grad, 0.0)
+        updates, new_opt = optimizer.update(safe_grad, opt_state, theta)
+        new_opt = select(ok, new_opt, opt_state)
+        new_theta = jnp.clip(theta + lr_scale[:, None] * jnp.where(ok[:, None], updates, 0.0),
+                             lo, hi)
+        return new_theta, theta, new_opt, opt_state, lr_scale, loss, ok, rmse
+
+    return update
+
+
+def _best_update(state: TuneState, loss_exact: np.ndarray, theta: np.ndarray) -> None:
+    better = np.isfinite(loss_exact) & (loss_exact < state.best_loss)
+    state.best_loss = np.where(better, loss_exact, state.best_loss)
+    state.best_theta = np.where(better[:, None], theta, state.best_theta)
+
+
+def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode: str = "both",
+             config: TuneConfig | None = None, params: PlantParams | None = None,
+             fields=None, bounds: dict | None = None, resume: TuneState | None = None,
+             callback: Callable | None = None, on_state: Callable | None = None,
+             **overrides) -> TuneResult:
+    """Tune ``controller`` on ``trajectories`` by gradient descent through the exact RMSE.
+
+    Args:
+        controller: ``"pid"``, ``"smc"`` or ``"npid"``.
+        trajectories: Trajectory names (default: the thesis' six).
+        mode: ``"per_trajectory"``, ``"shared"`` or ``"both"`` (computed together).
+        config: :class:`TuneConfig`; keyword ``overrides`` (e.g. ``steps=20``) update it.
+        params: Plant parameters (nominal by default).
+        fields: Gain fields to tune (default: the controller's tunable ones).
+        bounds: ``{field: (lo, hi)}`` box overrides.
+        resume: A :class:`TuneState` to continue from (same problem).
+        callback: ``callback(record)`` after every step (progress display).
+        on_state: ``on_state(TuneState)`` every ``eval_every`` steps (checkpointing).
+
+    Returns:
+        :class:`TuneResult`. A ``KeyboardInterrupt`` ends the loop early and still returns the
+        best gains so far (``steps_done`` says how far it got).
+    """
+    ctrl = get_controller(controller)
+    trajectories = tuple(get_reference(t).name for t in trajectories)
+    if not trajectories:
+        raise ValueError("at least one trajectory is needed")
+    for t in trajectories:
+        thesis_gains(ctrl.name, t)  # ValueError for a trajectory without thesis gains
+    config = dataclasses.replace(config or TuneConfig(), **overrides)
+    config.validate()
+    n_per, n_shared = _members(mode, config.n_starts)
+    space = make_space(ctrl.name, trajectories, config.band, fields, bounds)
+    layout = make_layout(len(trajectories), n_per, n_shared)
+    problem = Problem(space, trajectories, layout, params, config.duration, config.substeps,
+                      config.grad_method)
+    optimizer = optax.adam(config.learning_rate)
+    update = make_update(problem, optimizer)
+
+    if resume is None:
+        theta0 = initial_theta(problem, n_per, n_shared, config.seed)
+        opt0 = optimizer.init(jnp.asarray(theta0))
+        state = TuneState(0, theta0, theta0, opt0, opt0, np.ones(layout.n_members),
+                          np.zeros(layout.n_members, int), theta0.copy(),
+                          np.full(layout.n_members, np.inf), [])
+        _best_update(state, np.asarray(problem.member_loss(problem.exact_rmse(theta0))), theta0)
+    else:
+        state = resume
+        if state.theta.shape != (layout.n_members, len(space.fields)):
+            raise ValueError(
+                f"cannot resume: saved state has shape {state.theta.shape}, this problem needs "
+                f"{(layout.n_members, len(space.fields))}"
+            )
+
+    t0 = time.perf_counter()
+    theta, good, opt, good_opt = (jnp.asarray(state.theta), jnp.asarray(state.good_theta),
+                                  state.opt_state, state.good_opt_state)
+    lr_scale = jnp.asarray(state.lr_scale)
+    try:
+        for step in range(state.step, config.steps):
+            eps = config.smoothing_at(step)
+            evaluated = theta
+            theta, good, opt, good_opt, lr_scale, loss, ok, _ = update(
+                theta, good, opt, good_opt, lr_scale, jnp.asarray(eps))
+            loss, ok = np.asarray(loss), np.asarray(ok)
+            state.nan_count = state.nan_count + (~ok)
+            if eps == 0.0:
+                _best_update(state, np.where(ok, loss, np.inf), np.asarray(evaluated))
+            elif (step + 1) % config.eval_every == 0:
+                exact = np.asarray(problem.member_loss(problem.exact_rmse(evaluated)))
+                _best_update(state, exact, np.asarray(evaluated))
+            record = {"step": step + 1, "smoothing": eps, "loss": loss.tolist(),
+                      "nan_events": int(np.sum(~ok)), "best": state.best_loss.tolist()}
+            state.history.append(record)
+            state.step = step + 1
+            state.theta, state.good_theta = np.asarray(theta), np.asarray(good)
+            state.opt_state, state.good_opt_state = opt, good_opt
+            state.lr_scale = np.asarray(lr_scale)
+            if callback is not None:
+                callback(record)
+            if on_state is not None and (state.step % config.eval_every == 0):
+                on_state(state)
+        # The final gains have not been evaluated yet.
+        final = np.asarray(theta)
+        _best_update(state, np.asarray(problem.member_loss(problem.exact_rmse(final))), final)
+    except KeyboardInterrupt:
+        pass
+    if on_state is not None:
+        on_state(state)
+    return _result(problem, state, n_per, n_shared, time.perf_counter() - t0)
+
+
+def _gains(problem: Problem, traj_index: int, theta_row: np.ndarray):
+    base = thesis_gains(problem.ctrl.name, problem.trajectories[traj_index])
+    return base._replace(**{f: float(np.exp(v)) for f, v in
+                            zip(problem.space.fields, theta_row, strict=True)})
+
+
+def _result(problem: Problem, state: TuneState, n_per: int, n_shared: int,
+            seconds: float) -> TuneResult:
+    trajs = problem.trajectories
+    n_traj = len(trajs)
+    rmse_best = np.asarray(problem.exact_rmse(jnp.asarray(state.best_theta)))
+    sim_member = problem.layout.sim_member
+    per, rmse_per, shared, rmse_shared, edges = {}, {}, None, {}, {}
+    if n_per:
+        for j, t in enumerate(trajs):
+            members = [r * n_traj + j for r in range(n_per)]
+            m = min(members, key=lambda k: state.best_loss[k])
+            per[t] = _gains(problem, j, state.best_theta[m])
+            rmse_per[t] = float(rmse_best[np.flatnonzero(sim_member == m)[0]])
+            edges[t] = problem.space.at_edge(np.exp(state.best_theta[m]))
+    if n_shared:
+        base = n_per * n_traj
+        m = min(range(base, base + n_shared), key=lambda k: state.best_loss[k])
+        shared = _gains(problem, 0, state.best_theta[m])
+        sims = np.flatnonzero(sim_member == m)
+        rmse_shared = {trajs[problem.layout.sim_traj[s]]: float(rmse_best[s]) for s in sims}
+        edges["shared"] = problem.space.at_edge(np.exp(state.best_theta[m]))
+    return TuneResult(
+        controller=problem.ctrl.name,
+        trajectories=trajs,
+        fields=problem.space.fields,
+        per_trajectory=per,
+        shared=shared,
+        rmse_thesis={t: float(r) for t, r in zip(trajs, problem.thesis_rmse, strict=True)},
+        rmse_per_trajectory=rmse_per,
+        rmse_shared=rmse_shared,
+        at_box_edge=edges,
+        history=state.history,
+        nan_events=int(np.sum(state.nan_count)),
+        steps_done=state.step,
+        seconds=seconds,
+    )

@@ -18,8 +18,11 @@ Why this method:
   (one forward-mode JVP, shared with the first stage's ``f``), clipped to ≤ 0. The "linear
   solve" is then an elementwise division: no matrix factorisation, nothing that slows ``vmap``.
 * Its stability function ``R(z) = (1 + (1 − 2γ) z) / (1 − γ z)²`` lies in (0, 1) for every real
-  ``z < 0`` and tends to 0 as ``z → −∞`` (L-stable): a pressure relaxing towards supply or
-  atmosphere approaches it monotonically, without overshoot, whatever the step.
+  ``z < 0`` and tends to 0 as ``z → −∞`` (L-stable): a *linear* relaxation approaches its
+  equilibrium monotonically, without overshoot, whatever the step. The valve law is not linear:
+  a chamber at its dead volume exhausting into the steep part of ψ within one step can undershoot
+  patm by up to ~0.9 kPa at 2 substeps (a truncation error, falling as h²; see
+  tests/test_integrator.py).
 * Two function evaluations per substep, smooth in the state: cheap, differentiable gradients.
 
 End stops: after each substep the position is projected into [0, L] and a velocity pointing

@@ -1,0 +1,121 @@
+"""The thesis' gains (Tables 5.1–5.3) and experimental RMSE (Table 5.4) as data.
+
+Tables are stored as printed (rows per trajectory, columns in the printed order); the mapping of
+columns to gain fields is one constant per table. Readings of garbled OCR cells (NOTES.md):
+
+* Table 5.2's header is lost. Its columns (2500 or 3500 | 120 | 4) are read as
+  ``φ`` (boundary layer, m/s²), ``k_s`` (V), ``λ`` (rad/s): :data:`SMC_TABLE_COLUMNS`.
+* Table 5.3: the first column's cells "5.", "Ð." and "𝒟" are read as 5; the κ column's "1̄" and
+  "−1̄" as κ = 1.
+"""
+
+from __future__ import annotations
+
+from ..references import THESIS_TRAJECTORIES
+from .npid import NPIDGains
+from .pid import PIDGains
+from .smc import SMCGains
+
+PID_TABLE_COLUMNS = ("kp", "ki", "kd")
+"""Table 5.1's columns (V/m, V/(m·s), V·s/m)."""
+
+TABLE_5_1 = {
+    "yd1": (65.0, 0.5, 0.05),
+    "yd2": (100.0, 0.5, 0.05),
+    "yd3": (65.0, 0.5, 0.05),
+    "yd4": (65.0, 0.5, 0.05),
+    "yd5": (150.0, 0.5, 0.2),
+    "yd6": (150.0, 0.5, 0.2),
+}
+
+SMC_TABLE_COLUMNS = ("phi", "k_s", "lam")
+"""Reading of Table 5.2's lost header (NOTES.md): φ (m/s²), k_s (V), λ (rad/s). The only place
+this mapping is made."""
+
+TABLE_5_2 = {
+    "yd1": (2500.0, 120.0, 4.0),
+    "yd2": (3500.0, 120.0, 4.0),
+    "yd3": (2500.0, 120.0, 4.0),
+    "yd4": (3500.0, 120.0, 4.0),
+    "yd5": (3500.0, 120.0, 4.0),
+    "yd6": (3500.0, 120.0, 4.0),
+}
+
+NPID_TABLE_COLUMNS = (
+    "k_beta_f",
+    "k_beta_y",
+    "k_gamma_f",
+    "k_gamma_y",
+    "k_py",
+    "lam_y",
+    "lam_z",
+    "k_d",
+    "kappa",
+    "k_pf",
+)
+"""Table 5.3's columns: kβf, kβy, kγf, kγy, kpy, λy, λz, kd, κ, kpf."""
+
+_NPID_FINE = (5.0, 150.0, 0.01, 0.03)
+_NPID_SQUARE = (15.0, 15.0, 5e-5, 5e-7)
+_NPID_TAIL = (200.0, 125.0, 350.0, 1.0, 0.025)
+
+TABLE_5_3 = {
+    "yd1": (*_NPID_FINE, 50.0, *_NPID_TAIL),
+    "yd2": (*_NPID_FINE, 95.0, *_NPID_TAIL),
+    "yd3": (*_NPID_FINE, 50.0, *_NPID_TAIL),
+    "yd4": (*_NPID_FINE, 50.0, *_NPID_TAIL),
+    "yd5": (*_NPID_SQUARE, 100.0, *_NPID_TAIL),
+    "yd6": (*_NPID_SQUARE, 80.0, *_NPID_TAIL),
+}
+
+_TABLES = {
+    "pid": (PIDGains, PID_TABLE_COLUMNS, TABLE_5_1),
+    "smc": (SMCGains, SMC_TABLE_COLUMNS, TABLE_5_2),
+    "npid": (NPIDGains, NPID_TABLE_COLUMNS, TABLE_5_3),
+}
+
+THESIS_RMSE_MM = {
+    "pid": {
+        "yd1": 19.369,
+        "yd2": 22.259,
+        "yd3": 10.343,
+        "yd4": 7.098,
+        "yd5": 245.301,
+        "yd6": 10.449,
+    },
+    "smc": {
+        "yd1": 13.756,
+        "yd2": 94.943,
+        "yd3": 14.619,
+        "yd4": 8.893,
+        "yd5": 327.969,
+        "yd6": 22.126,
+    },
+    "npid": {"yd1": 1.435, "yd2": 2.139, "yd3": 2.227, "yd4": 2.252, "yd5": 223.702, "yd6": 8.887},
+}
+"""Table 5.4: experimental RMSE (5.7) on the test bed, mm, ``[controller][trajectory]``."""
+
+
+def thesis_gains(controller: str, trajectory: str):
+    """The thesis' gains of ``controller`` for ``trajectory`` as a gains pytree.
+
+    Args:
+        controller: ``"pid"`` (Table 5.1), ``"smc"`` (Table 5.2) or ``"npid"`` (Table 5.3).
+        trajectory: ``"yd1"`` .. ``"yd6"``.
+
+    Returns:
+        :class:`PIDGains`, :class:`SMCGains` or :class:`NPIDGains` of Python floats; fields not in
+        the table keep their defaults (identified model, piston areas, ``u_max = 5`` V).
+
+    Raises:
+        ValueError: unknown controller or trajectory (the message lists the valid names).
+    """
+    name = getattr(controller, "name", controller)
+    if name not in _TABLES:
+        raise ValueError(f"unknown controller {controller!r}; valid: {list(_TABLES)}")
+    if trajectory not in THESIS_TRAJECTORIES:
+        raise ValueError(
+            f"no thesis gains for trajectory {trajectory!r}; valid: {list(THESIS_TRAJECTORIES)}"
+        )
+    cls, columns, table = _TABLES[name]
+    return cls(**dict(zip(columns, table[trajectory], strict=True)))

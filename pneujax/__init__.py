@@ -13,6 +13,16 @@ float64; enable it once at the start of your program::
 ``main``.
 """
 
+from .controllers import (
+    CONTROLLERS,
+    THESIS_RMSE_MM,
+    Controller,
+    NPIDGains,
+    PIDGains,
+    SMCGains,
+    get_controller,
+    thesis_gains,
+)
 from .dynamics import b_coefficient, chamber_volumes, dynamics, gamma_bar, piston_force
 from .integrator import METHODS, advance, rk4_step, ros2_step
 from .open_loop import TS, OpenLoopResult, open_loop, rest_state
@@ -26,16 +36,24 @@ from .references import (
     rmse,
 )
 from .signals import APPENDIX_A_SIGNALS, appendix_a_signal
+from .simulate import SimResult, rollout, simulate, stack_references, tracking_rmse
 from .valve import flow_function, mass_flows, orifice_flow
 
 __all__ = [
     "APPENDIX_A_SIGNALS",
+    "CONTROLLERS",
+    "Controller",
     "METHODS",
+    "NPIDGains",
     "OpenLoopResult",
+    "PIDGains",
     "P_ATM",
     "PlantParams",
     "REFERENCES",
     "Reference",
+    "SMCGains",
+    "SimResult",
+    "THESIS_RMSE_MM",
     "THESIS_TRAJECTORIES",
     "TS",
     "advance",
@@ -45,6 +63,7 @@ __all__ = [
     "dynamics",
     "flow_function",
     "gamma_bar",
+    "get_controller",
     "get_reference",
     "mass_flows",
     "open_loop",
@@ -54,5 +73,10 @@ __all__ = [
     "rest_state",
     "rk4_step",
     "rmse",
+    "rollout",
     "ros2_step",
+    "simulate",
+    "stack_references",
+    "thesis_gains",
+    "tracking_rmse",
 ]

@@ -1,0 +1,397 @@
+"""Closed-loop simulation: plant + discrete controller in one jit-compiled ``lax.scan``.
+
+Timing (sampled-data loop, as on the test bed): at sample ``k`` the controller measures the plant
+state at ``t_k = k·dt`` (``meas = [y, p1, p2]``), computes ``u_k``, and ``u_k`` is held over
+``[t_k, t_k + dt)`` (zero-order hold) while the plant is integrated (:func:`pneujax.advance`).
+The run starts at rest at the reference's start position with the chamber pressures in force
+balance (:func:`pneujax.rest_state`). The RMSE (5.7) is over the ``n`` samples
+``e_k = y_k − y_d,k``.
+
+Three entry points, all pure and jit-compiled (controller name, ``substeps``, ``method`` and
+``unroll`` are static), vmappable over gains, reference samples + start positions and plant
+parameters, and differentiable in the gains (and the plant parameters):
+
+* :func:`simulate` — user-facing: takes a reference name / :class:`Reference`, returns
+  :class:`SimResult` with the traces;
+* :func:`rollout` — the same on explicit arrays ``(ref_samples, y0)``;
+* :func:`tracking_rmse` — only the RMSE, accumulated in the scan carry (no traces stored): the cheap
+  objective for tuners and grids.
+
+Failure handling: if the plant state, the controller state or ``u`` becomes NaN/inf at some
+sample, the run is flagged (``status = STATUS_NONFINITE``), its state is frozen at the last finite
+value (traces stay finite after that sample) and its RMSE is NaN. A bad member never stops a
+vmapped batch.
+
+``pneujax.simulate`` is the function :func:`simulate`; the module's other functions are also
+reachable as its attributes (``pneujax.simulate.rollout``, ``pneujax.simulate.tracking_rmse``,
+``pneujax.simulate.SimResult``) and importable with ``from pneujax.simulate import rollout``.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import concrete_values
+from .controllers import Controller, get_controller
+from .dynamics import piston_force
+from .integrator import advance, check_method
+from .open_loop import TS, rest_state
+from .params import PlantParams
+from .references import Reference, get_reference
+
+STATUS_OK = 0
+"""Status of a run that stayed finite."""
+STATUS_NONFINITE = 1
+"""Status of a run whose state or command became NaN/inf (RMSE is NaN)."""
+
+
+class SimResult(NamedTuple):
+    """Closed-loop traces at the sample instants (leading batch axes under ``vmap``).
+
+    Attributes:
+        t: Sample instants ``k·dt``, s, shape ``(n,)``.
+        y: Piston position at ``t_k``, m.
+        y_d: Desired position, m.
+        u: Command computed at ``t_k`` and held over ``[t_k, t_k + dt)``, V.
+        p1: Chamber-1 pressure, Pa absolute.
+        p2: Chamber-2 pressure, Pa absolute.
+        x_f: Pneumatic force (2.46) from the true pressures and plant areas, N.
+        y_hat: Observer estimate ŷ_k (m) for the cascade NPID; for controllers without an
+            observer, the measured ``y`` (so ``z = 0``), never NaN.
+        z: Observation error ``z = y − ŷ`` (3.9), m (0 without observer).
+        v: True piston velocity, m/s.
+        rmse: RMSE (5.7) of ``y − y_d`` over the ``n`` samples, m (NaN if the run failed).
+        status: :data:`STATUS_OK` (0) or :data:`STATUS_NONFINITE` (1), int32.
+    """
+
+    t: jax.Array
+    y: jax.Array
+    y_d: jax.Array
+    u: jax.Array
+    p1: jax.Array
+    p2: jax.Array
+    x_f: jax.Array
+    y_hat: jax.Array
+    z: jax.Array
+    v: jax.Array
+    rmse: jax.Array
+    status: jax.Array
+
+    @property
+    def rmse_mm(self):
+        """RMSE in mm (Table 5.4's unit)."""
+        return self.rmse * 1e3
+
+    @property
+    def error(self):
+        """Tracking error ``Δy = y − y_d``, m."""
+        return self.y - self.y_d
+
+    @property
+    def ok(self):
+        """True where the run stayed finite."""
+        return self.status == STATUS_OK
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
+
+
+def _measure(x, noise_k):
+    meas = jnp.stack([x[0], x[2], x[3]])
+    return meas if noise_k is None else meas + noise_k
+
+
+def _loop(
+    ctrl: Controller,
+    gains,
+    ref_samples,
+    y0,
+    params,
+    dt,
+    substeps,
+    smoothing,
+    method,
+    meas_noise,
+    record: bool,
+    unroll: int,
+):
+    """The scan shared by :func:`rollout` and :func:`tracking_rmse`."""
+    x0 = rest_state(y0, params).astype(ref_samples.dtype)
+    n0 = None if meas_noise is None else meas_noise[0]
+    cs0 = ctrl.init(gains, _measure(x0, n0), ref_samples[0], dt)
+    zero = jnp.zeros((), ref_samples.dtype)
+
+    def body(carry, inp):
+        x, cs, sq, bad = carry
+        ref_k, noise_k = inp
+        meas = _measure(x, noise_k)
+        y_hat = x[0] if ctrl.y_hat is None else ctrl.y_hat(cs)
+        u, cs_new = ctrl.step(gains, cs, meas, ref_k, dt, smoothing)
+        x_new = advance(x, u, params, dt, substeps, method)
+        e = x[0] - ref_k[0]
+        now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
+        x_next = jnp.where(now_bad, x, x_new)
+        cs_next = jax.tree_util.tree_map(lambda a, b: jnp.where(now_bad, a, b), cs, cs_new)
+        sq = sq + jnp.where(bad, zero, e * e)
+        out = (x, u, y_hat) if record else None
+        return (x_next, cs_next, sq, now_bad), out
+
+    xs = (ref_samples, meas_noise)
+    carry0 = (x0, cs0, zero, jnp.zeros((), bool))
+    # Rematerialise each sample in reverse mode: only the carry is stored per sample. Without it,
+    # jax.grad through the scan costs 35-55 forward passes on CPU; with it about 6-10.
+    body = jax.checkpoint(body)
+    (_, _, sq, bad), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
+    n = ref_samples.shape[0]
+    rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))
+    return rmse, bad, out
+
+
+def _check_inputs(ctrl: Controller, gains, ref_samples):
+    if not isinstance(gains, ctrl.gains_type):
+        raise ValueError(
+            f"controller {ctrl.name!r} takes {ctrl.gains_type.__name__}, got {type(gains).__name__}"
+        )
+    if ref_samples.ndim != 2 or ref_samples.shape[-1] != 4:
+        raise ValueError(
+            f"ref_samples must have shape (n, 4) = [y_d, ẏ_d, ÿ_d, y⃛_d] per sample, got "
+            f"{ref_samples.shape}"
+        )
+
+
+def _check_values(smoothing, dt):
+    """Value checks, possible only outside jit (concrete numbers)."""
+    s = concrete_values(smoothing)
+    if s is not None and (not np.all(np.isfinite(s)) or np.any(s < 0)):
+        raise ValueError(f"smoothing must be a finite float >= 0, got {smoothing!r}")
+    d = concrete_values(dt)
+    if d is not None and (not np.all(np.isfinite(d)) or np.any(d <= 0)):
+        raise ValueError(f"dt must be > 0 s, got {dt!r}")
+
+
+@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll"))
+def rollout(
+    controller: str | Controller,
+    gains,
+    ref_samples,
+    y0,
+    params: PlantParams,
+    dt=TS,
+    substeps: int = 2,
+    smoothing=0.0,
+    method: str = "ros2",
+    meas_noise=None,
+    unroll: int = 1,
+) -> SimResult:
+    """Closed-loop run on explicit arrays; pure, jit-compiled, vmappable, differentiable.
+
+    Args:
+        controller: Registry name (``"pid"``, ``"smc"``, ``"npid"``) or a :class:`Controller`.
+        gains: Gains pytree of that controller (e.g. :func:`pneujax.thesis_gains`).
+        ref_samples: Reference samples ``[y_d, ẏ_d, ÿ_d, y⃛_d]`` at ``k·dt``, shape ``(n, 4)``
+            (:meth:`Reference.sample`).
+        y0: Start position, m (rest, force balance).
+        params: Plant parameters.
+        dt: Sample time, s.
+        substeps: Integrator steps per sample (static).
+        smoothing: ≥ 0; 0 is the exact controller (see :mod:`pneujax.controllers._base`).
+            Traced, so changing it does not recompile (values are checked by :func:`simulate`).
+        method: Integrator, ``"ros2"`` or ``"rk4"`` (static).
+        meas_noise: Optional additive measurement noise ``[y, p1, p2]`` per sample (m, Pa, Pa),
+            shape ``(n, 3)``; ``None`` for exact measurements.
+        unroll: ``lax.scan`` unroll factor (static; speed only).
+
+    Returns:
+        :class:`SimResult`.
+    """
+    ctrl = get_controller(controller)
+    check_method(method, substeps)
+    ref_samples = jnp.asarray(ref_samples)
+    _check_inputs(ctrl, gains, ref_samples)
+    rmse, bad, (xs, u, y_hat) = _loop(
+        ctrl,
+        gains,
+        ref_samples,
+        y0,
+        params,
+        dt,
+        substeps,
+        smoothing,
+        method,
+        meas_noise,
+        True,
+        unroll,
+    )
+    n = ref_samples.shape[0]
+    y, v, p1, p2 = xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3]
+    t = jnp.arange(n, dtype=ref_samples.dtype) * dt
+    status = jnp.where(bad, STATUS_NONFINITE, STATUS_OK).astype(jnp.int32)
+    return SimResult(
+        t=t,
+        y=y,
+        y_d=ref_samples[:, 0],
+        u=u,
+        p1=p1,
+        p2=p2,
+        x_f=piston_force(p1, p2, params),
+        y_hat=y_hat,
+        z=y - y_hat,
+        v=v,
+        rmse=rmse,
+        status=status,
+    )
+
+
+@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll"))
+def tracking_rmse(
+    controller: str | Controller,
+    gains,
+    ref_samples,
+    y0,
+    params: PlantParams,
+    dt=TS,
+    substeps: int = 2,
+    smoothing=0.0,
+    method: str = "ros2",
+    meas_noise=None,
+    unroll: int = 1,
+):
+    """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
+
+    The squared error is accumulated in the scan carry, so memory does not grow with the batch
+    size in forward mode. NaN if the run became non-finite.
+    """
+    ctrl = get_controller(controller)
+    check_method(method, substeps)
+    ref_samples = jnp.asarray(ref_samples)
+    _check_inputs(ctrl, gains, ref_samples)
+    rmse, _, _ = _loop(
+        ctrl,
+        gains,
+        ref_samples,
+        y0,
+        params,
+        dt,
+        substeps,
+        smoothing,
+        method,
+        meas_noise,
+        False,
+        unroll,
+    )
+    return rmse
+
+
+def reference_arrays(reference: str | Reference, dt=TS, duration: float | None = None):
+    """``(ref_samples (n, 4), y0)`` of a reference name or :class:`Reference`."""
+    ref = get_reference(reference)
+    return ref.sample(dt, duration), ref.start_position()
+
+
+def stack_references(references, dt=TS, duration: float | None = None):
+    """Stacked samples ``(B, n, 4)`` and start positions ``(B,)`` of several references.
+
+    All must give the same number of samples (same duration); pass ``duration`` to force it.
+    """
+    pairs = [reference_arrays(r, dt, duration) for r in references]
+    lengths = {int(s.shape[0]) for s, _ in pairs}
+    if len(lengths) != 1:
+        raise ValueError(f"references have different lengths {sorted(lengths)}; pass duration")
+    return jnp.stack([s for s, _ in pairs]), jnp.asarray([y for _, y in pairs])
+
+
+def simulate(
+    controller: str | Controller,
+    gains,
+    reference,
+    params: PlantParams | None = None,
+    *,
+    dt=TS,
+    substeps: int = 2,
+    duration: float | None = None,
+    smoothing=0.0,
+    method: str = "ros2",
+    noise_std=None,
+    key=None,
+    unroll: int = 1,
+) -> SimResult:
+    """Simulate the closed loop of ``controller`` with ``gains`` tracking ``reference``.
+
+    Args:
+        controller: ``"pid"``, ``"smc"``, ``"npid"`` or a :class:`Controller`.
+        gains: The controller's gains pytree, e.g. ``pneujax.thesis_gains("pid", "yd1")``.
+        reference: A registry name (``"yd1"``), a :class:`Reference`, or a pair
+            ``(ref_samples (n, 4), y0)`` of arrays (what ``vmap`` over references batches).
+        params: Plant parameters (default :class:`PlantParams`); batched leaves under ``vmap``.
+        dt: Sample time, s (the thesis' ``Ts = 1.5e-3``).
+        substeps: Integrator steps per sample.
+        duration: Length of the run, s (default: the reference's, 20 s); for an array pair, the
+            samples are cut to ``round(duration/dt)``.
+        smoothing: ≥ 0; 0 is the exact controller, > 0 the smooth surrogate for tuning.
+        method: Integrator, ``"ros2"`` or ``"rk4"``.
+        noise_std: Optional measurement-noise standard deviations ``(σ_y, σ_p1, σ_p2)`` in
+            (m, Pa, Pa), white Gaussian per sample; needs ``key``. Default: exact measurements.
+        key: ``jax.random`` key for the noise.
+        unroll: ``lax.scan`` unroll factor (speed only).
+
+    Returns:
+        :class:`SimResult` (``rmse`` in m, ``rmse_mm`` in mm).
+
+    Raises:
+        ValueError: unknown controller / reference / method, gains of the wrong type, bad shapes,
+            ``smoothing < 0``, ``dt <= 0``, or ``noise_std`` without ``key``.
+    """
+    get_controller(controller)
+    check_method(method, substeps)
+    _check_values(smoothing, dt)
+    params = PlantParams() if params is None else params
+    if isinstance(reference, (str, Reference)):
+        ref_samples, y0 = reference_arrays(reference, dt, duration)
+    else:
+        try:
+            ref_samples, y0 = reference
+        except (TypeError, ValueError):
+            raise ValueError(
+                "reference must be a name, a Reference or a pair (ref_samples, y0), got "
+                f"{type(reference).__name__}"
+            ) from None
+        ref_samples = jnp.asarray(ref_samples)
+        if duration is not None:
+            ref_samples = ref_samples[: int(round(duration / dt))]
+    meas_noise = None
+    if noise_std is not None:
+        if key is None:
+            raise ValueError("noise_std needs a jax.random key")
+        std = jnp.asarray(noise_std, dtype=ref_samples.dtype)
+        if std.shape != (3,):
+            raise ValueError(f"noise_std must be (σ_y, σ_p1, σ_p2), got shape {std.shape}")
+        meas_noise = std * jax.random.normal(key, (ref_samples.shape[0], 3), ref_samples.dtype)
+    return rollout(
+        controller,
+        gains,
+        ref_samples,
+        y0,
+        params,
+        dt,
+        substeps,
+        smoothing,
+        method,
+        meas_noise,
+        unroll,
+    )
+
+
+simulate.rollout = rollout  # type: ignore[attr-defined]
+simulate.tracking_rmse = tracking_rmse  # type: ignore[attr-defined]
+simulate.SimResult = SimResult  # type: ignore[attr-defined]
+simulate.stack_references = stack_references  # type: ignore[attr-defined]
+simulate.reference_arrays = reference_arrays  # type: ignore[attr-defined]
+simulate.STATUS_OK = STATUS_OK  # type: ignore[attr-defined]
+simulate.STATUS_NONFINITE = STATUS_NONFINITE  # type: ignore[attr-defined]

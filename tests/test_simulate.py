@@ -1,0 +1,213 @@
+"""Closed-loop simulation: timing, loop equivalence, vmap, gradients, failure flags, validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pneujax as pj
+from pneujax.simulate import (
+    STATUS_NONFINITE,
+    STATUS_OK,
+    reference_arrays,
+    rollout,
+    stack_references,
+    tracking_rmse,
+)
+
+TRAJ = pj.THESIS_TRAJECTORIES
+NAMES = ("pid", "smc", "npid")
+P = pj.PlantParams()
+DT = pj.TS
+
+
+def stacked_gains(name, trajectories=TRAJ):
+    gs = [pj.thesis_gains(name, t) for t in trajectories]
+    return jax.tree.map(lambda *a: jnp.asarray(a, dtype=jnp.float64), *gs)
+
+
+def as_f64(gains):
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.float64), gains)
+
+
+def test_result_fields_and_start_at_rest():
+    r = pj.simulate("pid", pj.thesis_gains("pid", "yd5"), "yd5", duration=0.3)
+    n = int(round(0.3 / DT))
+    for f in ("t", "y", "y_d", "u", "p1", "p2", "x_f", "y_hat", "z", "v"):
+        assert getattr(r, f).shape == (n,), f
+    np.testing.assert_allclose(r.t, np.arange(n) * DT)
+    x0 = pj.rest_state(0.10, P)
+    assert (float(r.y[0]), float(r.v[0]), float(r.p1[0]), float(r.p2[0])) == tuple(
+        float(v) for v in x0
+    )
+    assert float(r.x_f[0]) == pytest.approx(0.0, abs=1e-9)  # force balance
+    assert int(r.status) == STATUS_OK and bool(r.ok)
+    np.testing.assert_array_equal(r.y_hat, r.y)  # no observer: ŷ = y, z = 0
+    np.testing.assert_array_equal(r.z, 0.0)
+    assert float(r.rmse) == pytest.approx(float(pj.rmse(r.y, r.y_d)), rel=1e-12)
+    assert float(r.rmse_mm) == pytest.approx(1e3 * float(r.rmse))
+    np.testing.assert_allclose(r.x_f, pj.piston_force(r.p1, r.p2, P), rtol=1e-12, atol=1e-9)
+    assert float(jnp.max(jnp.abs(r.u))) <= 5.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_scan_equals_python_loop_with_zoh(name):
+    """Sample k measures x(t_k), u_k is held over [t_k, t_k + dt): a plain loop gives the same."""
+    ctrl = pj.get_controller(name)
+    g = as_f64(pj.thesis_gains(name, "yd2"))
+    samples, y0 = reference_arrays("yd2", DT, 0.03)
+    r = rollout(name, g, samples, y0, P)
+    x = pj.rest_state(y0, P)
+    meas = jnp.stack([x[0], x[2], x[3]])
+    state = ctrl.init(g, meas, samples[0], DT)
+    for k in range(samples.shape[0]):
+        meas = jnp.stack([x[0], x[2], x[3]])
+        assert float(r.y[k]) == pytest.approx(float(x[0]), rel=1e-12, abs=1e-15)
+        assert float(r.p1[k]) == pytest.approx(float(x[2]), rel=1e-12)
+        if ctrl.y_hat is not None:
+            assert float(r.y_hat[k]) == pytest.approx(float(state.y_hat), rel=1e-12)
+        u, state = ctrl.step(g, state, meas, samples[k], DT, 0.0)
+        assert float(r.u[k]) == pytest.approx(float(u), rel=1e-9, abs=1e-12)
+        x = pj.advance(x, u, P, DT)
+
+
+def test_tracking_rmse_equals_rollout_and_no_recompile():
+    samples, y0 = reference_arrays("yd1", DT, 0.5)
+    g = as_f64(pj.thesis_gains("pid", "yd1"))
+    r = rollout("pid", g, samples, y0, P)
+    e = tracking_rmse("pid", g, samples, y0, P)
+    assert float(e) == pytest.approx(float(r.rmse), rel=1e-12)
+    n_cache = tracking_rmse._cache_size()
+    g2 = g._replace(kp=jnp.asarray(80.0))
+    tracking_rmse("pid", g2, samples, y0, P, DT, 2, jnp.asarray(0.1))
+    tracking_rmse("pid", g2, samples, y0, P, DT, 2, jnp.asarray(0.2))
+    assert tracking_rmse._cache_size() == n_cache + 1  # new smoothing values: no recompile
+    assert pj.simulate.rollout is rollout and pj.simulate.tracking_rmse is tracking_rmse
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_vmap_gains_by_references_equals_loop(name):
+    trajs = ("yd1", "yd4", "yd6")
+    samples, y0s = stack_references(trajs, DT, duration=0.4)
+    gains = stacked_gains(name, ("yd2", "yd5"))
+    f = jax.vmap(  # gains outer, references inner
+        jax.vmap(lambda g, s, y0: tracking_rmse(name, g, s, y0, P), in_axes=(None, 0, 0)),
+        in_axes=(0, None, None),
+    )
+    batch = f(gains, samples, y0s)
+    assert batch.shape == (2, 3)
+    for i, gt in enumerate(("yd2", "yd5")):
+        for j, tr in enumerate(trajs):
+            one = pj.simulate(name, pj.thesis_gains(name, gt), tr, duration=0.4)
+            assert float(batch[i, j]) == pytest.approx(float(one.rmse), rel=1e-10)
+
+
+def test_vmap_simulate_over_references_and_plant_params():
+    samples, y0s = stack_references(("yd1", "yd5"), DT, duration=0.3)
+    g = pj.thesis_gains("npid", "yd1")
+    res = jax.vmap(lambda s, y0: pj.simulate("npid", g, (s, y0)))(samples, y0s)
+    assert res.y.shape == (2, 200) and res.status.shape == (2,)
+    ps = jnp.asarray([2.5e5, 3.01325e5, 4e5])
+    params = pj.PlantParams(ps=ps)
+    axes = jax.tree.map(lambda leaf: 0 if jnp.ndim(leaf) else None, params)
+    out = jax.vmap(lambda p: pj.simulate("npid", g, "yd5", p, duration=0.3), in_axes=(axes,))(
+        params
+    )
+    for i, v in enumerate(ps):
+        one = pj.simulate("npid", g, "yd5", pj.PlantParams(ps=float(v)), duration=0.3)
+        np.testing.assert_allclose(out.y[i], one.y, rtol=1e-10)
+        assert float(out.rmse[i]) == pytest.approx(float(one.rmse), rel=1e-10)
+
+
+def test_nonfinite_member_is_flagged_not_fatal():
+    samples, y0 = reference_arrays("yd1", DT, 0.3)
+    good = as_f64(pj.thesis_gains("pid", "yd1"))
+    gains = jax.tree.map(lambda a: jnp.stack([a, a]), good)
+    gains = gains._replace(kp=jnp.asarray([65.0, jnp.nan]))
+    res = jax.vmap(lambda g: rollout("pid", g, samples, y0, P))(gains)
+    assert res.status.tolist() == [STATUS_OK, STATUS_NONFINITE]
+    assert np.isfinite(float(res.rmse[0])) and np.isnan(float(res.rmse[1]))
+    assert bool(jnp.all(jnp.isfinite(res.y[1])))  # state frozen at the last finite sample
+    one = rollout("pid", good, samples, y0, P)
+    assert float(res.rmse[0]) == pytest.approx(float(one.rmse), rel=1e-12)
+
+
+CD_CASES = {"pid": ("yd1", 0.0), "smc": ("yd3", 0.2), "npid": ("yd6", 0.2)}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_grad_finite_for_every_gain_and_matches_central_differences(name):
+    """jax.grad of the RMSE (1 s horizon) is finite for every gain of ``name`` on all six
+    trajectories, and agrees with central differences where the loop is smooth (a PID case, and
+    the smoothed SMC / NPID)."""
+    samples, y0s = stack_references(TRAJ, DT, duration=1.0)
+    gains = stacked_gains(name)
+
+    def rmse(g, s, y0, smoothing):
+        return tracking_rmse(name, g, s, y0, P, DT, 2, smoothing)
+
+    axes = (0, 0, 0, None)
+    grad = jax.jit(jax.vmap(jax.grad(rmse), in_axes=axes))
+    fwd = jax.jit(jax.vmap(rmse, in_axes=axes))
+    gr = grad(gains, samples, y0s, 0.0)
+    for field, value in zip(gains._fields, gr, strict=True):
+        assert value.shape == (6,)
+        assert bool(jnp.all(jnp.isfinite(value))), (name, field, value)
+    for field in pj.get_controller(name).tunable:  # the tuned gains do move the RMSE
+        assert bool(jnp.any(getattr(gr, field) != 0)), (name, field)
+
+    traj, smoothing = CD_CASES[name]
+    i = TRAJ.index(traj)
+    rng = np.random.default_rng(0)
+    tunable = pj.get_controller(name).tunable
+    d = gains._replace(**{f: getattr(gains, f) * rng.uniform(0.5, 1.5) for f in tunable})
+    d = d._replace(**{f: jnp.zeros(6) for f in gains._fields if f not in tunable})
+    gs = grad(gains, samples, y0s, smoothing)
+    exact = sum(float(a[i] * b[i]) for a, b in zip(gs, d, strict=True))
+    h = 1e-6
+    plus = fwd(jax.tree.map(lambda g, v: g + h * v, gains, d), samples, y0s, smoothing)
+    minus = fwd(jax.tree.map(lambda g, v: g - h * v, gains, d), samples, y0s, smoothing)
+    fd = (float(plus[i]) - float(minus[i])) / (2 * h)
+    assert exact != 0.0
+    assert exact == pytest.approx(fd, rel=2e-3)
+
+
+def test_validation_errors():
+    g = pj.thesis_gains("pid", "yd1")
+    with pytest.raises(ValueError, match="unknown controller"):
+        pj.simulate("lqr", g, "yd1")
+    with pytest.raises(ValueError, match="takes PIDGains, got SMCGains"):
+        pj.simulate("pid", pj.thesis_gains("smc", "yd1"), "yd1")
+    with pytest.raises(ValueError, match="unknown trajectory"):
+        pj.simulate("pid", g, "yd9")
+    with pytest.raises(ValueError, match="smoothing"):
+        pj.simulate("pid", g, "yd1", duration=0.1, smoothing=-1.0)
+    with pytest.raises(ValueError, match="shape"):
+        pj.simulate("pid", g, (jnp.zeros((10, 3)), 0.3))
+    with pytest.raises(ValueError, match="key"):
+        pj.simulate("pid", g, "yd1", duration=0.1, noise_std=(1e-6, 0.0, 0.0))
+    with pytest.raises(ValueError, match="method"):
+        pj.simulate("pid", g, "yd1", duration=0.1, method="euler")
+    with pytest.raises(ValueError, match="different lengths"):
+        stack_references(("yd1", pj.Reference("short", pj.REFERENCES["yd1"].fn, duration=1.0)))
+
+
+def test_smc_behaviour_against_thesis_description():
+    """The thesis (5.5-5.7): the SMC is slow, does not reach the square waves' final values, and
+    its input chatters through the noisy ÿ in u_eq. In this noise-free model with the NOTES.md
+    reading of Table 5.2, it does not reach the final values either, and chattering appears as
+    soon as the position measurement has noise (the PID and NPID stay smooth with the same noise).
+    See experiments/chapter5.py for the full comparison."""
+    half = int(2.5 / DT)
+    for traj, final_gap in (("yd5", 0.02), ("yd6", 0.01)):
+        r = pj.simulate("smc", pj.thesis_gains("smc", traj), traj, duration=10.0)
+        ends = np.arange(1, 5) * half - 2  # just before each switch
+        assert np.all(np.abs(np.asarray(r.error)[ends]) > final_gap), traj
+    key = jax.random.PRNGKey(0)
+    noise = (2e-6, 100.0, 100.0)
+    du = {}
+    for name in NAMES:
+        r = pj.simulate(name, pj.thesis_gains(name, "yd1"), "yd1", duration=2.0,
+                        noise_std=noise, key=key)  # fmt: skip
+        du[name] = float(jnp.sqrt(jnp.mean(jnp.diff(r.u) ** 2)))
+    assert du["smc"] > 20 * du["pid"] and du["smc"] > 20 * du["npid"]

@@ -21,11 +21,13 @@ Inner (force) loop, no observer:
 Readings (documented choices):
 
 * **Units.** ``x_f`` is a force in N, so ``k_pf`` is in V/N and ``k_py`` in N·s/m. With Table
-  5.3's ``k_pf = 0.025`` V/N a 200 N force error saturates the valve; on this plant's model that
-  gives a force loop of a few tens of rad/s (the valve's force rate is of the order of 10³ N/s per
-  volt at mid stroke), i.e. a sensible cascade with ``k_py λ_y = 10⁴ N/m``. The other units follow
-  from dimensional consistency: ``k_βy`` s/m, ``k_γy`` m/s², ``k_βf`` 1/N, ``k_γf`` N/s, ``λ_y``,
-  ``λ_z``, ``k_d``, ``κ`` 1/s.
+  5.3's ``k_pf = 0.025`` V/N a 200 N force error saturates the valve. On this plant's model the
+  valve's force rate ``γ̄ C'`` at rest is ≈ 1.4·10³ N/s per volt at mid stroke and 3–4.5·10³ near
+  the ends, so the force loop's bandwidth ``k_pf γ̄ C'`` is ≈ 35 1/s mid stroke and up to ≈ 110
+  1/s near the ends: a sensible inner loop under an outer loop with ``k_py λ_y = 10⁴ N/m``.
+  The thesis' gains, read this way, track well in simulation (experiments/chapter5.py). The
+  other units follow from dimensional consistency: ``k_βy`` s/m, ``k_γy`` m/s², ``k_βf`` 1/N,
+  ``k_γf`` N/s, ``λ_y``, ``λ_z``, ``k_d``, ``κ`` 1/s.
 * **Signs.** As printed: ``u > 0`` fills chamber 1 and raises ``x_f``, so ``u = −k_pf s_f`` is
   negative feedback on the force error; ``x_fd = −k_py s_o`` is negative feedback on the velocity
   error (``s_o ≈ Δẏ + λ_y Δy`` once the observer has converged).

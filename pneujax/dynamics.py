@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .params import PlantParams
-from .valve import mass_flows
+from .valve import mass_flows, mass_flows_and_slopes
 
 
 def chamber_volumes(y, params: PlantParams):
@@ -43,17 +43,31 @@ def dynamics(x, u, params: PlantParams):
         ``[ẏ, ÿ, ṗ1, ṗ2]`` in m/s, m/s², Pa/s, Pa/s. At an end stop the acceleration that would
         push the piston further into the stop is zero (the stop takes the force).
     """
+    return jnp.stack(dynamics_and_pressure_slopes(x, u, params)[0])
+
+
+def dynamics_and_pressure_slopes(x, u, params: PlantParams):
+    """``([ẏ, ÿ, ṗ1, ṗ2], (w1, w2))``: the state derivative as a tuple, and the slopes
+    ``w_i ≈ ∂ṗ_i/∂p_i`` (1/s) that the integrator uses as its W matrix.
+
+    ``w_i = γ/V_i (R T s_i ∓ A_i ẏ)`` = ``∂ṗ_i/∂p_i`` exactly, with ``s_i = ∂ṁ_i/∂p_i`` from
+    :func:`pneujax.valve.mass_flows_and_slopes`.
+    """
     y, v, p1, p2 = x[0], x[1], x[2], x[3]
-    mdot1, mdot2 = mass_flows(p1, p2, u, params)
+    mdot1, mdot2, s1, s2 = mass_flows_and_slopes(p1, p2, u, params)
     V1, V2 = chamber_volumes(y, params)
     acc = (piston_force(p1, p2, params) - params.Fv * v) / params.M  # (2.5)/(2.35)
     at_low = (y <= 0.0) & (v <= 0.0) & (acc < 0.0)
     at_high = (y >= params.L) & (v >= 0.0) & (acc > 0.0)
     acc = jnp.where(at_low | at_high, 0.0, acc)
     RT = params.R * params.T
-    dp1 = params.gamma / V1 * (mdot1 * RT - p1 * params.A1 * v)  # (2.24)/(2.36)
-    dp2 = params.gamma / V2 * (mdot2 * RT + p2 * params.A2 * v)  # physical sign, cf. (2.37)
-    return jnp.stack([v, acc, dp1, dp2])
+    g1 = params.gamma / V1
+    g2 = params.gamma / V2
+    dp1 = g1 * (mdot1 * RT - p1 * params.A1 * v)  # (2.24)/(2.36)
+    dp2 = g2 * (mdot2 * RT + p2 * params.A2 * v)  # physical sign, cf. (2.37)
+    w1 = g1 * (s1 * RT - params.A1 * v)
+    w2 = g2 * (s2 * RT + params.A2 * v)
+    return (v, acc, dp1, dp2), (w1, w2)
 
 
 def gamma_bar(x, u, params: PlantParams):

@@ -13,10 +13,17 @@ Why this method:
   valve flow (∂ṗ_i/∂p_i reaches −2.5e4 1/s with chamber 1 at its dead volume, valve open and the
   pressure near supply; NOTES.md). The mechanical modes are slow (|λ| ≲ 50 1/s). RK4 is stable
   only for ``h·|λ| < 2.8``, i.e. ≥ 14 substeps per 1.5 ms sample in that corner.
-* ROS2 is second order for *any* matrix W (that is what makes it a W-method), so W can be the
-  diagonal of the Jacobian in the two pressure rows, ``W = diag(0, 0, ∂ṗ1/∂p1, ∂ṗ2/∂p2)``
-  (one forward-mode JVP, shared with the first stage's ``f``), clipped to ≤ 0. The "linear
+* ROS2 is second order for *any* matrix W (that is what makes it a W-method), so W can be
+  diagonal in the two pressure rows, ``W = diag(0, 0, w1, w2)``, clipped to ≤ 0. The "linear
   solve" is then an elementwise division: no matrix factorisation, nothing that slows ``vmap``.
+* ``w_i = ∂ṗ_i/∂p_i`` is computed from the flow law written as ``ṁ = C ρ0 φ(r) (p_res − p)``
+  (:func:`pneujax.valve.conductance_function`) and ``φ'``: no JVP of the whole state equation.
+  (The secant slope ``−C ρ0 φ`` was tried too: it removes the overshoot below, but triples the
+  pressure error on square-wave inputs, 0.53 → 3.7 kPa on u4.)
+* Reservoir limiter: ψ is sqrt-shaped near ratio 1, so a step that crosses its steep part
+  overshoots the reservoir pressure (up to 0.9 kPa below patm with 2 substeps, measured). The
+  exact ODE cannot cross the reservoir pressure except by compression or expansion, and
+  :func:`_limit_reservoir_crossing` enforces exactly that bound; it is inactive otherwise.
 * Its stability function ``R(z) = (1 + (1 − 2γ) z) / (1 − γ z)²`` lies in (0, 1) for every real
   ``z < 0`` and tends to 0 as ``z → −∞`` (L-stable): a *linear* relaxation approaches its
   equilibrium monotonically, without overshoot, whatever the step. The valve law is not linear:
@@ -34,15 +41,14 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 
-from .dynamics import dynamics
+from .dynamics import chamber_volumes, dynamics, dynamics_and_pressure_slopes
 from .params import PlantParams
+from .valve import valve_ports
 
 ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 METHODS = ("ros2", "rk4")
-_PRESSURE_TANGENT = (0.0, 0.0, 1.0, 1.0)
 
 
 def _apply_end_stops(x, params: PlantParams):
@@ -54,16 +60,60 @@ def _apply_end_stops(x, params: PlantParams):
     return jnp.stack([y, v, x[2], x[3]])
 
 
+def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
+    """Keep each chamber pressure from crossing the reservoir it is connected to, beyond what the
+    volume change over the step allows.
+
+    In the exact ODE, ``ṗ = γ/V (R T ṁ ∓ p A ẏ)`` with ``ṁ ∝ (p_res − p)``: at ``p = p_res`` only
+    the volume term acts, so a chamber can pass its reservoir's pressure only by compression or
+    expansion. The linearised step can overshoot it through the steep, sqrt-shaped part of ψ
+    (a truncation error of up to ~0.9 kPa below patm with 2 substeps, measured). The bound used is
+    ``p_res ∓ h·(rate of the volume term across p_res)``, with the fastest piston speed of the
+    step. Inactive when the valve is closed or the step does not cross the reservoir pressure.
+    """
+    res1, res2, cond = valve_ports(u, params)
+    V1, V2 = chamber_volumes(x_old[0], params)
+    v_hi = jnp.maximum(x_old[1], x_new[1])
+    v_lo = jnp.minimum(x_old[1], x_new[1])
+    p1o, p2o, p1, p2 = x_old[2], x_old[3], x_new[2], x_new[3]
+    pmax1 = jnp.maximum(p1o, p1)
+    pmax2 = jnp.maximum(p2o, p2)
+    k1 = h * params.gamma * params.A1 * pmax1 / V1
+    k2 = h * params.gamma * params.A2 * pmax2 / V2
+    # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
+    lim1 = jnp.where(
+        p1o >= res1,
+        jnp.maximum(p1, res1 - k1 * jnp.maximum(v_hi, 0.0)),
+        jnp.minimum(p1, res1 + k1 * jnp.maximum(-v_lo, 0.0)),
+    )
+    lim2 = jnp.where(
+        p2o >= res2,
+        jnp.maximum(p2, res2 - k2 * jnp.maximum(-v_lo, 0.0)),
+        jnp.minimum(p2, res2 + k2 * jnp.maximum(v_hi, 0.0)),
+    )
+    is_open = cond > 0.0
+    return jnp.stack(
+        [x_new[0], x_new[1], jnp.where(is_open, lim1, p1), jnp.where(is_open, lim2, p2)]
+    )
+
+
 def ros2_step(x, u, params: PlantParams, h):
     """One ROS2 W-method step of size ``h`` (s) with the input ``u`` (V) held. See module doc."""
-    tangent = jnp.asarray(_PRESSURE_TANGENT, dtype=x.dtype)
-    f0, jt = jax.jvp(lambda z: dynamics(z, u, params), (x,), (tangent,))
-    w = jnp.minimum(jt, 0.0) * jnp.asarray(_PRESSURE_TANGENT, dtype=x.dtype)
-    d = 1.0 - ROS2_GAMMA * h * w
-    k1 = f0 / d
-    f1 = dynamics(x + h * k1, u, params)
-    k2 = (f1 - 2.0 * k1) / d
-    return _apply_end_stops(x + h * (1.5 * k1 + 0.5 * k2), params)
+    (f0, (w1, w2)) = dynamics_and_pressure_slopes(x, u, params)
+    c = ROS2_GAMMA * h
+    inv1 = 1.0 / (1.0 - c * jnp.minimum(w1, 0.0))
+    inv2 = 1.0 / (1.0 - c * jnp.minimum(w2, 0.0))
+    k1 = (f0[0], f0[1], f0[2] * inv1, f0[3] * inv2)
+    f1 = dynamics_and_pressure_slopes(jnp.stack([x[i] + h * k1[i] for i in range(4)]), u, params)[0]
+    k2 = (
+        f1[0] - 2.0 * k1[0],
+        f1[1] - 2.0 * k1[1],
+        (f1[2] - 2.0 * k1[2]) * inv1,
+        (f1[3] - 2.0 * k1[3]) * inv2,
+    )
+    x_new = jnp.stack([x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(4)])
+    x_new = _limit_reservoir_crossing(x, x_new, u, params, h)
+    return _apply_end_stops(x_new, params)
 
 
 def rk4_step(x, u, params: PlantParams, h):

@@ -19,9 +19,35 @@ no branch that ``jnp.where`` discards can produce a NaN).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .params import PlantParams
+
+
+def _laminar_coefficients(b, b_lam):
+    """``(a, c)`` of the laminar branch ``ψ = s (a + c s)``, ``s = 1 − r``: it matches the value
+    and the slope of the subsonic branch at ``r = b_lam`` and is zero at ``r = 1``."""
+    one_minus_b = 1.0 - b
+    q0 = (b_lam - b) / one_minus_b
+    psi0 = jnp.sqrt(1.0 - q0 * q0)
+    g = q0 / (one_minus_b * psi0)  # −dψ/dr of the subsonic branch at b_lam
+    s0 = 1.0 - b_lam
+    c = (g * s0 - psi0) / (s0 * s0)
+    a = g - 2.0 * c * s0
+    return a, c
+
+
+def _clip_where(r, lo, hi):
+    # Clip with `where`, not `jnp.clip`: the clip's gradient is 1/2 at its bounds, and r = 1
+    # exactly (equal pressures, e.g. a chamber settled at supply) would get half the slope.
+    return jnp.where(r < lo, lo, jnp.where(r > hi, hi, r))
+
+
+def _psi_subsonic(r, b, b_lam):
+    # Evaluated at a ratio clipped into [b, b_lam], so sqrt never sees 0 (no NaN gradient).
+    q = (_clip_where(r, b, b_lam) - b) / (1.0 - b)
+    return jnp.sqrt(1.0 - q * q)
 
 
 def flow_function(r, b, b_lam):
@@ -36,36 +62,66 @@ def flow_function(r, b, b_lam):
         ψ in [0, 1]: 1 when choked (``r <= b``), ``sqrt(1 - ((r - b)/(1 - b))²)`` subsonic,
         and ``a s + c s²`` (``s = 1 - r``) on the laminar branch.
     """
-    one_minus_b = 1.0 - b
-    # Subsonic branch, evaluated at a ratio clipped into [b, b_lam] so sqrt never sees 0.
-    q = (jnp.clip(r, b, b_lam) - b) / one_minus_b
-    psi_sub = jnp.sqrt(1.0 - q * q)
-    # Laminar branch: value psi0 and slope dpsi/dr = -g at r = b_lam, zero at r = 1.
-    q0 = (b_lam - b) / one_minus_b
-    psi0 = jnp.sqrt(1.0 - q0 * q0)
-    g = q0 / (one_minus_b * psi0)
-    s0 = 1.0 - b_lam
-    c = (g * s0 - psi0) / (s0 * s0)
-    a = g - 2.0 * c * s0
-    # Clip with `where`, not `jnp.clip`: the clip's gradient is 1/2 at its bounds, and r = 1
-    # exactly (equal pressures, e.g. a chamber settled at supply) would get half the slope.
-    s = 1.0 - jnp.where(r < b_lam, b_lam, jnp.where(r > 1.0, 1.0, r))
+    a, c = _laminar_coefficients(b, b_lam)
+    s = 1.0 - _clip_where(r, b_lam, 1.0)
     psi_lam = s * (a + c * s)
-    return jnp.where(r <= b, 1.0, jnp.where(r < b_lam, psi_sub, psi_lam))
+    return jnp.where(r <= b, 1.0, jnp.where(r < b_lam, _psi_subsonic(r, b, b_lam), psi_lam))
+
+
+def conductance_function(r, b, b_lam):
+    """φ(r) = ψ(r) / (1 − r), dimensionless, finite on [0, 1] (φ(1) = a, the laminar slope).
+
+    With it the orifice law reads ``ṁ = C ρ0 φ(r) (p_from − p_to)`` in either direction (since
+    ``p_u (1 − r) = |p_from − p_to|``): a relaxation towards the reservoir pressure whose rate
+    ``C ρ0 φ`` is also the exact *secant* slope ``−∂ṁ/∂p`` between the chamber and the reservoir.
+    The integrator uses that slope (:mod:`pneujax.integrator`).
+    """
+    a, c = _laminar_coefficients(b, b_lam)
+    r_sub = jnp.where(r < b_lam, r, 0.0)  # the divisor 1 − r_sub stays ≥ 1 − b_lam > 0
+    phi_sub = jnp.where(r <= b, 1.0, _psi_subsonic(r, b, b_lam)) / (1.0 - r_sub)
+    s = 1.0 - _clip_where(r, b_lam, 1.0)
+    return jnp.where(r < b_lam, phi_sub, a + c * s)
 
 
 def orifice_flow(p_from, p_to, conductance, params: PlantParams):
     """Signed mass flow from the port at ``p_from`` to the port at ``p_to``, kg/s, (2.28).
 
     ``ṁ = C ρ0 p_u ψ(p_d / p_u)`` with ``p_u = max``, ``p_d = min`` of the two pressures and the
-    sign of ``p_from - p_to``. Pressures in Pa absolute, ``conductance`` in m³/(s·Pa).
+    sign of ``p_from − p_to``; computed as ``C ρ0 φ(r) (p_from − p_to)``
+    (:func:`conductance_function`). Pressures in Pa absolute, ``conductance`` in m³/(s·Pa).
     """
-    forward = p_from >= p_to
-    p_up = jnp.where(forward, p_from, p_to)
-    p_down = jnp.where(forward, p_to, p_from)
-    psi = flow_function(p_down / p_up, params.b, params.b_lam)
-    sign = jnp.where(forward, 1.0, -1.0)
-    return sign * conductance * params.rho0 * p_up * psi
+    return conductance * params.rho0 * orifice_rate(p_from, p_to, params) * (p_from - p_to)
+
+
+def orifice_rate(p_a, p_b, params: PlantParams):
+    """``φ(p_lo / p_hi)`` of two port pressures (symmetric in its arguments), dimensionless."""
+    return _rate_and_slope(p_a, p_b, params)[0]
+
+
+def _rate_and_slope(p_res, p, params: PlantParams):
+    """``φ(r)`` and ``∂φ/∂p`` (1/Pa) for a chamber at ``p`` connected to a port at ``p_res``."""
+    forward = p_res >= p  # the chamber is downstream: r = p / p_res
+    p_up = jnp.where(forward, p_res, p)
+    p_down = jnp.where(forward, p, p_res)
+    r = p_down / p_up
+    dr_dp = jnp.where(forward, 1.0 / p_up, -r / p_up)
+    phi, dphi_dr = jax.jvp(
+        lambda q: conductance_function(q, params.b, params.b_lam), (r,), (jnp.ones_like(r),)
+    )
+    return phi, dphi_dr * dr_dp
+
+
+def valve_ports(u, params: PlantParams):
+    """Reservoir pressures seen by chambers 1 and 2 (Pa) and the conductance C(u) (m³/(s·Pa)).
+
+    ``u ≥ 0``: chamber 1 ↔ supply, chamber 2 ↔ atmosphere; ``u < 0``: the reverse. The
+    conductance is ``c_valve·|u|`` with ``u`` saturated to ±``u_max`` (0 when ``u = 0``: closed).
+    """
+    u = jnp.clip(u, -params.u_max, params.u_max)
+    positive = u >= 0.0
+    res1 = jnp.where(positive, params.ps, params.patm)
+    res2 = jnp.where(positive, params.patm, params.ps)
+    return res1, res2, params.c_valve * jnp.abs(u)
 
 
 def mass_flows(p1, p2, u, params: PlantParams):
@@ -78,13 +134,17 @@ def mass_flows(p1, p2, u, params: PlantParams):
     Returns:
         ``(mdot1, mdot2)``: flows *into* the chambers (negative when they exhaust).
     """
-    u = jnp.clip(u, -params.u_max, params.u_max)
-    c_pos = params.c_valve * jnp.maximum(u, 0.0)
-    c_neg = params.c_valve * jnp.maximum(-u, 0.0)
-    mdot1 = orifice_flow(params.ps, p1, c_pos, params) + orifice_flow(
-        params.patm, p1, c_neg, params
-    )
-    mdot2 = orifice_flow(params.patm, p2, c_pos, params) + orifice_flow(
-        params.ps, p2, c_neg, params
-    )
+    mdot1, mdot2, _, _ = mass_flows_and_slopes(p1, p2, u, params)
     return mdot1, mdot2
+
+
+def mass_flows_and_slopes(p1, p2, u, params: PlantParams):
+    """Flows into the chambers (kg/s) and their slopes ``∂ṁ_i/∂p_i`` (kg/(s·Pa), ≤ 0 in
+    practice), from ``ṁ_i = C ρ0 φ(r_i) (p_res,i − p_i)``: the tangent, computed from
+    ``φ`` and ``φ'`` only (cheaper than a JVP of the whole state equation)."""
+    res1, res2, cond = valve_ports(u, params)
+    k = cond * params.rho0
+    phi1, dphi1 = _rate_and_slope(res1, p1, params)
+    phi2, dphi2 = _rate_and_slope(res2, p2, params)
+    d1, d2 = res1 - p1, res2 - p2
+    return k * phi1 * d1, k * phi2 * d2, k * (dphi1 * d1 - phi1), k * (dphi2 * d2 - phi2)

@@ -17,6 +17,12 @@ parameters, and differentiable in the gains (and the plant parameters):
 * :func:`tracking_rmse` — only the RMSE, accumulated in the scan carry (no traces stored): the cheap
   objective for tuners and grids.
 
+Gradients: the scan body is wrapped in ``jax.checkpoint`` (only the carry is stored per sample,
+the rest is recomputed in the backward pass); on CPU that makes ``jax.grad`` of the RMSE cost
+≈ 6–10 forward passes instead of 35–55. Value checks (``smoothing ≥ 0``, ``dt > 0``) need
+concrete numbers and are done by :func:`simulate`; structure checks (gains type, shapes, names)
+by all three.
+
 Failure handling: if the plant state, the controller state or ``u`` becomes NaN/inf at some
 sample, the run is flagged (``status = STATUS_NONFINITE``), its state is frozen at the last finite
 value (traces stay finite after that sample) and its RMSE is NaN. A bad member never stops a

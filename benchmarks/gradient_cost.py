@@ -47,8 +47,10 @@ def main(argv=None) -> None:
     params = PlantParams()
     refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=args.duration)
     n = refs.shape[1]
-    print(f"# {len(THESIS_TRAJECTORIES)} trajectories x {args.duration:g} s ({n} samples), "
-          f"float64, {jax.devices()[0].platform}, best of {args.repeats}")
+    print(
+        f"# {len(THESIS_TRAJECTORIES)} trajectories x {args.duration:g} s ({n} samples), "
+        f"float64, {jax.devices()[0].platform}, best of {args.repeats}"
+    )
     print(f"{'controller':<10} {'method':<14} {'P':>2} {'time s':>9} {'ratio':>7}")
     for name in args.controllers.split(","):
         ctrl = get_controller(name)
@@ -63,9 +65,10 @@ def main(argv=None) -> None:
                 leaves[i] = jnp.full(len(THESIS_TRAJECTORIES), jnp.exp(theta[k]))
             return ctrl.gains_type(*leaves)
 
-        def loss(theta, ckpt=False, name=name):
-            r = jax.vmap(lambda g, rf, y: tracking_rmse(name, g, rf, y, params,
-                                                        checkpoint=ckpt))(gains_of(theta), refs, y0)
+        def loss(theta, ckpt=False, name=name):  # ckpt only matters for reverse mode
+            r = jax.vmap(lambda g, rf, y: tracking_rmse(name, g, rf, y, params, checkpoint=ckpt))(
+                gains_of(theta), refs, y0
+            )
             return jnp.mean(r)
 
         fwd = jax.jit(loss)
@@ -75,6 +78,7 @@ def main(argv=None) -> None:
             "reverse-naive": jax.jit(jax.value_and_grad(loss)),
             "reverse-ckpt": jax.jit(jax.value_and_grad(lambda th: loss(th, True))),
             "forward": jax.jit(jax.jacfwd(lambda th: (loss(th),) * 2, has_aux=True)),
+            "forward-ckpt": jax.jit(jax.jacfwd(lambda th: (loss(th, True),) * 2, has_aux=True)),
         }
         for m in args.methods.split(","):
             t = best_time(fns[m], theta0, repeats=args.repeats)

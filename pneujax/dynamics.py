@@ -56,7 +56,7 @@ def dynamics_and_pressure_slopes(x, u, params: PlantParams):
     y, v, p1, p2 = x[0], x[1], x[2], x[3]
     mdot1, mdot2, s1, s2 = mass_flows_and_slopes(p1, p2, u, params)
     V1, V2 = chamber_volumes(y, params)
-    acc = (piston_force(p1, p2, params) - params.Fv * v) / params.M  # (2.5)/(2.35)
+    acc = (piston_force(p1, p2, params) - params.Fv * v) * (1.0 / params.M)  # (2.5)/(2.35)
     at_low = (y <= 0.0) & (v <= 0.0) & (acc < 0.0)
     at_high = (y >= params.L) & (v >= 0.0) & (acc > 0.0)
     acc = jnp.where(at_low | at_high, 0.0, acc)

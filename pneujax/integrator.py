@@ -52,12 +52,13 @@ METHODS = ("ros2", "rk4")
 
 
 def _apply_end_stops(x, params: PlantParams):
+    """Project ``(y, v, p1, p2)`` onto the stroke (a tuple in, a tuple out)."""
     y, v = x[0], x[1]
     low = y <= 0.0
     high = y >= params.L
     v = jnp.where(low, jnp.maximum(v, 0.0), jnp.where(high, jnp.minimum(v, 0.0), v))
     y = jnp.clip(y, 0.0, params.L)
-    return jnp.stack([y, v, x[2], x[3]])
+    return (y, v, x[2], x[3])
 
 
 def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
@@ -98,7 +99,12 @@ def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
 
 
 def ros2_step(x, u, params: PlantParams, h):
-    """One ROS2 W-method step of size ``h`` (s) with the input ``u`` (V) held. See module doc."""
+    """One ROS2 W-method step of size ``h`` (s) with the input ``u`` (V) held. See module doc.
+
+    ``x`` is ``(y, v, p1, p2)`` as a tuple of arrays and a tuple is returned: keeping the four
+    states as separate arrays (no stacking or indexing per step) is what keeps the reverse-mode
+    program small (the transpose of an index is a pad).
+    """
     (f0, (w1, w2)) = dynamics_and_pressure_slopes(x, u, params)
     c = ROS2_GAMMA * h
     inv1 = 1.0 / (1.0 - c * jnp.minimum(w1, 0.0))
@@ -111,18 +117,21 @@ def ros2_step(x, u, params: PlantParams, h):
         (f1[2] - 2.0 * k1[2]) * inv1,
         (f1[3] - 2.0 * k1[3]) * inv2,
     )
-    x_new = jnp.stack([x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(4)])
+    x_new = tuple(x[i] + h * (1.5 * k1[i] + 0.5 * k2[i]) for i in range(4))
     x_new = _limit_reservoir_crossing(x, x_new, u, params, h)
     return _apply_end_stops(x_new, params)
 
 
 def rk4_step(x, u, params: PlantParams, h):
-    """One classic RK4 step (explicit; for comparison only: unstable for h·|λ| > 2.8)."""
+    """One classic RK4 step (explicit; for comparison only: unstable for h·|λ| > 2.8).
+
+    Takes and returns a ``(y, v, p1, p2)`` tuple, like :func:`ros2_step`."""
+    x = jnp.stack(x)
     k1 = dynamics(x, u, params)
     k2 = dynamics(x + 0.5 * h * k1, u, params)
     k3 = dynamics(x + 0.5 * h * k2, u, params)
     k4 = dynamics(x + h * k3, u, params)
-    return _apply_end_stops(x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), params)
+    return _apply_end_stops(tuple(x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)), params)
 
 
 _STEPS = {"ros2": ros2_step, "rk4": rk4_step}
@@ -140,7 +149,7 @@ def advance(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros
     """Advance the state over one sample of length ``dt`` (s) with ``u`` (V) held.
 
     Args:
-        x: State ``[y, ẏ, p1, p2]`` (m, m/s, Pa, Pa).
+        x: State ``[y, ẏ, p1, p2]`` (m, m/s, Pa, Pa), an array of shape ``(4,)``.
         u: Valve command, V, held over the sample (zero-order hold).
         params: Plant parameters.
         dt: Sample time, s (the thesis' ``Ts = 1.5e-3``).
@@ -148,8 +157,13 @@ def advance(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros
         method: ``"ros2"`` (default, see module doc) or ``"rk4"``.
 
     Returns:
-        The state at the end of the sample.
+        The state at the end of the sample, shape ``(4,)``.
     """
+    return jnp.stack(advance_tuple((x[0], x[1], x[2], x[3]), u, params, dt, substeps, method))
+
+
+def advance_tuple(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros2"):
+    """:func:`advance` on a ``(y, v, p1, p2)`` tuple (the form the simulation loops carry)."""
     check_method(method, substeps)
     step = _STEPS[method]
     h = dt / substeps

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from .dynamics import piston_force
-from .integrator import advance, check_method
+from .integrator import advance_tuple, check_method
 from .params import PlantParams
 from .valve import mass_flows
 
@@ -73,17 +73,22 @@ def rest_state(y0, params: PlantParams, p2=None):
 def _open_loop(u, x0, params, dt, substeps, method):
     u = jnp.clip(u, -params.u_max, params.u_max)
 
-    def body(x, uk):
+    def body(x, uk):  # x: (y, v, p1, p2) tuple, see pneujax.integrator.ros2_step
         m1, m2 = mass_flows(x[2], x[3], uk, params)
-        return advance(x, uk, params, dt, substeps, method), (x, jnp.stack([m1, m2]))
+        return advance_tuple(x, uk, params, dt, substeps, method), (
+            jnp.stack(x),
+            jnp.stack([m1, m2]),
+        )
 
-    x_final, (xs, mdot) = jax.lax.scan(body, x0, u)
+    x_final, (xs, mdot) = jax.lax.scan(body, (x0[0], x0[1], x0[2], x0[3]), u)
+    x_final = jnp.stack(x_final)
     t = jnp.arange(u.shape[0], dtype=xs.dtype) * dt
     return OpenLoopResult(t=t, x=xs, u=u, mdot=mdot, x_final=x_final)
 
 
-def open_loop(u, x0, params: PlantParams | None = None, *, dt=TS, substeps: int = 2,
-              method: str = "ros2") -> OpenLoopResult:
+def open_loop(
+    u, x0, params: PlantParams | None = None, *, dt=TS, substeps: int = 2, method: str = "ros2"
+) -> OpenLoopResult:
     """Simulate the plant for a sequence of valve commands held one sample each.
 
     Args:

@@ -76,8 +76,21 @@ class PlantParams:
             arr = check_finite(name, field, value)
             if arr is not None:
                 vals[field] = arr
-        positive = ("A1", "A2", "M", "V10", "V20", "L", "gamma", "R", "T", "rho0", "patm",
-                    "c_valve", "u_max")
+        positive = (
+            "A1",
+            "A2",
+            "M",
+            "V10",
+            "V20",
+            "L",
+            "gamma",
+            "R",
+            "T",
+            "rho0",
+            "patm",
+            "c_valve",
+            "u_max",
+        )
         for field in positive:
             if field in vals and np.any(vals[field] <= 0):
                 raise ValueError(f"{name}.{field} must be > 0, got {show(vals[field])}")
@@ -90,8 +103,10 @@ class PlantParams:
             )
         if "b" in vals and np.any((vals["b"] <= 0) | (vals["b"] >= 1)):
             raise ValueError(f"{name}.b must lie in (0, 1), got {show(vals['b'])}")
-        if "b_lam" in vals and "b" in vals and np.any(
-            (vals["b_lam"] <= vals["b"]) | (vals["b_lam"] >= 1)
+        if (
+            "b_lam" in vals
+            and "b" in vals
+            and np.any((vals["b_lam"] <= vals["b"]) | (vals["b_lam"] >= 1))
         ):
             raise ValueError(
                 f"{name}.b_lam must lie in (b, 1) = ({show(vals['b'])}, 1), "

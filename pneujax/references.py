@@ -43,14 +43,19 @@ class Reference:
 
     def __post_init__(self):
         if not (np.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"Reference {self.name!r}: duration must be > 0 s, got {self.duration}")
+            raise ValueError(
+                f"Reference {self.name!r}: duration must be > 0 s, got {self.duration}"
+            )
 
     def start_position(self) -> float:
         """Initial piston position, m (``y0`` or ``y_d(0)``)."""
         return float(self.fn(np.zeros(1))[0][0]) if self.y0 is None else float(self.y0)
 
     def sample(self, dt: float, duration: float | None = None):
-        """Samples ``[y_d, ẏ_d, ÿ_d, y⃛_d]`` at ``k·dt``, shape ``(n, 4)``, n = round(duration/dt)."""
+        """Samples ``[y_d, ẏ_d, ÿ_d, y⃛_d]`` at ``k·dt``, shape ``(n, 4)``.
+
+        ``n = round(duration / dt)``: 13,333 samples (0 … 19.9985 s) for 20 s at 1.5 ms.
+        """
         duration = self.duration if duration is None else duration
         if not (np.isfinite(duration) and duration > 0):
             raise ValueError(f"duration must be > 0 s, got {duration}")
@@ -60,8 +65,9 @@ class Reference:
         return jnp.asarray(np.stack(cols, axis=-1))
 
     @classmethod
-    def from_samples(cls, name: str, y_d, dt: float, y0: float | None = None,
-                     description: str = "user samples") -> Reference:
+    def from_samples(
+        cls, name: str, y_d, dt: float, y0: float | None = None, description: str = "user samples"
+    ) -> Reference:
         """A reference from samples of ``y_d`` (m) every ``dt`` s, held between samples.
 
         Derivatives come from repeated central differences (``numpy.gradient``).
@@ -87,8 +93,12 @@ def sine(center: float, amplitude: float, freq: float) -> Callable:
 
     def fn(t):
         s, c = np.sin(w * t), np.cos(w * t)
-        return (center + amplitude * s, amplitude * w * c, -amplitude * w**2 * s,
-                -amplitude * w**3 * c)
+        return (
+            center + amplitude * s,
+            amplitude * w * c,
+            -amplitude * w**2 * s,
+            -amplitude * w**3 * c,
+        )
 
     return fn
 
@@ -111,11 +121,18 @@ def _builtin() -> dict[str, Reference]:
         Reference("yd2", sine(c, 0.30, 0.2), description="0.38 + 0.30 sin(2π·0.2 t)"),
         Reference("yd3", sine(c, 0.03, 0.1), description="0.38 + 0.03 sin(2π·0.1 t)"),
         Reference("yd4", sine(c, 0.03, 0.2), description="0.38 + 0.03 sin(2π·0.2 t)"),
-        Reference("yd5", square(0.10, 0.66, 2.5), y0=0.10,
-                  description="square 0.10/0.66 m, high first, 2.5 s half period, start 0.10 m"),
-        Reference("yd6", square(0.355, 0.405, 2.5), y0=0.355,
-                  description="square 0.355/0.405 m, high first, 2.5 s half period, "
-                              "start 0.355 m"),
+        Reference(
+            "yd5",
+            square(0.10, 0.66, 2.5),
+            y0=0.10,
+            description="square 0.10/0.66 m, high first, 2.5 s half period, start 0.10 m",
+        ),
+        Reference(
+            "yd6",
+            square(0.355, 0.405, 2.5),
+            y0=0.355,
+            description="square 0.355/0.405 m, high first, 2.5 s half period, start 0.355 m",
+        ),
     ]
     return {r.name: dataclasses.replace(r, reconstructed=True) for r in refs}
 

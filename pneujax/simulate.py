@@ -45,7 +45,7 @@ import numpy as np
 from ._pytree import concrete_values
 from .controllers import Controller, get_controller
 from .dynamics import piston_force
-from .integrator import advance, check_method
+from .integrator import advance_tuple, check_method
 from .open_loop import TS, rest_state
 from .params import PlantParams
 from .references import Reference, get_reference
@@ -110,8 +110,10 @@ def _all_finite(tree) -> jax.Array:
 
 
 def _measure(x, noise_k):
-    meas = jnp.stack([x[0], x[2], x[3]])
-    return meas if noise_k is None else meas + noise_k
+    """The measured outputs ``(y, p1, p2)`` as a tuple (controllers only index ``meas``)."""
+    if noise_k is None:
+        return (x[0], x[2], x[3])
+    return (x[0] + noise_k[0], x[2] + noise_k[1], x[3] + noise_k[2])
 
 
 def _loop(
@@ -127,9 +129,13 @@ def _loop(
     meas_noise,
     record: bool,
     unroll: int,
+    checkpoint: bool = True,
 ):
     """The scan shared by :func:`rollout` and :func:`tracking_rmse`."""
+    # The plant state is carried as a (y, v, p1, p2) tuple: no stacking or indexing per sample,
+    # which keeps the reverse-mode program small (see pneujax.integrator.ros2_step).
     x0 = rest_state(y0, params).astype(ref_samples.dtype)
+    x0 = (x0[0], x0[1], x0[2], x0[3])
     n0 = None if meas_noise is None else meas_noise[0]
     cs0 = ctrl.init(gains, _measure(x0, n0), ref_samples[0], dt)
     zero = jnp.zeros((), ref_samples.dtype)
@@ -140,20 +146,21 @@ def _loop(
         meas = _measure(x, noise_k)
         y_hat = x[0] if ctrl.y_hat is None else ctrl.y_hat(cs)
         u, cs_new = ctrl.step(gains, cs, meas, ref_k, dt, smoothing)
-        x_new = advance(x, u, params, dt, substeps, method)
+        x_new = advance_tuple(x, u, params, dt, substeps, method)
         e = x[0] - ref_k[0]
         now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
-        x_next = jnp.where(now_bad, x, x_new)
+        x_next = tuple(jnp.where(now_bad, a, b) for a, b in zip(x, x_new, strict=True))
         cs_next = jax.tree_util.tree_map(lambda a, b: jnp.where(now_bad, a, b), cs, cs_new)
         sq = sq + jnp.where(bad, zero, e * e)
-        out = (x, u, y_hat) if record else None
+        out = (jnp.stack(x), u, y_hat) if record else None
         return (x_next, cs_next, sq, now_bad), out
 
     xs = (ref_samples, meas_noise)
     carry0 = (x0, cs0, zero, jnp.zeros((), bool))
     # Rematerialise each sample in reverse mode: only the carry is stored per sample. Without it,
     # jax.grad through the scan costs 35-55 forward passes on CPU; with it about 6-10.
-    body = jax.checkpoint(body)
+    if checkpoint:
+        body = jax.checkpoint(body)
     (_, _, sq, bad), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
     n = ref_samples.shape[0]
     rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))
@@ -255,7 +262,7 @@ def rollout(
     )
 
 
-@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll"))
+@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll", "checkpoint"))
 def tracking_rmse(
     controller: str | Controller,
     gains,
@@ -268,8 +275,12 @@ def tracking_rmse(
     method: str = "ros2",
     meas_noise=None,
     unroll: int = 1,
+    checkpoint: bool = True,
 ):
     """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
+
+    ``checkpoint`` (static, default True) rematerialises the scan body in reverse mode; False
+    gives the plain scan (for the gradient-cost benchmark).
 
     The squared error is accumulated in the scan carry, so memory does not grow with the batch
     size in forward mode. NaN if the run became non-finite.
@@ -291,6 +302,7 @@ def tracking_rmse(
         meas_noise,
         False,
         unroll,
+        checkpoint,
     )
     return rmse
 

@@ -46,7 +46,7 @@ def _clip_where(r, lo, hi):
 
 def _psi_subsonic(r, b, b_lam):
     # Evaluated at a ratio clipped into [b, b_lam], so sqrt never sees 0 (no NaN gradient).
-    q = (_clip_where(r, b, b_lam) - b) / (1.0 - b)
+    q = (_clip_where(r, b, b_lam) - b) * (1.0 / (1.0 - b))
     return jnp.sqrt(1.0 - q * q)
 
 
@@ -103,8 +103,9 @@ def _rate_and_slope(p_res, p, params: PlantParams):
     forward = p_res >= p  # the chamber is downstream: r = p / p_res
     p_up = jnp.where(forward, p_res, p)
     p_down = jnp.where(forward, p, p_res)
-    r = p_down / p_up
-    dr_dp = jnp.where(forward, 1.0 / p_up, -r / p_up)
+    inv_up = 1.0 / p_up
+    r = p_down * inv_up
+    dr_dp = jnp.where(forward, inv_up, -r * inv_up)
     phi, dphi_dr = jax.jvp(
         lambda q: conductance_function(q, params.b, params.b_lam), (r,), (jnp.ones_like(r),)
     )

@@ -52,16 +52,21 @@ def gains_document(entries: dict) -> dict:
     for name, entry in entries.items():
         ctrl = get_controller(name)
         item = {"units": dict(ctrl.gain_units)}
-        item["per_trajectory"] = {t: gains_to_dict(g) for t, g in entry.get(
-            "per_trajectory", {}).items()}
+        item["per_trajectory"] = {
+            t: gains_to_dict(g) for t, g in entry.get("per_trajectory", {}).items()
+        }
         if entry.get("shared") is not None:
             item["shared"] = gains_to_dict(entry["shared"])
         doc["controllers"][ctrl.name] = item
     return doc
 
 
-def load_gains(path: str | os.PathLike, controller: str, trajectory: str | None = None,
-               mode: str = "per_trajectory"):
+def load_gains(
+    path: str | os.PathLike,
+    controller: str,
+    trajectory: str | None = None,
+    mode: str = "per_trajectory",
+):
     """Load one gain set from a gains file.
 
     Args:

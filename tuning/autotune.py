@@ -179,8 +179,14 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
 
     def select(ok, new, old):
         return jax.tree_util.tree_map(
-            lambda n, o: jnp.where(ok.reshape(ok.shape + (1,) * (n.ndim - 1)), n, o)
-            if n.ndim >= 1 and n.shape[0] == ok.shape[0] else n, new, old)
+            lambda n, o: (
+                jnp.where(ok.reshape(ok.shape + (1,) * (n.ndim - 1)), n, o)
+                if n.ndim >= 1 and n.shape[0] == ok.shape[0]
+                else n
+            ),
+            new,
+            old,
+        )
 
     @jax.jit
     def update(theta, good_theta, opt_state, good_opt_state, lr_scale, smoothing):
@@ -193,8 +199,9 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
         safe_grad = jnp.where(ok[:, None], grad, 0.0)
         updates, new_opt = optimizer.update(safe_grad, opt_state, theta)
         new_opt = select(ok, new_opt, opt_state)
-        new_theta = jnp.clip(theta + lr_scale[:, None] * jnp.where(ok[:, None], updates, 0.0),
-                             lo, hi)
+        new_theta = jnp.clip(
+            theta + lr_scale[:, None] * jnp.where(ok[:, None], updates, 0.0), lo, hi
+        )
         return new_theta, theta, new_opt, opt_state, lr_scale, loss, ok, rmse
 
     return update
@@ -206,11 +213,20 @@ def _best_update(state: TuneState, loss_exact: np.ndarray, theta: np.ndarray) ->
     state.best_theta = np.where(better[:, None], theta, state.best_theta)
 
 
-def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode: str = "both",
-             config: TuneConfig | None = None, params: PlantParams | None = None,
-             fields=None, bounds: dict | None = None, resume: TuneState | None = None,
-             callback: Callable | None = None, on_state: Callable | None = None,
-             **overrides) -> TuneResult:
+def autotune(
+    controller: str = "pid",
+    trajectories=THESIS_TRAJECTORIES,
+    *,
+    mode: str = "both",
+    config: TuneConfig | None = None,
+    params: PlantParams | None = None,
+    fields=None,
+    bounds: dict | None = None,
+    resume: TuneState | None = None,
+    callback: Callable | None = None,
+    on_state: Callable | None = None,
+    **overrides,
+) -> TuneResult:
     """Tune ``controller`` on ``trajectories`` by gradient descent through the exact RMSE.
 
     Args:
@@ -240,17 +256,27 @@ def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode:
     n_per, n_shared = _members(mode, config.n_starts)
     space = make_space(ctrl.name, trajectories, config.band, fields, bounds)
     layout = make_layout(len(trajectories), n_per, n_shared)
-    problem = Problem(space, trajectories, layout, params, config.duration, config.substeps,
-                      config.grad_method)
+    problem = Problem(
+        space, trajectories, layout, params, config.duration, config.substeps, config.grad_method
+    )
     optimizer = optax.adam(config.learning_rate)
     update = make_update(problem, optimizer)
 
     if resume is None:
         theta0 = initial_theta(problem, n_per, n_shared, config.seed)
         opt0 = optimizer.init(jnp.asarray(theta0))
-        state = TuneState(0, theta0, theta0, opt0, opt0, np.ones(layout.n_members),
-                          np.zeros(layout.n_members, int), theta0.copy(),
-                          np.full(layout.n_members, np.inf), [])
+        state = TuneState(
+            0,
+            theta0,
+            theta0,
+            opt0,
+            opt0,
+            np.ones(layout.n_members),
+            np.zeros(layout.n_members, int),
+            theta0.copy(),
+            np.full(layout.n_members, np.inf),
+            [],
+        )
         _best_update(state, np.asarray(problem.member_loss(problem.exact_rmse(theta0))), theta0)
     else:
         state = resume
@@ -261,15 +287,20 @@ def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode:
             )
 
     t0 = time.perf_counter()
-    theta, good, opt, good_opt = (jnp.asarray(state.theta), jnp.asarray(state.good_theta),
-                                  state.opt_state, state.good_opt_state)
+    theta, good, opt, good_opt = (
+        jnp.asarray(state.theta),
+        jnp.asarray(state.good_theta),
+        state.opt_state,
+        state.good_opt_state,
+    )
     lr_scale = jnp.asarray(state.lr_scale)
     try:
         for step in range(state.step, config.steps):
             eps = config.smoothing_at(step)
             evaluated = theta
             theta, good, opt, good_opt, lr_scale, loss, ok, _ = update(
-                theta, good, opt, good_opt, lr_scale, jnp.asarray(eps))
+                theta, good, opt, good_opt, lr_scale, jnp.asarray(eps)
+            )
             loss, ok = np.asarray(loss), np.asarray(ok)
             state.nan_count = state.nan_count + (~ok)
             if eps == 0.0:
@@ -277,8 +308,13 @@ def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode:
             elif (step + 1) % config.eval_every == 0:
                 exact = np.asarray(problem.member_loss(problem.exact_rmse(evaluated)))
                 _best_update(state, exact, np.asarray(evaluated))
-            record = {"step": step + 1, "smoothing": eps, "loss": loss.tolist(),
-                      "nan_events": int(np.sum(~ok)), "best": state.best_loss.tolist()}
+            record = {
+                "step": step + 1,
+                "smoothing": eps,
+                "loss": loss.tolist(),
+                "nan_events": int(np.sum(~ok)),
+                "best": state.best_loss.tolist(),
+            }
             state.history.append(record)
             state.step = step + 1
             state.theta, state.good_theta = np.asarray(theta), np.asarray(good)
@@ -300,12 +336,14 @@ def autotune(controller: str = "pid", trajectories=THESIS_TRAJECTORIES, *, mode:
 
 def _gains(problem: Problem, traj_index: int, theta_row: np.ndarray):
     base = thesis_gains(problem.ctrl.name, problem.trajectories[traj_index])
-    return base._replace(**{f: float(np.exp(v)) for f, v in
-                            zip(problem.space.fields, theta_row, strict=True)})
+    return base._replace(
+        **{f: float(np.exp(v)) for f, v in zip(problem.space.fields, theta_row, strict=True)}
+    )
 
 
-def _result(problem: Problem, state: TuneState, n_per: int, n_shared: int,
-            seconds: float) -> TuneResult:
+def _result(
+    problem: Problem, state: TuneState, n_per: int, n_shared: int, seconds: float
+) -> TuneResult:
     trajs = problem.trajectories
     n_traj = len(trajs)
     rmse_best = np.asarray(problem.exact_rmse(jnp.asarray(state.best_theta)))

@@ -92,9 +92,17 @@ class Problem:
         grad_method: ``"reverse"`` or ``"forward"``.
     """
 
-    def __init__(self, space: GainSpace, trajectories, layout: Layout,
-                 params: PlantParams | None = None, duration: float | None = None,
-                 substeps: int = 2, grad_method: str = "reverse", dt: float = TS):
+    def __init__(
+        self,
+        space: GainSpace,
+        trajectories,
+        layout: Layout,
+        params: PlantParams | None = None,
+        duration: float | None = None,
+        substeps: int = 2,
+        grad_method: str = "reverse",
+        dt: float = TS,
+    ):
         if grad_method not in GRAD_METHODS:
             raise ValueError(f"unknown grad_method {grad_method!r}; valid: {list(GRAD_METHODS)}")
         self.space = space
@@ -117,8 +125,11 @@ class Problem:
         self._weight = jnp.asarray(layout.sim_weight)
         self.thesis_rmse = np.asarray(self._rmse_of_gains(self.base, 0.0))
         if not np.all(np.isfinite(self.thesis_rmse)):
-            bad = [t for t, r in zip(self.trajectories, self.thesis_rmse, strict=True)
-                   if not np.isfinite(r)]
+            bad = [
+                t
+                for t, r in zip(self.trajectories, self.thesis_rmse, strict=True)
+                if not np.isfinite(r)
+            ]
             raise ValueError(f"the thesis gains give a non-finite RMSE on {bad}")
         self._norm = jnp.asarray(1.0 / self.thesis_rmse)
         self.value_and_grad = jax.jit(self._value_and_grad)
@@ -127,9 +138,11 @@ class Problem:
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:
         """log of the thesis gains' tuned fields per trajectory, ``(n_traj, P)``."""
-        return np.log(np.stack([
-            self.space.values(thesis_gains(self.ctrl.name, t)) for t in self.trajectories
-        ]))
+        return np.log(
+            np.stack(
+                [self.space.values(thesis_gains(self.ctrl.name, t)) for t in self.trajectories]
+            )
+        )
 
     def gains_for_sims(self, theta):
         """Full gains pytree, batched over simulations, from member log-gains ``(M, P)``."""
@@ -141,8 +154,9 @@ class Problem:
 
     # -- evaluations ---------------------------------------------------------------------
     def _one(self, gains, ref, y0, smoothing):
-        return tracking_rmse(self.ctrl.name, gains, ref, y0, self.params, self.dt,
-                             self.substeps, smoothing)
+        return tracking_rmse(
+            self.ctrl.name, gains, ref, y0, self.params, self.dt, self.substeps, smoothing
+        )
 
     def _rmse_of_gains(self, gains, smoothing):
         return jax.vmap(self._one, (0, 0, 0, None))(gains, self.refs, self.y0, smoothing)
@@ -162,12 +176,14 @@ class Problem:
     def _value_and_grad(self, theta, smoothing):
         """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
         if self.grad_method == "reverse":
+
             def total(th):
                 r = self._sim_rmse(th, smoothing)
                 return jnp.sum(self.member_loss(r)), r
 
             (_, r), g = jax.value_and_grad(total, has_aux=True)(theta)
             return self.member_loss(r), g, r
+
         # Forward mode: per simulation, the Jacobian of its RMSE w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]

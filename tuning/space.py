@@ -54,8 +54,13 @@ class GainSpace:
         return [f for f, n in zip(self.fields, near, strict=True) if n]
 
 
-def make_space(controller: str, trajectories, band: float = DEFAULT_BAND, fields=None,
-               bounds: dict | None = None) -> GainSpace:
+def make_space(
+    controller: str,
+    trajectories,
+    band: float = DEFAULT_BAND,
+    fields=None,
+    bounds: dict | None = None,
+) -> GainSpace:
     """Build the :class:`GainSpace` for ``controller`` around its thesis gains.
 
     Args:

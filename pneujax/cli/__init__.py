@@ -19,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pneujax",
         description="Differentiable pneumatic piston simulator and controller auto-tuner "
-                    "(J. Weist's thesis, ch. 2-5).",
+        "(J. Weist's thesis, ch. 2-5).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     autotune.add_parser(sub)

@@ -1,0 +1,284 @@
+"""``pneujax autotune``: tune the three controllers on the six trajectories, both modes.
+
+Writes into ``--out`` (default ``results/autotune``):
+
+* ``gains.json`` — tuned gains (format of :mod:`pneujax.gains_io`; ``pneujax simulate --gains``
+  and :func:`pneujax.gains_io.load_gains` read it);
+* ``rmse.md`` and ``rmse.csv`` — RMSE per controller and trajectory: thesis gains in simulation,
+  tuned per-trajectory, tuned shared, and the thesis' experimental Table 5.4, each labelled;
+* ``history_<controller>.json`` and ``loss_curves.png`` — the optimisation history;
+* ``tracking_<controller>.png`` — before/after tracking on every trajectory;
+* ``checkpoint/<controller>.pkl`` — resumable state (``--resume``).
+
+An interrupted run (Ctrl-C) still writes everything for the best gains found so far, and
+``--resume`` continues from the checkpoints.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..controllers import THESIS_RMSE_MM
+from ..references import THESIS_TRAJECTORIES
+from .common import (
+    CLIError,
+    OutputDir,
+    parse_controllers,
+    parse_names,
+    positive_float,
+    positive_int,
+    progress,
+    progress_done,
+)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "autotune",
+        help="tune controller gains by gradient descent through the tracking RMSE",
+        description="Tune PID, SMC and cascade NPID gains by gradient descent (Adam, optax) "
+        "through the RMSE (5.7) of the exact closed-loop simulation, on all chosen "
+        "trajectories in parallel: per trajectory and one shared gain set.",
+    )
+    p.add_argument(
+        "--controllers",
+        default="pid,smc,npid",
+        help="comma-separated controllers, or 'all' (default: pid,smc,npid)",
+    )
+    p.add_argument(
+        "--trajectories",
+        default="all",
+        help="comma-separated thesis trajectories yd1..yd6, or 'all' (default)",
+    )
+    p.add_argument(
+        "--mode",
+        default="both",
+        choices=["per_trajectory", "shared", "both"],
+        help="gain sets to tune (default: both, computed together)",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="optimiser steps per controller (default: per-controller preset)",
+    )
+    p.add_argument(
+        "--lr",
+        type=positive_float,
+        default=None,
+        help="Adam learning rate on log-gains (default: per-controller preset)",
+    )
+    p.add_argument(
+        "--starts",
+        type=positive_int,
+        default=None,
+        help="starts per gain set: thesis gains + random ones (default: preset)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    p.add_argument(
+        "--band",
+        type=positive_float,
+        default=10.0,
+        help="box: thesis gains divided/multiplied by this factor (default 10)",
+    )
+    p.add_argument(
+        "--smoothing",
+        type=float,
+        default=None,
+        help="initial smoothing of sign/saturation, annealed to 0 (0: exact "
+        "throughout; default: preset)",
+    )
+    p.add_argument(
+        "--grad",
+        default=None,
+        choices=["reverse", "forward"],
+        help="gradient method (default: preset per controller)",
+    )
+    p.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="run length, s (default: 20 s, the thesis' runs)",
+    )
+    p.add_argument("--out", default="results/autotune", help="output folder")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(run=run)
+
+
+def _config(args, controller: str):
+    from tuning.presets import preset
+
+    cfg = preset(controller)
+    changes = {"seed": args.seed, "band": args.band}
+    for attr, name in (
+        ("steps", "steps"),
+        ("lr", "learning_rate"),
+        ("starts", "n_starts"),
+        ("smoothing", "smoothing"),
+        ("grad", "grad_method"),
+        ("duration", "duration"),
+    ):
+        value = getattr(args, attr)
+        if value is not None:
+            changes[name] = value
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, **changes)
+    cfg.validate()
+    return cfg
+
+
+def _key(controller, trajectories, mode, cfg) -> dict:
+    return {
+        "controller": controller,
+        "trajectories": list(trajectories),
+        "mode": mode,
+        "n_starts": cfg.n_starts,
+        "seed": cfg.seed,
+        "band": cfg.band,
+        "duration": cfg.duration,
+        "substeps": cfg.substeps,
+    }
+
+
+def run(args) -> int:
+    from tuning import autotune
+    from tuning.checkpoint import load_state, save_state
+
+    from ..gains_io import gains_document
+
+    controllers = parse_controllers(args.controllers)
+    trajectories = parse_names(args.trajectories, THESIS_TRAJECTORIES, "trajectory")
+    configs = {c: _config(args, c) for c in controllers}
+    out = OutputDir(args.out)
+    ckpt_dir = Path(args.out) / "checkpoint"
+    results, interrupted = {}, False
+    try:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        resume = {}
+        for c in controllers:
+            path = ckpt_dir / f"{c}.pkl"
+            if args.resume:
+                if not path.exists():
+                    raise CLIError(f"--resume: no checkpoint {str(path)!r}")
+                resume[c] = load_state(path, _key(c, trajectories, args.mode, configs[c]))
+        t_all = time.perf_counter()
+        for c in controllers:
+            cfg = configs[c]
+            t0 = time.perf_counter()
+
+            def show(rec, c=c, cfg=cfg, t0=t0):
+                best = np.asarray(rec["best"])
+                progress(
+                    f"[{c}] step {rec['step']}/{cfg.steps}  smoothing {rec['smoothing']:.3g}"
+                    f"  loss {np.nanmean(rec['loss']):.4f}  best {np.min(best):.4f}"
+                    f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
+                )
+
+            def keep(state, c=c, cfg=cfg):
+                save_state(ckpt_dir / f"{c}.pkl", state, _key(c, trajectories, args.mode, cfg))
+
+            try:
+                res = autotune(
+                    c,
+                    trajectories,
+                    mode=args.mode,
+                    config=cfg,
+                    resume=resume.get(c),
+                    callback=show,
+                    on_state=keep,
+                )
+            finally:
+                progress_done()
+            results[c] = res
+            if res.steps_done < cfg.steps:
+                interrupted = True
+                break
+        seconds = time.perf_counter() - t_all
+        doc = gains_document(
+            {
+                c: {"per_trajectory": r.per_trajectory, "shared": r.shared}
+                for c, r in results.items()
+            }
+        )
+        out.write_json("gains.json", doc)
+        table_md, table_csv = rmse_tables(results, trajectories)
+        out.write_text("rmse.md", table_md)
+        out.write_text("rmse.csv", table_csv)
+        for c, r in results.items():
+            out.write_json(
+                f"history_{c}.json",
+                {
+                    "controller": c,
+                    "fields": list(r.fields),
+                    "steps_done": r.steps_done,
+                    "nan_events": r.nan_events,
+                    "seconds": r.seconds,
+                    "at_box_edge": r.at_box_edge,
+                    "history": r.history,
+                },
+            )
+        if not args.no_plots:
+            from .plots import loss_curves, tracking_before_after
+
+            loss_curves(results, out.file("loss_curves.png"))
+            for c, r in results.items():
+                tracking_before_after(r, out.file(f"tracking_{c}.png"))
+        path = out.commit()
+    except BaseException:
+        out.discard()
+        raise
+    print(table_md)
+    for c, r in results.items():
+        edges = {k: v for k, v in r.at_box_edge.items() if v}
+        if edges:
+            print(f"{c}: gains at a box edge (widen --band to explore further): {edges}")
+    print(f"tuned {', '.join(results)} in {seconds:.1f} s; wrote {path}/")
+    if interrupted:
+        print("interrupted: best gains so far written; continue with --resume")
+        return 130
+    return 0
+
+
+def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
+    """Markdown and CSV tables of RMSE (mm) per controller and trajectory."""
+    rows = []
+    for c, r in results.items():
+        for t in trajectories:
+            rows.append(
+                {
+                    "controller": c,
+                    "trajectory": t,
+                    "thesis_gains_sim_mm": r.rmse_thesis[t] * 1e3,
+                    "tuned_per_trajectory_mm": r.rmse_per_trajectory.get(t, np.nan) * 1e3,
+                    "tuned_shared_mm": r.rmse_shared.get(t, np.nan) * 1e3,
+                    "thesis_experiment_mm": THESIS_RMSE_MM[c][t],
+                }
+            )
+    lines = [
+        "RMSE (5.7) in mm. Simulation: nominal plant, exact controllers, 20 s runs of the "
+        "reconstructed trajectories (NOTES.md). Experiment: thesis Table 5.4 (test bed).",
+        "",
+        "| controller | trajectory | thesis gains (sim) | tuned per trajectory (sim) | ratio | "
+        "tuned shared (sim) | thesis Table 5.4 (experiment) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        ratio = row["tuned_per_trajectory_mm"] / row["thesis_gains_sim_mm"]
+        lines.append(
+            f"| {row['controller']} | {row['trajectory']} | {row['thesis_gains_sim_mm']:.3f} | "
+            f"{row['tuned_per_trajectory_mm']:.3f} | {ratio:.2f} | {row['tuned_shared_mm']:.3f} | "
+            f"{row['thesis_experiment_mm']:.3f} |"
+        )
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return "\n".join(lines) + "\n", buf.getvalue()

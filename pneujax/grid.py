@@ -28,10 +28,10 @@ squared error is accumulated in the scan carry and no traces are stored, so the 
 does not grow with the duration. Per simulation it holds the scan carry (plant state, controller
 state, squared error, flag) and the body's temporaries (valve law, two ROS2 stages), all scalars.
 XLA's buffer assignment for a chunk (``compiled.memory_analysis().temp_size_in_bytes`` at two chunk
-sizes, CPU, float64, 20 s runs) grows by 233 B per simulation for the PID, 238 B for the SMC and
-278 B for the cascade NPID (≈ 30–35 scalars), plus a fixed part of about twice the reference
+sizes, CPU, float64, 20 s runs) grows by 195 B per simulation for the PID, 200 B for the SMC and
+240 B for the cascade NPID (25–30 scalars), plus a fixed part of about twice the reference
 samples (the argument and one transposed copy, ``n_traj × n × 4`` numbers each: 2.6 MB for six
-20 s runs). :func:`bytes_per_simulation` takes :data:`BYTES_PER_SIMULATION_F64` (1 KiB, ≥ 3.7×
+20 s runs). :func:`bytes_per_simulation` takes :data:`BYTES_PER_SIMULATION_F64` (1 KiB, ≥ 4×
 those) scaled by the item size, and :func:`choose_chunk_size` fits ``chunk × n_traj``
 simulations into ``memory_budget`` (default 4 GiB) after the shared reference samples. The budget is
 rarely what limits the chunk: arrays of ≈ 2,000–8,000 simulations per device keep the scan's
@@ -401,17 +401,24 @@ def _as_points(ctrl: Controller, points, base, trajectories):
 
 @lru_cache(maxsize=32)
 def _chunk_fn(ctrl: Controller, names: tuple, substeps: int, method: str, mesh: Mesh):
-    """Jitted ``(varied, base, samples, y0s, params, dt) -> rmse (chunk, n_traj)``, sharded."""
+    """Jitted ``(varied, base, samples, y0s, params, dt) -> rmse (n_traj, chunk)``, sharded.
+
+    Trajectories are the outer ``vmap`` and points the inner one, so every array of the scan
+    body is ``(n_traj, chunk)`` with the long, contiguous axis innermost: XLA vectorises the
+    loops over it. (Points outer gives ``(chunk, n_traj)`` arrays whose inner loops run over
+    only ``n_traj`` elements: 2.2× slower on CPU, measured.)
+    """
 
     def one(varied, base, samples, y0, params, dt):
         gains = base._replace(**varied)
         return tracking_rmse(ctrl, gains, samples, y0, params, dt, substeps, 0.0, method)
 
-    per_traj = jax.vmap(one, in_axes=(None, 0, 0, 0, None, None))
-    per_point = jax.vmap(per_traj, in_axes=(0, None, None, None, None, None))
+    per_point = jax.vmap(one, in_axes=(0, None, None, None, None, None))
+    per_traj = jax.vmap(per_point, in_axes=(None, 0, 0, 0, None, None))
     batch = NamedSharding(mesh, PartitionSpec(AXIS))
     rep = NamedSharding(mesh, PartitionSpec())
-    return jax.jit(per_point, in_shardings=(batch, rep, rep, rep, rep, rep), out_shardings=batch)
+    out = NamedSharding(mesh, PartitionSpec(None, AXIS))
+    return jax.jit(per_traj, in_shardings=(batch, rep, rep, rep, rep, rep), out_shardings=out)
 
 
 def _put(x, sharding):
@@ -551,9 +558,9 @@ def evaluate_grid(
             current = pending
             if i + 1 < len(starts):
                 pending = dispatch(starts[i + 1])  # queue the next chunk while this one runs
-            out = _fetch(current)
+            out = _fetch(current)  # (n_traj, chunk)
             stop = min(start + size, n_points)
-            rmse[start:stop] = out[: stop - start]
+            rmse[start:stop] = out[:, : stop - start].T
             done[start:stop] = True
             now = time.perf_counter()
             if t_first is None:

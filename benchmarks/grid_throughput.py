@@ -86,11 +86,11 @@ class NumpyModel:
         sub = r < b_lam
         r_sub = np.where(sub, r, 0.0)
         one_minus = 1.0 - r_sub
-        q = (np.where(r < b, b, np.where(r > b_lam, b_lam, r)) - b) / (1.0 - b)
+        q = (np.where(r < b, b, np.where(r > b_lam, b_lam, r)) - b) * (1.0 / (1.0 - b))
         psi = np.sqrt(1.0 - q * q)
         choked = r <= b
         num = np.where(choked, 1.0, psi)
-        dnum = np.where(choked, 0.0, -q / (psi * (1.0 - b)))
+        dnum = np.where(choked, 0.0, -q * (1.0 / (1.0 - b)) / psi)
         phi_sub = num / one_minus
         dphi_sub = dnum / one_minus + num / (one_minus * one_minus)
         s = 1.0 - np.where(r < b_lam, b_lam, np.where(r > 1.0, 1.0, r))
@@ -102,8 +102,9 @@ class NumpyModel:
         forward = p_res >= p
         p_up = np.where(forward, p_res, p)
         p_down = np.where(forward, p, p_res)
-        r = p_down / p_up
-        dr_dp = np.where(forward, 1.0 / p_up, -r / p_up)
+        inv_up = 1.0 / p_up
+        r = p_down * inv_up
+        dr_dp = np.where(forward, inv_up, -r * inv_up)
         phi, dphi_dr = self.conductance_and_slope(r)
         return phi, dphi_dr * dr_dp
 
@@ -130,7 +131,7 @@ class NumpyModel:
         mdot1, mdot2, s1, s2 = self.flows_and_slopes(p1, p2, ports)
         V1, V2 = self.volumes(y)
         force = self.A1 * (p1 - self.patm) - self.A2 * (p2 - self.patm)
-        acc = (force - self.Fv * v) / self.M
+        acc = (force - self.Fv * v) * (1.0 / self.M)
         at_low = (y <= 0.0) & (v <= 0.0) & (acc < 0.0)
         at_high = (y >= self.L) & (v >= 0.0) & (acc > 0.0)
         acc = np.where(at_low | at_high, 0.0, acc)

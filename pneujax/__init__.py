@@ -24,6 +24,7 @@ from .controllers import (
     thesis_gains,
 )
 from .dynamics import b_coefficient, chamber_volumes, dynamics, gamma_bar, piston_force
+from .grid import GridResult, GridSpec, evaluate_grid, grid_points, parse_grid_spec
 from .integrator import METHODS, advance, rk4_step, ros2_step
 from .open_loop import TS, OpenLoopResult, open_loop, rest_state
 from .params import P_ATM, PlantParams
@@ -43,6 +44,8 @@ __all__ = [
     "APPENDIX_A_SIGNALS",
     "CONTROLLERS",
     "Controller",
+    "GridResult",
+    "GridSpec",
     "METHODS",
     "NPIDGains",
     "OpenLoopResult",
@@ -61,13 +64,16 @@ __all__ = [
     "b_coefficient",
     "chamber_volumes",
     "dynamics",
+    "evaluate_grid",
     "flow_function",
     "gamma_bar",
     "get_controller",
     "get_reference",
+    "grid_points",
     "mass_flows",
     "open_loop",
     "orifice_flow",
+    "parse_grid_spec",
     "piston_force",
     "register_reference",
     "rest_state",

@@ -51,9 +51,19 @@ class TuneConfig:
         smoothing: Initial smoothing of sign/saturation (0 disables the surrogate strategy).
         exact_fraction: Fraction of the steps, at the end, run on the exact controllers.
         eval_every: Steps between exact evaluations of the current gains (for the "best").
+        reseed_at: Fraction of the steps after which the best gains found so far by *any*
+            member are tried exactly on every trajectory, and a member whose own best is worse
+            restarts from the best of them (0 disables). This lets a trajectory whose start is
+            stuck (a limit cycle, a flat loss) borrow what worked on a similar trajectory.
+        start_spread: Random starts are the thesis' gains times ``spread**U(-1, 1)`` per gain
+            (log-uniform), clipped to the box: near the thesis' gains, where the closed loop is
+            stable (uniform starts over a 10-D box are mostly unstable for the cascade NPID).
         grad_method: ``"reverse"`` (checkpointed) or ``"forward"`` (sensitivities).
         duration: Run length, s (None: the references' own, 20 s).
-        substeps: Integrator substeps per sample.
+        substeps: Integrator substeps per sample while tuning (1: position within ~0.05 mm and
+            pressures within ~1.2 kPa of Radau, and half the cost of 2).
+        report_substeps: Substeps of the final exact evaluation that every reported RMSE and
+            the choice between starts use (2, the library default).
     """
 
     steps: int = 60
@@ -64,9 +74,12 @@ class TuneConfig:
     smoothing: float = 0.3
     exact_fraction: float = 0.34
     eval_every: int = 5
+    reseed_at: float = 0.35
+    start_spread: float = 3.0
     grad_method: str = "reverse"
     duration: float | None = None
-    substeps: int = 2
+    substeps: int = 1
+    report_substeps: int = 2
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -82,12 +95,20 @@ class TuneConfig:
             bad("smoothing", self.smoothing, "a finite number >= 0")
         if not (0 <= self.exact_fraction <= 1):
             bad("exact_fraction", self.exact_fraction, "in [0, 1]")
+        if not (0 <= self.reseed_at < 1):
+            bad("reseed_at", self.reseed_at, "in [0, 1)")
+        if not (np.isfinite(self.start_spread) and self.start_spread >= 1):
+            bad("start_spread", self.start_spread, "a finite factor >= 1")
         if not isinstance(self.eval_every, int) or self.eval_every < 1:
             bad("eval_every", self.eval_every, "a positive integer")
         if self.grad_method not in GRAD_METHODS:
             bad("grad_method", self.grad_method, f"one of {list(GRAD_METHODS)}")
         if self.duration is not None and not (np.isfinite(self.duration) and self.duration > 0):
             bad("duration", self.duration, "a positive number of seconds")
+        for name in ("substeps", "report_substeps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                bad(name, value, "a positive integer")
 
     def smoothing_at(self, step: int) -> float:
         """Smoothing used at ``step``: geometric decay to 1 % of the start, then exactly 0."""
@@ -156,20 +177,57 @@ def _members(mode: str, n_starts: int) -> tuple[int, int]:
     return n_per, n_shared
 
 
-def initial_theta(problem: Problem, n_per: int, n_shared: int, seed: int) -> np.ndarray:
+def initial_theta(
+    problem: Problem, n_per: int, n_shared: int, seed: int, spread: float = 3.0
+) -> np.ndarray:
     """Start 0 of each member at the thesis' gains (shared: their geometric mean), the others
-    log-uniform in the box (``numpy.random.default_rng(seed)``)."""
+    at those gains times ``spread**U(-1, 1)`` per gain (``numpy.random.default_rng(seed)``),
+    clipped to the box."""
     rng = np.random.default_rng(seed)
     lo, hi = problem.space.log_lo, problem.space.log_hi
     thesis = problem.thesis_theta()
     n_traj = len(problem.trajectories)
+    width = np.log(spread)
+
+    def jitter(center):
+        return center + rng.uniform(-width, width, size=center.shape)
+
     rows = []
     for r in range(n_per):
         for j in range(n_traj):
-            rows.append(thesis[j] if r == 0 else rng.uniform(lo, hi))
+            rows.append(thesis[j] if r == 0 else jitter(thesis[j]))
     for r in range(n_shared):
-        rows.append(thesis.mean(axis=0) if r == 0 else rng.uniform(lo, hi))
+        rows.append(thesis.mean(axis=0) if r == 0 else jitter(thesis.mean(axis=0)))
     return np.clip(np.array(rows), lo, hi)
+
+
+def reseed(problem: Problem, state: TuneState, n_per: int, n_shared: int) -> list:
+    """Try every member's best gains on every trajectory (exact) and restart the worst start of
+    each member group from the best candidate when that beats the group's worst member.
+
+    Returns the list of ``(member, candidate)`` restarts made (for the history).
+    """
+    finite = np.isfinite(state.best_loss)
+    if not np.any(finite):
+        return []
+    cands = state.best_theta[finite]
+    cand_ids = np.flatnonzero(finite)
+    norm = problem.cross_rmse(cands) / problem.thesis_rmse[None, :]  # (C, T)
+    norm = np.where(np.isfinite(norm), norm, np.inf)
+    n_traj = len(problem.trajectories)
+    groups = [([r * n_traj + j for r in range(n_per)], norm[:, j]) for j in range(n_traj)]
+    if n_shared:
+        base = n_per * n_traj
+        groups.append((list(range(base, base + n_shared)), norm.mean(axis=1)))
+    moves = []
+    for members, cand_loss in groups:
+        if not members:
+            continue
+        worst = max(members, key=lambda k: state.best_loss[k])
+        c = int(np.argmin(cand_loss))
+        if cand_loss[c] < state.best_loss[worst] and cand_ids[c] != worst:
+            moves.append((worst, int(cand_ids[c]), float(cand_loss[c])))
+    return moves
 
 
 def make_update(problem: Problem, optimizer: optax.GradientTransformation):
@@ -197,7 +255,9 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
         opt_state = select(ok, opt_state, good_opt_state)
         lr_scale = jnp.where(ok, lr_scale, 0.5 * lr_scale)
         safe_grad = jnp.where(ok[:, None], grad, 0.0)
-        updates, new_opt = optimizer.update(safe_grad, opt_state, theta)
+        # optax mixes a float decay with its int32 step count; allow that under strict promotion.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, new_opt = optimizer.update(safe_grad, opt_state, theta)
         new_opt = select(ok, new_opt, opt_state)
         new_theta = jnp.clip(
             theta + lr_scale[:, None] * jnp.where(ok[:, None], updates, 0.0), lo, hi
@@ -263,7 +323,7 @@ def autotune(
     update = make_update(problem, optimizer)
 
     if resume is None:
-        theta0 = initial_theta(problem, n_per, n_shared, config.seed)
+        theta0 = initial_theta(problem, n_per, n_shared, config.seed, config.start_spread)
         opt0 = optimizer.init(jnp.asarray(theta0))
         state = TuneState(
             0,
@@ -294,9 +354,18 @@ def autotune(
         state.good_opt_state,
     )
     lr_scale = jnp.asarray(state.lr_scale)
+    reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at > 0 else -1
     try:
         for step in range(state.step, config.steps):
             eps = config.smoothing_at(step)
+            restarts = []
+            if step == reseed_step:
+                moves = reseed(problem, state, n_per, n_shared)
+                if moves:
+                    theta, good, opt, good_opt, lr_scale = _restart(
+                        optimizer, moves, state, theta, good, opt, good_opt, lr_scale
+                    )
+                    restarts = [[m, c] for m, c, _ in moves]
             evaluated = theta
             theta, good, opt, good_opt, lr_scale, loss, ok, _ = update(
                 theta, good, opt, good_opt, lr_scale, jnp.asarray(eps)
@@ -314,6 +383,7 @@ def autotune(
                 "loss": loss.tolist(),
                 "nan_events": int(np.sum(~ok)),
                 "best": state.best_loss.tolist(),
+                "restarts": restarts,
             }
             state.history.append(record)
             state.step = step + 1
@@ -331,7 +401,34 @@ def autotune(
         pass
     if on_state is not None:
         on_state(state)
-    return _result(problem, state, n_per, n_shared, time.perf_counter() - t0)
+    return _result(
+        problem, state, n_per, n_shared, time.perf_counter() - t0, config.report_substeps
+    )
+
+
+def _restart(optimizer, moves, state: TuneState, theta, good, opt, good_opt, lr_scale):
+    """Restart members from candidates: new gains, fresh optimiser rows, full step size."""
+    members = np.array([m for m, _, _ in moves])
+    rows = state.best_theta[np.array([c for _, c, _ in moves])]
+    theta = jnp.asarray(theta).at[members].set(rows)
+    fresh = optimizer.init(theta)
+    mask = jnp.zeros(theta.shape[0], bool).at[members].set(True)
+
+    def pick(new, old):
+        if hasattr(new, "ndim") and new.ndim >= 1 and new.shape[0] == mask.shape[0]:
+            return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+        return old
+
+    opt = jax.tree_util.tree_map(pick, fresh, opt)
+    good_opt = jax.tree_util.tree_map(pick, fresh, good_opt)
+    good = jnp.asarray(good).at[members].set(rows)
+    lr_scale = jnp.asarray(lr_scale).at[members].set(1.0)
+    state.best_theta = np.array(state.best_theta)
+    state.best_loss = np.array(state.best_loss)
+    for i, (m, _, loss) in enumerate(moves):
+        state.best_theta[m] = rows[i]
+        state.best_loss[m] = loss
+    return theta, good, opt, good_opt, lr_scale
 
 
 def _gains(problem: Problem, traj_index: int, theta_row: np.ndarray):
@@ -342,26 +439,40 @@ def _gains(problem: Problem, traj_index: int, theta_row: np.ndarray):
 
 
 def _result(
-    problem: Problem, state: TuneState, n_per: int, n_shared: int, seconds: float
+    problem: Problem,
+    state: TuneState,
+    n_per: int,
+    n_shared: int,
+    seconds: float,
+    report_substeps: int,
 ) -> TuneResult:
     trajs = problem.trajectories
     n_traj = len(trajs)
-    rmse_best = np.asarray(problem.exact_rmse(jnp.asarray(state.best_theta)))
-    sim_member = problem.layout.sim_member
+    layout = problem.layout
+    # Every member's best gains and the thesis' gains, re-evaluated exactly at the report
+    # accuracy; the choice between starts is made on these numbers, and the thesis' gains stay
+    # a candidate (tuned gains are never reported worse than the start).
+    rmse_best, rmse_thesis = problem.report_rmse(jnp.asarray(state.best_theta), report_substeps)
+    contrib = layout.sim_weight * rmse_best / rmse_thesis[layout.sim_traj]
+    report_loss = np.bincount(layout.sim_member, weights=contrib, minlength=layout.n_members)
+    report_loss = np.where(np.isfinite(report_loss), report_loss, np.inf)
     per, rmse_per, shared, rmse_shared, edges = {}, {}, None, {}, {}
     if n_per:
         for j, t in enumerate(trajs):
-            members = [r * n_traj + j for r in range(n_per)]
-            m = min(members, key=lambda k: state.best_loss[k])
-            per[t] = _gains(problem, j, state.best_theta[m])
-            rmse_per[t] = float(rmse_best[np.flatnonzero(sim_member == m)[0]])
-            edges[t] = problem.space.at_edge(np.exp(state.best_theta[m]))
+            m = min((r * n_traj + j for r in range(n_per)), key=lambda k: report_loss[k])
+            rmse = float(rmse_best[np.flatnonzero(layout.sim_member == m)[0]])
+            if rmse <= rmse_thesis[j]:
+                per[t], rmse_per[t] = _gains(problem, j, state.best_theta[m]), rmse
+                edges[t] = problem.space.at_edge(np.exp(state.best_theta[m]))
+            else:
+                per[t], rmse_per[t] = thesis_gains(problem.ctrl.name, t), float(rmse_thesis[j])
+                edges[t] = []
     if n_shared:
         base = n_per * n_traj
-        m = min(range(base, base + n_shared), key=lambda k: state.best_loss[k])
+        m = min(range(base, base + n_shared), key=lambda k: report_loss[k])
         shared = _gains(problem, 0, state.best_theta[m])
-        sims = np.flatnonzero(sim_member == m)
-        rmse_shared = {trajs[problem.layout.sim_traj[s]]: float(rmse_best[s]) for s in sims}
+        sims = np.flatnonzero(layout.sim_member == m)
+        rmse_shared = {trajs[layout.sim_traj[s]]: float(rmse_best[s]) for s in sims}
         edges["shared"] = problem.space.at_edge(np.exp(state.best_theta[m]))
     return TuneResult(
         controller=problem.ctrl.name,
@@ -369,7 +480,7 @@ def _result(
         fields=problem.space.fields,
         per_trajectory=per,
         shared=shared,
-        rmse_thesis={t: float(r) for t, r in zip(trajs, problem.thesis_rmse, strict=True)},
+        rmse_thesis={t: float(r) for t, r in zip(trajs, rmse_thesis, strict=True)},
         rmse_per_trajectory=rmse_per,
         rmse_shared=rmse_shared,
         at_box_edge=edges,

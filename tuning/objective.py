@@ -134,6 +134,29 @@ class Problem:
         self._norm = jnp.asarray(1.0 / self.thesis_rmse)
         self.value_and_grad = jax.jit(self._value_and_grad)
         self.exact_rmse = jax.jit(partial(self._sim_rmse, smoothing=0.0))
+        self._cross = jax.jit(jax.vmap(lambda g, r, y: self._one(g, r, y, 0.0)))
+
+    def cross_rmse(self, theta_c):
+        """Exact RMSE (m) of every candidate log-gain row on every trajectory, ``(C, T)``."""
+        n_c, n_t = theta_c.shape[0], len(self.trajectories)
+        cand = np.repeat(np.arange(n_c), n_t)
+        traj = np.tile(np.arange(n_t), n_c)
+        leaves = list(jax.tree_util.tree_map(lambda b: b[traj], self.base))
+        values = jnp.exp(jnp.asarray(theta_c))[cand]
+        for k, i in enumerate(self.field_index):
+            leaves[i] = values[:, k]
+        r = self._cross(self.ctrl.gains_type(*leaves), self.refs[traj], self.y0[traj])
+        return np.asarray(r).reshape(n_c, n_t)
+
+    def report_rmse(self, theta, substeps: int):
+        """Exact RMSE (m) of every simulation at ``substeps`` (the accuracy results are reported
+        at, which may be finer than the tuning's), and of the thesis' gains, ``((S,), (T,))``."""
+        one = partial(
+            tracking_rmse, self.ctrl.name, params=self.params, dt=self.dt, substeps=substeps
+        )
+        run = jax.jit(jax.vmap(lambda g, r, y: one(g, r, y)))
+        tuned = run(self.gains_for_sims(theta), self.refs[self._sim_traj], self.y0[self._sim_traj])
+        return np.asarray(tuned), np.asarray(run(self.base, self.refs, self.y0))
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:

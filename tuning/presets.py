@@ -6,10 +6,15 @@ import dataclasses
 
 from .autotune import TuneConfig
 
+# Chosen so that `pneujax autotune` tunes all three controllers on the six 20 s trajectories in
+# both modes in about three minutes on a 2-core CPU (benchmarks/autotune_time.py measures it):
+# 2 starts, 40 Adam steps of 0.2 in log-gain, 1 integrator substep while tuning (2 for every
+# reported number), a box of 30x around the thesis' gains (10x put PID kd at the box edge).
+_COMMON = dict(steps=40, learning_rate=0.2, n_starts=2, band=30.0, substeps=1)
 _PRESETS = {
-    "pid": TuneConfig(steps=40, learning_rate=0.15, n_starts=2),
-    "smc": TuneConfig(steps=40, learning_rate=0.15, n_starts=2),
-    "npid": TuneConfig(steps=40, learning_rate=0.15, n_starts=2),
+    "pid": TuneConfig(**_COMMON),
+    "smc": TuneConfig(**_COMMON),
+    "npid": TuneConfig(**_COMMON),
 }
 
 

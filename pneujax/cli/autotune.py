@@ -17,6 +17,7 @@ An interrupted run (Ctrl-C) still writes everything for the best gains found so 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import time
 from pathlib import Path
@@ -115,8 +116,9 @@ def _config(args, controller: str):
     from tuning.presets import preset
 
     cfg = preset(controller)
-    changes = {"seed": args.seed, "band": args.band}
+    changes = {"seed": args.seed}
     for attr, name in (
+        ("band", "band"),
         ("steps", "steps"),
         ("lr", "learning_rate"),
         ("starts", "n_starts"),
@@ -127,8 +129,6 @@ def _config(args, controller: str):
         value = getattr(args, attr)
         if value is not None:
             changes[name] = value
-    import dataclasses
-
     cfg = dataclasses.replace(cfg, **changes)
     cfg.validate()
     return cfg

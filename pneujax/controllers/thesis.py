@@ -28,9 +28,23 @@ TABLE_5_1 = {
     "yd6": (150.0, 0.5, 0.2),
 }
 
-SMC_TABLE_COLUMNS = ("phi", "k_s", "lam")
-"""Reading of Table 5.2's lost header (NOTES.md): φ (m/s²), k_s (V), λ (rad/s). The only place
-this mapping is made."""
+SMC_TABLE_READINGS = {
+    "notes": ("phi", "k_s", "lam"),
+    "swapped": ("phi", "lam", "k_s"),
+}
+"""Readings of Table 5.2's lost header, the only place the column mapping is made.
+
+* ``"notes"`` (default, NOTES.md): φ = 2500/3500 (m/s²), k_s = 120 (V), λ = 4 (rad/s).
+* ``"swapped"``: φ = 2500/3500, λ = 120 (rad/s), k_s = 4 (V). Offered because the default does
+  not show the behaviour the thesis describes in our model: with k_s = 120 V and the
+  ``d1·ẏ/n0`` term of (3.8) (positive velocity feedback of ≈ 2.1 V per m/s) the loop runs in a
+  limit cycle near top speed (RMSE 147–227 mm on every trajectory), whereas the swapped reading
+  is slow, misses the square waves' final values and gives RMSE within about 2× of Table 5.4
+  (experiments/chapter5.py measures both).
+"""
+
+SMC_TABLE_COLUMNS = SMC_TABLE_READINGS["notes"]
+"""The default reading of Table 5.2 (NOTES.md): φ (m/s²), k_s (V), λ (rad/s)."""
 
 TABLE_5_2 = {
     "yd1": (2500.0, 120.0, 4.0),
@@ -96,12 +110,14 @@ THESIS_RMSE_MM = {
 """Table 5.4: experimental RMSE (5.7) on the test bed, mm, ``[controller][trajectory]``."""
 
 
-def thesis_gains(controller: str, trajectory: str):
+def thesis_gains(controller: str, trajectory: str, smc_reading: str = "notes"):
     """The thesis' gains of ``controller`` for ``trajectory`` as a gains pytree.
 
     Args:
         controller: ``"pid"`` (Table 5.1), ``"smc"`` (Table 5.2) or ``"npid"`` (Table 5.3).
         trajectory: ``"yd1"`` .. ``"yd6"``.
+        smc_reading: Reading of Table 5.2's lost header, a key of :data:`SMC_TABLE_READINGS`
+            (only used for ``"smc"``).
 
     Returns:
         :class:`PIDGains`, :class:`SMCGains` or :class:`NPIDGains` of Python floats; fields not in
@@ -117,5 +133,11 @@ def thesis_gains(controller: str, trajectory: str):
         raise ValueError(
             f"no thesis gains for trajectory {trajectory!r}; valid: {list(THESIS_TRAJECTORIES)}"
         )
+    if smc_reading not in SMC_TABLE_READINGS:
+        raise ValueError(
+            f"unknown SMC table reading {smc_reading!r}; valid: {list(SMC_TABLE_READINGS)}"
+        )
     cls, columns, table = _TABLES[name]
+    if name == "smc":
+        columns = SMC_TABLE_READINGS[smc_reading]
     return cls(**dict(zip(columns, table[trajectory], strict=True)))

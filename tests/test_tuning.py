@@ -1,0 +1,201 @@
+"""The tuner: gradients vs central differences, recovery of a known optimum, no recompilation,
+NaN safety, box projection, determinism and resume. Short horizons keep it fast."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from pneujax import simulate, thesis_gains
+from tuning import TuneConfig, autotune, make_space
+from tuning.autotune import make_update
+from tuning.objective import Problem, make_layout
+
+TRAJS = ("yd1", "yd3")
+DUR = 0.6
+
+
+@pytest.fixture(scope="module")
+def pid_problem():
+    space = make_space("pid", TRAJS, band=10.0)
+    layout = make_layout(len(TRAJS), n_per=1, n_shared=1)
+    return Problem(space, TRAJS, layout, duration=DUR, substeps=1)
+
+
+def test_layout_members_and_weights():
+    lay = make_layout(3, n_per=2, n_shared=1)
+    assert lay.n_members == 7
+    np.testing.assert_array_equal(lay.sim_member, [0, 1, 2, 3, 4, 5, 6, 6, 6])
+    np.testing.assert_array_equal(lay.sim_traj, [0, 1, 2, 0, 1, 2, 0, 1, 2])
+    np.testing.assert_allclose(lay.sim_weight[-3:], 1 / 3)
+
+
+def test_member_loss_is_normalised_rmse_of_independent_simulations(pid_problem):
+    p = pid_problem
+    theta = jnp.asarray(np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]))
+    loss, _, rmse = p.value_and_grad(theta, 0.0)
+    # Per-trajectory members at the thesis gains have loss exactly 1 (normalised by themselves).
+    np.testing.assert_allclose(np.asarray(loss)[:2], 1.0, rtol=1e-12)
+    # Each simulation equals an independent pneujax.simulate run with the same gains.
+    g = thesis_gains("pid", "yd3")
+    direct = simulate("pid", g, "yd3", duration=DUR, substeps=1).rmse
+    np.testing.assert_allclose(float(rmse[1]), float(direct), rtol=1e-10)
+
+
+@pytest.mark.parametrize("grad_method", ["reverse", "forward"])
+def test_gradient_agrees_with_central_differences(grad_method):
+    space = make_space("pid", TRAJS, band=10.0)
+    layout = make_layout(len(TRAJS), n_per=1, n_shared=1)
+    p = Problem(space, TRAJS, layout, duration=DUR, substeps=1, grad_method=grad_method)
+    theta = np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]) + 0.1
+    smoothing = 0.5  # smooth surrogate: the loss is differentiable, FD is meaningful
+    _, g, _ = p.value_and_grad(jnp.asarray(theta), smoothing)
+    g = np.asarray(g)
+    h = 1e-5
+    for m in range(layout.n_members):
+        for k in range(len(space.fields)):
+            tp, tm = theta.copy(), theta.copy()
+            tp[m, k] += h
+            tm[m, k] -= h
+            lp = float(p.value_and_grad(jnp.asarray(tp), smoothing)[0][m])
+            lm = float(p.value_and_grad(jnp.asarray(tm), smoothing)[0][m])
+            fd = (lp - lm) / (2 * h)
+            assert g[m, k] == pytest.approx(fd, rel=2e-4, abs=1e-8), (m, k, g[m, k], fd)
+
+
+def test_recovers_the_optimum_of_a_one_gain_problem_found_by_grid_search():
+    # Only kp is tuned on y_d3 (fine sine) over 1 s; its optimum is found independently by a
+    # dense grid of exact simulations, and the tuner (from the thesis' kp = 65) must reach it.
+    dur = 1.0
+    kp = np.geomspace(5.0, 300.0, 121)
+    base = thesis_gains("pid", "yd3")
+    batch = base._replace(
+        kp=jnp.asarray(kp),
+        ki=jnp.full(kp.shape, base.ki),
+        kd=jnp.full(kp.shape, base.kd),
+        tau_d=jnp.zeros(kp.shape),
+        u_max=jnp.full(kp.shape, 5.0),
+    )
+    grid = np.asarray(jax.vmap(lambda g: simulate("pid", g, "yd3", duration=dur).rmse)(batch))
+    i = int(np.argmin(grid))
+    assert 0 < i < len(kp) - 1  # an interior optimum
+    res = autotune(
+        "pid",
+        ["yd3"],
+        mode="per_trajectory",
+        fields=["kp"],
+        steps=40,
+        learning_rate=0.1,
+        n_starts=1,
+        duration=dur,
+        smoothing=0.0,
+        bounds={"kp": (5.0, 300.0)},
+        reseed_at=0.0,
+    )
+    got = res.per_trajectory["yd3"].kp
+    assert kp[i - 2] <= got <= kp[i + 2], (got, kp[i])
+    assert res.rmse_per_trajectory["yd3"] <= grid[i] * 1.01
+
+
+def test_jitted_update_does_not_recompile(pid_problem):
+    opt = optax.adam(0.05)
+    update = make_update(pid_problem, opt)
+    theta = jnp.asarray(np.vstack([pid_problem.thesis_theta(), pid_problem.thesis_theta().mean(0)]))
+    state = opt.init(theta)
+    lr = jnp.ones(theta.shape[0])
+    out = update(theta, theta, state, state, lr, jnp.asarray(0.1))
+    n = update._cache_size()
+    out = update(out[0], out[1], out[2], out[3], out[4], jnp.asarray(0.0))  # new smoothing
+    jax.block_until_ready(out)
+    assert update._cache_size() == n == 1
+
+
+def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
+    p = pid_problem
+    theta = jnp.asarray(np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]))
+    good_theta = theta - 0.05
+    real = p.value_and_grad
+
+    def poisoned(th, s):  # member 1's loss and gradient become NaN
+        loss, g, r = real(th, s)
+        return loss.at[1].set(jnp.nan), g.at[1].set(jnp.nan), r
+
+    p_nan = object.__new__(Problem)
+    p_nan.__dict__.update(p.__dict__)
+    p_nan.value_and_grad = poisoned
+    opt = optax.adam(0.1)
+    update = make_update(p_nan, opt)
+    state = opt.init(theta)
+    lr = jnp.ones(theta.shape[0])
+    new, good, new_opt, good_opt, lr2, loss, ok, _ = update(
+        theta, good_theta, state, state, lr, jnp.asarray(0.0)
+    )
+    ok, new, lr2 = np.asarray(ok), np.asarray(new), np.asarray(lr2)
+    assert ok.tolist() == [True, False, True]
+    # The bad member goes back to its last finite point, with half the step; no NaN anywhere.
+    np.testing.assert_array_equal(new[1], np.asarray(good_theta)[1])
+    assert lr2.tolist() == [1.0, 0.5, 1.0]
+    assert np.all(np.isfinite(new))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(new_opt))
+    # The good members moved.
+    assert not np.allclose(new[0], np.asarray(theta)[0])
+
+
+def test_autotune_survives_unstable_starts_and_stays_in_the_box():
+    # Wide random starts for the cascade NPID give non-finite runs; they must be counted,
+    # never reach the gains, and the result must be finite and inside the box.
+    cfg = TuneConfig(
+        steps=4,
+        n_starts=3,
+        duration=0.3,
+        band=1000.0,
+        start_spread=1000.0,
+        eval_every=2,
+        reseed_at=0.0,
+        seed=3,
+    )
+    res = autotune("npid", ["yd1"], mode="per_trajectory", config=cfg)
+    assert res.nan_events > 0
+    space = make_space("npid", ["yd1"], band=1000.0)
+    vals = space.values(res.per_trajectory["yd1"])
+    assert np.all(np.isfinite(vals))
+    assert np.all(vals >= space.lo * (1 - 1e-12)) and np.all(vals <= space.hi * (1 + 1e-12))
+    assert np.isfinite(res.rmse_per_trajectory["yd1"])
+    assert res.rmse_per_trajectory["yd1"] <= res.rmse_thesis["yd1"]
+
+
+def test_same_seed_same_result_and_resume_equals_uninterrupted():
+    kw = dict(mode="both", steps=6, n_starts=2, duration=0.3, eval_every=2, seed=7)
+    a = autotune("pid", TRAJS, **kw)
+    b = autotune("pid", TRAJS, **kw)
+    assert a.per_trajectory == b.per_trajectory and a.shared == b.shared
+    saved = []
+    autotune(
+        "pid",
+        TRAJS,
+        **{**kw, "steps": 6},
+        on_state=lambda s: (
+            saved.append(dataclasses.replace(s, history=list(s.history))) if s.step == 4 else None
+        ),
+    )
+    resumed = autotune("pid", TRAJS, **kw, resume=saved[0])
+    assert resumed.steps_done == 6
+    assert resumed.per_trajectory == a.per_trajectory and resumed.shared == a.shared
+
+
+def test_bad_configuration_names_the_value():
+    with pytest.raises(ValueError, match="steps"):
+        autotune("pid", TRAJS, steps=0)
+    with pytest.raises(ValueError, match="unknown controller 'lqr'"):
+        autotune("lqr", TRAJS)
+    with pytest.raises(ValueError, match="yd9"):
+        autotune("pid", ["yd9"])
+    with pytest.raises(ValueError, match="mode"):
+        autotune("pid", TRAJS, mode="sometimes")
+    with pytest.raises(ValueError, match="cannot tune"):
+        make_space("pid", TRAJS, fields=["kq"])

@@ -136,6 +136,8 @@ class TuneResult:
         nan_events: Total rejected steps.
         steps_done: Steps completed (less than requested if interrupted).
         seconds: Wall time of the optimisation, s.
+        n_per: Per-trajectory starts (members ``r·n_traj + j``), 0 if not tuned.
+        n_shared: Shared starts (the last members), 0 if not tuned.
     """
 
     controller: str
@@ -151,6 +153,19 @@ class TuneResult:
     nan_events: int
     steps_done: int
     seconds: float
+    n_per: int = 0
+    n_shared: int = 0
+
+
+def best_summary(best, n_traj: int, n_per: int, n_shared: int) -> tuple[float, float]:
+    """``(mean over trajectories of the best per-trajectory loss, best shared loss)`` from the
+    per-member best losses of one history record (NaN where a mode is not tuned)."""
+    best = np.asarray(best, dtype=float)
+    per = np.nan
+    if n_per:
+        per = float(np.mean(best[: n_per * n_traj].reshape(n_per, n_traj).min(axis=0)))
+    shared = float(best[n_per * n_traj :].min()) if n_shared else np.nan
+    return per, shared
 
 
 @dataclasses.dataclass
@@ -169,7 +184,8 @@ class TuneState:
     history: list
 
 
-def _members(mode: str, n_starts: int) -> tuple[int, int]:
+def member_counts(mode: str, n_starts: int) -> tuple[int, int]:
+    """``(per-trajectory starts, shared starts)`` for a mode (``ValueError`` if unknown)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
     n_per = n_starts if mode in ("per_trajectory", "both") else 0
@@ -313,7 +329,7 @@ def autotune(
         thesis_gains(ctrl.name, t)  # ValueError for a trajectory without thesis gains
     config = dataclasses.replace(config or TuneConfig(), **overrides)
     config.validate()
-    n_per, n_shared = _members(mode, config.n_starts)
+    n_per, n_shared = member_counts(mode, config.n_starts)
     space = make_space(ctrl.name, trajectories, config.band, fields, bounds)
     layout = make_layout(len(trajectories), n_per, n_shared)
     problem = Problem(
@@ -488,4 +504,6 @@ def _result(
         nan_events=int(np.sum(state.nan_count)),
         steps_done=state.step,
         seconds=seconds,
+        n_per=n_per,
+        n_shared=n_shared,
     )

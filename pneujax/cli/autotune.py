@@ -149,6 +149,7 @@ def _key(controller, trajectories, mode, cfg) -> dict:
 
 def run(args) -> int:
     from tuning import autotune
+    from tuning.autotune import best_summary, member_counts
     from tuning.checkpoint import load_state, save_state
 
     from ..gains_io import gains_document
@@ -173,11 +174,13 @@ def run(args) -> int:
             cfg = configs[c]
             t0 = time.perf_counter()
 
-            def show(rec, c=c, cfg=cfg, t0=t0):
-                best = np.asarray(rec["best"])
+            n_per, n_shared = member_counts(args.mode, cfg.n_starts)
+
+            def show(rec, c=c, cfg=cfg, t0=t0, n_per=n_per, n_shared=n_shared):
+                per, shared = best_summary(rec["best"], len(trajectories), n_per, n_shared)
                 progress(
                     f"[{c}] step {rec['step']}/{cfg.steps}  smoothing {rec['smoothing']:.3g}"
-                    f"  loss {np.nanmean(rec['loss']):.4f}  best {np.min(best):.4f}"
+                    f"  best loss: per-trajectory {per:.4f}  shared {shared:.4f}"
                     f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
                 )
 
@@ -229,7 +232,7 @@ def run(args) -> int:
 
             loss_curves(results, out.file("loss_curves.png"))
             for c, r in results.items():
-                tracking_before_after(r, out.file(f"tracking_{c}.png"))
+                tracking_before_after(r, out.file(f"tracking_{c}.png"), configs[c].duration)
         path = out.commit()
     except BaseException:
         out.discard()

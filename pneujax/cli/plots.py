@@ -15,7 +15,10 @@ def _plt():
 
 
 def loss_curves(results: dict, path) -> None:
-    """Mean normalised loss of each controller's per-trajectory and shared members per step."""
+    """Loss (RMSE / RMSE with the thesis' gains) per step: every member in grey, and the best
+    exact values so far: mean over trajectories of the best per-trajectory member, best shared."""
+    from tuning.autotune import best_summary
+
     plt = _plt()
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
     for ax, (c, r) in zip(axes[0], results.items(), strict=True):
@@ -23,19 +26,14 @@ def loss_curves(results: dict, path) -> None:
             continue
         steps = [h["step"] for h in r.history]
         loss = np.array([h["loss"] for h in r.history], dtype=float)
-        best = np.array([h["best"] for h in r.history], dtype=float)
-        n_traj = len(r.trajectories)
-        n_per = len(r.per_trajectory) and (loss.shape[1] - (1 if r.shared is not None else 0))
+        summ = np.array(
+            [best_summary(h["best"], len(r.trajectories), r.n_per, r.n_shared) for h in r.history]
+        )
         ax.semilogy(steps, loss, color="0.8", lw=0.6)
-        if n_per:
-            ax.semilogy(
-                steps,
-                np.nanmin(best[:, :n_traj], axis=1),
-                "C0",
-                label="best per-trajectory (start 0), exact",
-            )
-        if r.shared is not None:
-            ax.semilogy(steps, np.nanmin(best[:, -1:], axis=1), "C1", label="best shared, exact")
+        if r.n_per:
+            ax.semilogy(steps, summ[:, 0], "C0", label="per trajectory: mean of best, exact")
+        if r.n_shared:
+            ax.semilogy(steps, summ[:, 1], "C1", label="shared: best, exact")
         ax.set_title(f"{c}: loss = RMSE / RMSE(thesis gains)")
         ax.set_xlabel("step")
         ax.grid(True, which="both", alpha=0.3)
@@ -45,7 +43,7 @@ def loss_curves(results: dict, path) -> None:
     plt.close(fig)
 
 
-def tracking_before_after(result, path) -> None:
+def tracking_before_after(result, path, duration=None) -> None:
     """Tracking with the thesis' gains and the tuned gains on every trajectory of ``result``."""
     from ..controllers import thesis_gains
     from ..simulate import simulate
@@ -54,7 +52,9 @@ def tracking_before_after(result, path) -> None:
     trajs = result.trajectories
     fig, axes = plt.subplots(len(trajs), 1, figsize=(9, 2.2 * len(trajs)), squeeze=False)
     for ax, t in zip(axes[:, 0], trajs, strict=True):
-        before = simulate(result.controller, thesis_gains(result.controller, t), t)
+        before = simulate(
+            result.controller, thesis_gains(result.controller, t), t, duration=duration
+        )
         ax.plot(before.t, before.y_d * 1e3, "k:", lw=1, label="desired (reconstructed)")
         ax.plot(
             before.t,
@@ -64,7 +64,7 @@ def tracking_before_after(result, path) -> None:
             label=f"thesis gains, RMSE {float(before.rmse) * 1e3:.2f} mm",
         )
         if t in result.per_trajectory:
-            after = simulate(result.controller, result.per_trajectory[t], t)
+            after = simulate(result.controller, result.per_trajectory[t], t, duration=duration)
             ax.plot(
                 after.t,
                 after.y * 1e3,
@@ -73,7 +73,7 @@ def tracking_before_after(result, path) -> None:
                 label=f"tuned, RMSE {float(after.rmse) * 1e3:.2f} mm",
             )
         if result.shared is not None:
-            sh = simulate(result.controller, result.shared, t)
+            sh = simulate(result.controller, result.shared, t, duration=duration)
             ax.plot(
                 sh.t,
                 sh.y * 1e3,

@@ -1,0 +1,123 @@
+"""``pneujax autotune`` from the command line: bad input, outputs, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pneujax.cli import main
+from pneujax.gains_io import load_gains
+
+SMALL = [
+    "--controllers",
+    "pid",
+    "--trajectories",
+    "yd3",
+    "--steps",
+    "2",
+    "--starts",
+    "1",
+    "--duration",
+    "0.3",
+]
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--controllers", "lqr"], "unknown controller 'lqr'"),
+        (["--controllers", "pid", "--trajectories", "yd9"], "unknown trajectory 'yd9'"),
+        (["--controllers", "pid,pid"], "listed twice"),
+    ],
+)
+def test_bad_names_exit_2_with_one_line_and_no_output(tmp_path, capsys, args, needle):
+    out = tmp_path / "out"
+    assert main(["autotune", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no staging folder left behind either
+
+
+@pytest.mark.parametrize(
+    "bad", [["--steps", "0"], ["--steps", "-3"], ["--lr", "nan"], ["--starts", "x"]]
+)
+def test_bad_numbers_are_usage_errors(tmp_path, capsys, bad):
+    with pytest.raises(SystemExit) as exc:
+        main(["autotune", *SMALL, *bad, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_output_folder_that_cannot_be_written(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["autotune", *SMALL, "--no-plots", "--out", str(blocker / "sub")]) == 2
+    assert "cannot write output folder" in capsys.readouterr().err
+    assert main(["autotune", *SMALL, "--no-plots", "--out", str(blocker)]) == 2
+    assert blocker.read_text() == "not a folder"
+
+
+def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["autotune", *SMALL, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "thesis Table 5.4 (experiment)" in printed
+    names = {p.name for p in out.iterdir()}
+    assert {
+        "gains.json",
+        "rmse.md",
+        "rmse.csv",
+        "history_pid.json",
+        "loss_curves.png",
+        "tracking_pid.png",
+        "checkpoint",
+    } <= names
+    g = load_gains(out / "gains.json", "pid", "yd3")
+    shared = load_gains(out / "gains.json", "pid", mode="shared")
+    assert g.kp > 0 and shared.kp > 0
+    hist = json.loads((out / "history_pid.json").read_text())
+    assert hist["steps_done"] == 2 and len(hist["history"]) == 2
+    # Resume with more steps continues from the checkpoint.
+    assert (
+        main(
+            [
+                "autotune",
+                *SMALL[:4],
+                "--steps",
+                "3",
+                "--starts",
+                "1",
+                "--duration",
+                "0.3",
+                "--no-plots",
+                "--resume",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    hist = json.loads((out / "history_pid.json").read_text())
+    assert hist["steps_done"] == 3 and len(hist["history"]) == 3
+    # Resuming a different problem is refused.
+    assert (
+        main(
+            [
+                "autotune",
+                *SMALL[:4],
+                "--steps",
+                "3",
+                "--starts",
+                "2",
+                "--duration",
+                "0.3",
+                "--no-plots",
+                "--resume",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )

@@ -42,18 +42,23 @@ TRAJ = ("yd1", "yd2", "yd3", "yd4", "yd5", "yd6")
 
 
 def pid_grid(n_points: int) -> dict:
-    """A kp × ki × kd grid of about ``n_points`` points around Table 5.1 (log spaced)."""
-    n = max(1, round(n_points ** (1 / 3)))
-    m = max(1, n_points // (n * n))
-    kp = np.geomspace(20.0, 400.0, n)
-    ki = np.geomspace(0.05, 5.0, n)
-    kd = np.geomspace(0.01, 0.5, m)
-    g = np.meshgrid(kp, ki, kd, indexing="ij")
-    pts = {k: v.reshape(-1)[:n_points] for k, v in zip(("kp", "ki", "kd"), g, strict=True)}
-    if pts["kp"].size < n_points:  # pad by repeating (only if n_points is not a product)
-        idx = np.arange(n_points) % pts["kp"].size
-        pts = {k: v[idx] for k, v in pts.items()}
-    return pts
+    """A kp × ki × kd grid of exactly ``n_points`` points around Table 5.1 (log spaced).
+
+    The three axis lengths are the factorisation of ``n_points`` closest to a cube (1024 =
+    16 × 8 × 8, 100,000 = 50 × 50 × 40); kp 20–400 V/m, ki 0.05–5 V/(m·s), kd 0.01–0.5 V·s/m.
+    """
+    divs = [d for d in range(1, n_points + 1) if n_points % d == 0]
+    shape = min(
+        ((n_points // (a * b), b, a) for a in divs for b in divs if (n_points // a) % b == 0),
+        key=lambda t: (max(t) / min(t), -t[0]),
+    )
+    axes = (
+        np.geomspace(20.0, 400.0, shape[0]),
+        np.geomspace(0.05, 5.0, shape[1]),
+        np.geomspace(0.01, 0.5, shape[2]),
+    )
+    g = np.meshgrid(*axes, indexing="ij")
+    return {k: v.reshape(-1) for k, v in zip(("kp", "ki", "kd"), g, strict=True)}
 
 
 # ------------------------------------------------------------------ numpy port of the model
@@ -325,17 +330,10 @@ def precision(n_points: int, duration: float) -> dict:
     from pneujax.grid import evaluate_grid
 
     pts = pid_grid(n_points)
-
-    def timed():
-        evaluate_grid("pid", pts, TRAJ, duration=duration)  # compile
-        t0 = time.perf_counter()
-        r = evaluate_grid("pid", pts, TRAJ, duration=duration)
-        return r, r.n_points * len(TRAJ) * r.n_samples / (time.perf_counter() - t0)
-
-    r64, rate64 = timed()
+    r64 = evaluate_grid("pid", pts, TRAJ, duration=duration)
     jax.config.update("jax_enable_x64", False)
     try:
-        r32, rate32 = timed()
+        r32 = evaluate_grid("pid", pts, TRAJ, duration=duration)
     finally:
         jax.config.update("jax_enable_x64", True)
     rel = np.abs(r32.rmse / r64.rmse - 1.0)
@@ -347,8 +345,6 @@ def precision(n_points: int, duration: float) -> dict:
         "max_abs_mm": np.nanmax(absmm, axis=0).tolist(),
         "failed64": int(r64.failed.sum()),
         "failed32": int(r32.failed.sum()),
-        "rate64": rate64,
-        "rate32": rate32,
     }
 
 
@@ -557,26 +553,47 @@ def main(argv=None) -> int:
             f"max abs {pr['max_abs_mm'][j]:.2e} mm"
         )
     print(f"  non-finite runs: float64 {pr['failed64']}, float32 {pr['failed32']}")
+    jax.config.update("jax_enable_x64", False)
+    try:
+        j32 = jax_rate(points, args.duration, args.repeats, args.substeps)
+    finally:
+        jax.config.update("jax_enable_x64", True)
     print(
-        f"  speed (1 device): float64 {pr['rate64'] / 1e6:.2f} M steps/s, "
-        f"float32 {pr['rate32'] / 1e6:.2f} M steps/s"
+        f"  speed, the grid above on 1 device: float32 {j32['steps_per_s'] / 1e6:.2f} M steps/s "
+        f"vs float64 {jx['steps_per_s'] / 1e6:.2f} M steps/s"
     )
 
     # distance from the hardware limit
     cost = step_cost(args.substeps)
     peak, how = cpu_vector_peak()
     ops = cost["flops"] + cost["transcendentals"]
-    best = multi["steps_per_s"] if multi else jx["steps_per_s"]
     print(
         f"per control step (XLA cost analysis): {cost['flops']:.0f} elementwise ops + "
         f"{cost['transcendentals']:.0f} transcendentals, {cost['bytes']:.0f} bytes accessed"
     )
     print(
-        f"hardware: vector peak ~{peak / 1e9:.0f} G ops/s ({how}) -> at most "
-        f"~{peak / ops / 1e6:.0f} M steps/s if every op were one vector lane-op; measured "
-        f"{best / 1e6:.2f} M steps/s = {100 * best * ops / peak:.1f}% of that peak"
+        f"hardware: vector peak ~{peak / 1e9:.0f} G lane-ops/s ({how}) -> at most "
+        f"~{peak / ops / 1e6:.0f} M steps/s if every op took one lane of one vector issue slot "
+        "(divisions and square roots take several)"
     )
-    print(f"numpy: {model_ops(model, args.substeps)} array ops per step over {n_sims} simulations")
+    print(
+        f"  1 device: {jx['steps_per_s'] * ops / 1e9:.1f} G ops/s = "
+        f"{100 * jx['steps_per_s'] * ops / (peak / cores):.0f}% of one core's peak"
+    )
+    if multi:
+        n = multi["devices"]
+        print(
+            f"  {n} devices: {multi['steps_per_s'] * ops / 1e9:.1f} G ops/s = "
+            f"{100 * multi['steps_per_s'] * ops / (peak * min(n, cores) / cores):.0f}% of "
+            f"{min(n, cores)} cores' peak"
+        )
+    n_ops = model_ops(model, args.substeps)
+    print(
+        f"numpy: {n_ops} array ops per control step, each over {n_sims} simulations: "
+        f"{1e9 / (np_rate * n_ops):.2f} ns per element-op; 50x numpy would be "
+        f"{50 * np_rate / 1e6:.0f} M steps/s = {50 * np_rate * ops / peak:.1f}x the vector peak "
+        "at XLA's op count"
+    )
     return 0
 
 

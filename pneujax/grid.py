@@ -58,10 +58,11 @@ check 2 CPU devices against 1).
 Precision. The arrays take the dtype of JAX's mode, ``jnp.result_type(float)``: float64 when
 ``jax_enable_x64`` is on (the default of the ``pneujax`` command), float32 otherwise; the gains,
 references, start positions and plant parameters are cast to it. Measured with
-``benchmarks/grid_throughput.py`` (PID grid of 64 points around Table 5.1, six trajectories,
-20 s): float32 changes the RMSE by at most ≈ 4e-4 relative (median ≈ 2e-5) on the sines and the
-narrow square wave; the wide square wave y_d5 is the same to ≈ 1e-5. Use float32 for coarse
-maps, float64 for numbers to report.
+``benchmarks/grid_throughput.py`` (PID grid of 64 points, kp 20–400, ki 0.05–5, kd 0.01–0.5, log
+spaced, six trajectories, 20 s): float32 changes the RMSE by at most 2.8e-4 relative (y_d3;
+the median is 1–4e-6 on every trajectory) and by at most 2.6 µm absolute (y_d5, whose RMSE is
+≈ 250 mm); no run became non-finite in either precision. On CPU float32 runs ≈ 1.8× faster
+(twice the SIMD lanes). Use float32 for coarse maps, float64 for numbers to report.
 
 Failures and interrupts. A gain set whose run becomes non-finite gets a NaN RMSE (its
 simulation is flagged and frozen, :mod:`pneujax.simulate`); the rest of its chunk is unaffected.

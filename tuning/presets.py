@@ -9,8 +9,10 @@ from .autotune import TuneConfig
 # Chosen so that `pneujax autotune` tunes all three controllers on the six 20 s trajectories in
 # both modes in about three minutes on a 2-core CPU (benchmarks/autotune_time.py measures it):
 # 2 starts, 40 Adam steps of 0.2 in log-gain, 1 integrator substep while tuning (2 for every
-# reported number), a box of 30x around the thesis' gains (10x put PID kd at the box edge).
-_COMMON = dict(steps=40, learning_rate=0.2, n_starts=2, band=30.0, substeps=1)
+# reported number), a box of 100x around the thesis' gains (the box of the NOTES.md probe; with
+# 30x the PID's kd sat at the box edge and y_d2 stopped at 0.52x the thesis RMSE, with 100x it
+# reaches 0.18x; kd still ends at the edge: the ideal plant rewards near bang-bang control).
+_COMMON = dict(steps=40, learning_rate=0.2, n_starts=2, band=100.0, substeps=1)
 _PRESETS = {
     "pid": TuneConfig(**_COMMON),
     "smc": TuneConfig(**_COMMON),

@@ -84,8 +84,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--band",
         type=positive_float,
-        default=10.0,
-        help="box: thesis gains divided/multiplied by this factor (default 10)",
+        default=None,
+        help="box: thesis gains divided/multiplied by this factor (default: preset, 100)",
     )
     p.add_argument(
         "--smoothing",

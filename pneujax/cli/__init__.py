@@ -8,6 +8,7 @@ traceback).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .common import CLIError
@@ -27,10 +28,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_cpu_device_per_core() -> None:
+    """Expose one XLA CPU device per core, so a gain grid is sharded over all of them.
+
+    On CPU a single XLA device runs each elementwise loop on one core; the grid path shards its
+    batch over ``jax.devices()`` (benchmarks/grid_throughput.py: 1.7-2.1x faster with 2 devices
+    on 2 cores). Only takes effect before JAX's backend starts and if the user has not set the
+    flag; on GPU machines the default devices stay the GPUs.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return
+    n = os.cpu_count() or 1
+    if n > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def main(argv=None) -> int:
     """Entry point of the ``pneujax`` command; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits with 2 on a usage error
+    if getattr(args, "grid", None):
+        _one_cpu_device_per_core()
     import jax
 
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))

@@ -36,6 +36,13 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--controllers", default="pid,smc,npid")
     ap.add_argument("--methods", default="reverse-naive,reverse-ckpt,forward")
+    ap.add_argument(
+        "--replicas",
+        type=int,
+        default=1,
+        help="simulate the six trajectories this many times over (4 = the 24 "
+        "simulations of one default autotune step)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
 
@@ -46,15 +53,17 @@ def main(argv=None) -> None:
 
     params = PlantParams()
     refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=args.duration)
-    n = refs.shape[1]
+    refs, y0 = jnp.tile(refs, (args.replicas, 1, 1)), jnp.tile(y0, args.replicas)
+    n_sim, n = refs.shape[0], refs.shape[1]
     print(
-        f"# {len(THESIS_TRAJECTORIES)} trajectories x {args.duration:g} s ({n} samples), "
-        f"float64, {jax.devices()[0].platform}, best of {args.repeats}"
+        f"# {n_sim} simulations ({len(THESIS_TRAJECTORIES)} trajectories x {args.replicas}) x "
+        f"{args.duration:g} s ({n} samples), float64, {jax.devices()[0].platform}, "
+        f"best of {args.repeats}"
     )
     print(f"{'controller':<10} {'method':<14} {'P':>2} {'time s':>9} {'ratio':>7}")
     for name in args.controllers.split(","):
         ctrl = get_controller(name)
-        base = [thesis_gains(name, t) for t in THESIS_TRAJECTORIES]
+        base = [thesis_gains(name, t) for t in THESIS_TRAJECTORIES] * args.replicas
         base = jax.tree_util.tree_map(lambda *xs: jnp.asarray(xs), *base)
         idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
         theta0 = jnp.log(jnp.asarray([float(base[i][0]) for i in idx]))
@@ -62,7 +71,7 @@ def main(argv=None) -> None:
         def gains_of(theta):
             leaves = list(base)
             for k, i in enumerate(idx):
-                leaves[i] = jnp.full(len(THESIS_TRAJECTORIES), jnp.exp(theta[k]))
+                leaves[i] = jnp.full(n_sim, jnp.exp(theta[k]))
             return ctrl.gains_type(*leaves)
 
         def loss(theta, ckpt=False, name=name):  # ckpt only matters for reverse mode

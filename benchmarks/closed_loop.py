@@ -13,19 +13,8 @@ Run: ``python benchmarks/closed_loop.py [--repeats 5] [--duration 20] [--unroll 
 from __future__ import annotations
 
 import argparse
-import time
 
-
-def best_time(fn, *args, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(fn(*args))  # warm-up (compiles)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from _timing import best_time
 
 
 def main(argv=None) -> int:

@@ -14,20 +14,10 @@ Run: ``python benchmarks/gradient_cost.py [--duration 20] [--repeats 3] [--contr
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
-
-
-def best_time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+from _timing import best_time
 
 
 def main(argv=None) -> None:

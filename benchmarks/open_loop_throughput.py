@@ -17,23 +17,11 @@ Run: ``python benchmarks/open_loop_throughput.py [--samples 1000] [--batch 1024]
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from _timing import best_time
 
 SETTINGS = (("ros2", 2), ("ros2", 1), ("rk4", 4), ("rk4", 16))
-
-
-def best_time(fn, *args, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(fn(*args))  # compile + warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def commands(batch: int, samples: int, seed: int = 0) -> np.ndarray:

@@ -113,6 +113,24 @@ class PlantParams:
                 f"got {show(vals['b_lam'])}"
             )
 
+    @classmethod
+    def axes(cls, default=None, **fields) -> PlantParams:
+        """A ``vmap`` ``in_axes`` spec with this structure: ``default`` for every field, and the
+        given axis for the named ones, e.g. ``PlantParams.axes(M=0, Fv=0)``.
+
+        Built without validation (an axis of 0 or ``None`` is not a parameter value).
+        """
+        unknown = set(fields) - set(cls._field_names)
+        if unknown:
+            raise ValueError(
+                f"unknown PlantParams field(s) {sorted(unknown)}; valid: {list(cls._field_names)}"
+            )
+        leaves = [fields.get(name, default) for name in cls._field_names]
+        obj = object.__new__(cls)
+        for name, value in zip(cls._field_names, leaves, strict=True):
+            object.__setattr__(obj, name, value)
+        return obj
+
     def replace(self, **changes: Any) -> PlantParams:
         """Return a copy with some fields changed (validated)."""
         unknown = set(changes) - set(self._field_names)

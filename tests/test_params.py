@@ -153,3 +153,15 @@ def test_tree_map_and_tracers_do_not_trigger_validation():
     assert float(jax.jit(lambda q: q.M * 2.0)(p)) == pytest.approx(11.6)
     zeros = jax.tree_util.tree_map(lambda v: jnp.zeros(()), p)
     assert float(jax.jit(lambda q: q.b + q.b_lam)(zeros)) == 0.0
+
+
+def test_axes_spec_vmaps_over_chosen_fields_only():
+    from pneujax import PlantParams as PP
+
+    batch = PP().replace(M=jnp.asarray([4.0, 5.8, 8.0]))
+    spec = PP.axes(M=0)
+    assert spec.M == 0 and spec.Fv is None
+    got = jax.vmap(lambda p: p.M * p.Fv, in_axes=(spec,))(batch)
+    np.testing.assert_allclose(np.asarray(got), np.array([4.0, 5.8, 8.0]) * 240.0)
+    with pytest.raises(ValueError, match="Mass"):
+        PP.axes(Mass=0)

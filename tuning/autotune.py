@@ -246,21 +246,23 @@ def reseed(problem: Problem, state: TuneState, n_per: int, n_shared: int) -> lis
     return moves
 
 
+def select_rows(mask, new, old, *, shared_from_new: bool):
+    """Member-wise choice between two optimiser states (leading axis = members): ``new`` where
+    ``mask`` is true, else ``old``. Leaves without a member axis (Adam's step count) come from
+    ``new`` if ``shared_from_new``, else from ``old``."""
+
+    def one(n, o):
+        if hasattr(n, "ndim") and n.ndim >= 1 and n.shape[0] == mask.shape[0]:
+            return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
+        return n if shared_from_new else o
+
+    return jax.tree_util.tree_map(one, new, old)
+
+
 def make_update(problem: Problem, optimizer: optax.GradientTransformation):
     """The jitted NaN-safe step ``(state arrays, smoothing) -> (new arrays, loss, ok, rmse)``."""
     lo = jnp.asarray(problem.space.log_lo)
     hi = jnp.asarray(problem.space.log_hi)
-
-    def select(ok, new, old):
-        return jax.tree_util.tree_map(
-            lambda n, o: (
-                jnp.where(ok.reshape(ok.shape + (1,) * (n.ndim - 1)), n, o)
-                if n.ndim >= 1 and n.shape[0] == ok.shape[0]
-                else n
-            ),
-            new,
-            old,
-        )
 
     @jax.jit
     def update(theta, good_theta, opt_state, good_opt_state, lr_scale, smoothing):
@@ -268,13 +270,13 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
         ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad), axis=1)
         # Bad member: back to its last finite point and optimiser state, half the step.
         theta = jnp.where(ok[:, None], theta, good_theta)
-        opt_state = select(ok, opt_state, good_opt_state)
+        opt_state = select_rows(ok, opt_state, good_opt_state, shared_from_new=True)
         lr_scale = jnp.where(ok, lr_scale, 0.5 * lr_scale)
         safe_grad = jnp.where(ok[:, None], grad, 0.0)
         # optax mixes a float decay with its int32 step count; allow that under strict promotion.
         with jax.numpy_dtype_promotion("standard"):
             updates, new_opt = optimizer.update(safe_grad, opt_state, theta)
-        new_opt = select(ok, new_opt, opt_state)
+        new_opt = select_rows(ok, new_opt, opt_state, shared_from_new=True)
         new_theta = jnp.clip(
             theta + lr_scale[:, None] * jnp.where(ok[:, None], updates, 0.0), lo, hi
         )
@@ -430,13 +432,8 @@ def _restart(optimizer, moves, state: TuneState, theta, good, opt, good_opt, lr_
     fresh = optimizer.init(theta)
     mask = jnp.zeros(theta.shape[0], bool).at[members].set(True)
 
-    def pick(new, old):
-        if hasattr(new, "ndim") and new.ndim >= 1 and new.shape[0] == mask.shape[0]:
-            return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
-        return old
-
-    opt = jax.tree_util.tree_map(pick, fresh, opt)
-    good_opt = jax.tree_util.tree_map(pick, fresh, good_opt)
+    opt = select_rows(mask, fresh, opt, shared_from_new=False)
+    good_opt = select_rows(mask, fresh, good_opt, shared_from_new=False)
     good = jnp.asarray(good).at[members].set(rows)
     lr_scale = jnp.asarray(lr_scale).at[members].set(1.0)
     state.best_theta = np.array(state.best_theta)

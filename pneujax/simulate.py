@@ -160,7 +160,9 @@ def _loop(
     # Rematerialise each sample in reverse mode: only the carry is stored per sample. Without it,
     # jax.grad through the scan costs 35-55 forward passes on CPU; with it about 6-10.
     if checkpoint:
-        body = jax.checkpoint(body)
+        # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
+        # it XLA can fuse the recomputation with the backward pass (PID grad/fwd 12x -> 10x).
+        body = jax.checkpoint(body, prevent_cse=False)
     (_, _, sq, bad), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
     n = ref_samples.shape[0]
     rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))

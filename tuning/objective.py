@@ -134,18 +134,14 @@ class Problem:
         self._norm = jnp.asarray(1.0 / self.thesis_rmse)
         self.value_and_grad = jax.jit(self._value_and_grad)
         self.exact_rmse = jax.jit(partial(self._sim_rmse, smoothing=0.0))
-        self._cross = jax.jit(jax.vmap(lambda g, r, y: self._one(g, r, y, 0.0)))
+        self._cross = jax.jit(lambda g, traj: self._runs(g, traj, 0.0))
 
     def cross_rmse(self, theta_c):
         """Exact RMSE (m) of every candidate log-gain row on every trajectory, ``(C, T)``."""
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        leaves = list(jax.tree_util.tree_map(lambda b: b[traj], self.base))
-        values = jnp.exp(jnp.asarray(theta_c))[cand]
-        for k, i in enumerate(self.field_index):
-            leaves[i] = values[:, k]
-        r = self._cross(self.ctrl.gains_type(*leaves), self.refs[traj], self.y0[traj])
+        r = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj)
         return np.asarray(r).reshape(n_c, n_t)
 
     def report_rmse(self, theta, substeps: int):
@@ -167,13 +163,18 @@ class Problem:
             )
         )
 
+    def gains_at(self, log_values, traj):
+        """Full gains: the thesis' gains of trajectory index ``traj`` (an int or an array) with the
+        tuned fields set to ``exp(log_values)`` (``(..., P)``, matching ``traj``'s shape)."""
+        values = jnp.exp(log_values)
+        leaves = list(jax.tree_util.tree_map(lambda b: b[traj], self.base))
+        for k, i in enumerate(self.field_index):
+            leaves[i] = values[..., k]
+        return self.ctrl.gains_type(*leaves)
+
     def gains_for_sims(self, theta):
         """Full gains pytree, batched over simulations, from member log-gains ``(M, P)``."""
-        values = jnp.exp(theta)[self._sim_member]  # (S, P)
-        leaves = list(jax.tree_util.tree_map(lambda b: b[self._sim_traj], self.base))
-        for k, i in enumerate(self.field_index):
-            leaves[i] = values[:, k]
-        return self.ctrl.gains_type(*leaves)
+        return self.gains_at(theta[self._sim_member], self._sim_traj)
 
     # -- evaluations ---------------------------------------------------------------------
     def _one(self, gains, ref, y0, smoothing):
@@ -181,15 +182,18 @@ class Problem:
             self.ctrl.name, gains, ref, y0, self.params, self.dt, self.substeps, smoothing
         )
 
+    def _runs(self, gains, traj, smoothing):
+        """RMSE (m) of a batch of gains, each on trajectory index ``traj[i]``."""
+        return jax.vmap(self._one, (0, 0, 0, None))(
+            gains, self.refs[traj], self.y0[traj], smoothing
+        )
+
     def _rmse_of_gains(self, gains, smoothing):
-        return jax.vmap(self._one, (0, 0, 0, None))(gains, self.refs, self.y0, smoothing)
+        return self._runs(gains, jnp.arange(len(self.trajectories)), smoothing)
 
     def _sim_rmse(self, theta, smoothing):
         """RMSE (m) of every simulation, ``(S,)``."""
-        gains = self.gains_for_sims(theta)
-        return jax.vmap(self._one, (0, 0, 0, None))(
-            gains, self.refs[self._sim_traj], self.y0[self._sim_traj], smoothing
-        )
+        return self._runs(self.gains_for_sims(theta), self._sim_traj, smoothing)
 
     def member_loss(self, sim_rmse):
         """Member losses ``(M,)`` from simulation RMSEs ``(S,)``."""
@@ -210,10 +214,7 @@ class Problem:
         # Forward mode: per simulation, the Jacobian of its RMSE w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]
-            leaves = list(jax.tree_util.tree_map(lambda b: b[j], self.base))
-            for k, i in enumerate(self.field_index):
-                leaves[i] = jnp.exp(th_s[k])
-            r = self._one(self.ctrl.gains_type(*leaves), self.refs[j], self.y0[j], smoothing)
+            r = self._one(self.gains_at(th_s, j), self.refs[j], self.y0[j], smoothing)
             return r, r
 
         th_sim = theta[self._sim_member]

@@ -25,12 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from ..controllers import THESIS_RMSE_MM
-from ..references import THESIS_TRAJECTORIES
 from .common import (
     CLIError,
     OutputDir,
     parse_controllers,
-    parse_names,
+    parse_trajectories,
     positive_float,
     positive_int,
     progress,
@@ -155,7 +154,7 @@ def run(args) -> int:
     from ..gains_io import gains_document
 
     controllers = parse_controllers(args.controllers)
-    trajectories = parse_names(args.trajectories, THESIS_TRAJECTORIES, "trajectory")
+    trajectories = parse_trajectories(args.trajectories, thesis_only=True)
     configs = {c: _config(args, c) for c in controllers}
     out = OutputDir(args.out)
     ckpt_dir = Path(args.out) / "checkpoint"

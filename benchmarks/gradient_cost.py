@@ -26,6 +26,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--controllers", default="pid,smc,npid")
     ap.add_argument("--methods", default="reverse-naive,reverse-ckpt,forward")
+    ap.add_argument("--substeps", type=int, default=2, help="integrator steps per sample")
     ap.add_argument(
         "--replicas",
         type=int,
@@ -65,9 +66,11 @@ def main(argv=None) -> None:
             return ctrl.gains_type(*leaves)
 
         def loss(theta, ckpt=False, name=name):  # ckpt only matters for reverse mode
-            r = jax.vmap(lambda g, rf, y: tracking_rmse(name, g, rf, y, params, checkpoint=ckpt))(
-                gains_of(theta), refs, y0
-            )
+            r = jax.vmap(
+                lambda g, rf, y: tracking_rmse(
+                    name, g, rf, y, params, substeps=args.substeps, checkpoint=ckpt
+                )
+            )(gains_of(theta), refs, y0)
             return jnp.mean(r)
 
         fwd = jax.jit(loss)

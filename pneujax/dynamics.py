@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._select import clip
 from .params import PlantParams
 from .valve import mass_flows, mass_flows_and_slopes
 
@@ -22,7 +23,7 @@ def chamber_volumes(y, params: PlantParams):
     ``y`` is clipped to [0, L] so that a state slightly past a stop never gives a volume below the
     dead volume.
     """
-    yc = jnp.clip(y, 0.0, params.L)
+    yc = clip(y, 0.0, params.L)
     return params.V10 + params.A1 * yc, params.V20 + params.A2 * (params.L - yc)
 
 

@@ -43,6 +43,7 @@ import math
 
 import jax.numpy as jnp
 
+from ._select import clip, maximum, minimum
 from .dynamics import chamber_volumes, dynamics, dynamics_and_pressure_slopes
 from .params import PlantParams
 from .valve import valve_ports
@@ -56,8 +57,8 @@ def _apply_end_stops(x, params: PlantParams):
     y, v = x[0], x[1]
     low = y <= 0.0
     high = y >= params.L
-    v = jnp.where(low, jnp.maximum(v, 0.0), jnp.where(high, jnp.minimum(v, 0.0), v))
-    y = jnp.clip(y, 0.0, params.L)
+    v = jnp.where(low, maximum(v, 0.0), jnp.where(high, minimum(v, 0.0), v))
+    y = clip(y, 0.0, params.L)
     return (y, v, x[2], x[3])
 
 
@@ -74,23 +75,23 @@ def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
     """
     res1, res2, cond = valve_ports(u, params)
     V1, V2 = chamber_volumes(x_old[0], params)
-    v_hi = jnp.maximum(x_old[1], x_new[1])
-    v_lo = jnp.minimum(x_old[1], x_new[1])
+    v_hi = maximum(x_old[1], x_new[1])
+    v_lo = minimum(x_old[1], x_new[1])
     p1o, p2o, p1, p2 = x_old[2], x_old[3], x_new[2], x_new[3]
-    pmax1 = jnp.maximum(p1o, p1)
-    pmax2 = jnp.maximum(p2o, p2)
+    pmax1 = maximum(p1o, p1)
+    pmax2 = maximum(p2o, p2)
     k1 = h * params.gamma * params.A1 * pmax1 / V1
     k2 = h * params.gamma * params.A2 * pmax2 / V2
     # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
     lim1 = jnp.where(
         p1o >= res1,
-        jnp.maximum(p1, res1 - k1 * jnp.maximum(v_hi, 0.0)),
-        jnp.minimum(p1, res1 + k1 * jnp.maximum(-v_lo, 0.0)),
+        maximum(p1, res1 - k1 * maximum(v_hi, 0.0)),
+        minimum(p1, res1 + k1 * maximum(-v_lo, 0.0)),
     )
     lim2 = jnp.where(
         p2o >= res2,
-        jnp.maximum(p2, res2 - k2 * jnp.maximum(-v_lo, 0.0)),
-        jnp.minimum(p2, res2 + k2 * jnp.maximum(v_hi, 0.0)),
+        maximum(p2, res2 - k2 * maximum(-v_lo, 0.0)),
+        minimum(p2, res2 + k2 * maximum(v_hi, 0.0)),
     )
     is_open = cond > 0.0
     return jnp.stack(
@@ -107,8 +108,8 @@ def ros2_step(x, u, params: PlantParams, h):
     """
     (f0, (w1, w2)) = dynamics_and_pressure_slopes(x, u, params)
     c = ROS2_GAMMA * h
-    inv1 = 1.0 / (1.0 - c * jnp.minimum(w1, 0.0))
-    inv2 = 1.0 / (1.0 - c * jnp.minimum(w2, 0.0))
+    inv1 = 1.0 / (1.0 - c * minimum(w1, 0.0))
+    inv2 = 1.0 / (1.0 - c * minimum(w2, 0.0))
     k1 = (f0[0], f0[1], f0[2] * inv1, f0[3] * inv2)
     f1 = dynamics_and_pressure_slopes(jnp.stack([x[i] + h * k1[i] for i in range(4)]), u, params)[0]
     k2 = (

@@ -8,6 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._select import clip
 from .dynamics import piston_force
 from .integrator import advance_tuple, check_method
 from .params import PlantParams
@@ -71,7 +72,7 @@ def rest_state(y0, params: PlantParams, p2=None):
 
 @partial(jax.jit, static_argnames=("substeps", "method"))
 def _open_loop(u, x0, params, dt, substeps, method):
-    u = jnp.clip(u, -params.u_max, params.u_max)
+    u = clip(u, -params.u_max, params.u_max)
 
     def body(x, uk):  # x: (y, v, p1, p2) tuple, see pneujax.integrator.ros2_step
         m1, m2 = mass_flows(x[2], x[3], uk, params)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._select import clip
 from .params import PlantParams
 
 
@@ -38,15 +39,9 @@ def _laminar_coefficients(b, b_lam):
     return a, c
 
 
-def _clip_where(r, lo, hi):
-    # Clip with `where`, not `jnp.clip`: the clip's gradient is 1/2 at its bounds, and r = 1
-    # exactly (equal pressures, e.g. a chamber settled at supply) would get half the slope.
-    return jnp.where(r < lo, lo, jnp.where(r > hi, hi, r))
-
-
 def _psi_subsonic(r, b, b_lam):
     # Evaluated at a ratio clipped into [b, b_lam], so sqrt never sees 0 (no NaN gradient).
-    q = (_clip_where(r, b, b_lam) - b) * (1.0 / (1.0 - b))
+    q = (clip(r, b, b_lam) - b) * (1.0 / (1.0 - b))
     return jnp.sqrt(1.0 - q * q)
 
 
@@ -63,7 +58,7 @@ def flow_function(r, b, b_lam):
         and ``a s + c s²`` (``s = 1 - r``) on the laminar branch.
     """
     a, c = _laminar_coefficients(b, b_lam)
-    s = 1.0 - _clip_where(r, b_lam, 1.0)
+    s = 1.0 - clip(r, b_lam, 1.0)
     psi_lam = s * (a + c * s)
     return jnp.where(r <= b, 1.0, jnp.where(r < b_lam, _psi_subsonic(r, b, b_lam), psi_lam))
 
@@ -79,7 +74,7 @@ def conductance_function(r, b, b_lam):
     a, c = _laminar_coefficients(b, b_lam)
     r_sub = jnp.where(r < b_lam, r, 0.0)  # the divisor 1 − r_sub stays ≥ 1 − b_lam > 0
     phi_sub = jnp.where(r <= b, 1.0, _psi_subsonic(r, b, b_lam)) / (1.0 - r_sub)
-    s = 1.0 - _clip_where(r, b_lam, 1.0)
+    s = 1.0 - clip(r, b_lam, 1.0)
     return jnp.where(r < b_lam, phi_sub, a + c * s)
 
 
@@ -118,7 +113,7 @@ def valve_ports(u, params: PlantParams):
     ``u ≥ 0``: chamber 1 ↔ supply, chamber 2 ↔ atmosphere; ``u < 0``: the reverse. The
     conductance is ``c_valve·|u|`` with ``u`` saturated to ±``u_max`` (0 when ``u = 0``: closed).
     """
-    u = jnp.clip(u, -params.u_max, params.u_max)
+    u = clip(u, -params.u_max, params.u_max)
     positive = u >= 0.0
     res1 = jnp.where(positive, params.ps, params.patm)
     res2 = jnp.where(positive, params.patm, params.ps)

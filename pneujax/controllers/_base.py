@@ -34,6 +34,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._select import clip
+
 SMOOTHING_SCALES = {
     "u": 1.0,
     "smc_sat": 1.0,
@@ -69,7 +71,7 @@ def smooth_sign(x, smoothing, scale: float):
 def smooth_clip(x, lo, hi, smoothing, scale: float):
     """``clip(x, lo, hi)`` if ``smoothing == 0``, else the softplus clip of width
     ``w = smoothing·scale``: ``lo + w·softplus((x − lo)/w) − w·softplus((x − hi)/w)``."""
-    exact = jnp.clip(x, lo, hi)
+    exact = clip(x, lo, hi)
     if _is_static_zero(smoothing):
         return exact
     w = smoothing * scale

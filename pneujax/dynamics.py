@@ -10,11 +10,20 @@ stiffness of chamber 2 negative (NOTES.md).
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
+from jax.custom_derivatives import SymbolicZero
 
 from ._select import clip
 from .params import PlantParams
-from .valve import mass_flows, mass_flows_and_slopes
+from .valve import mass_flow_partials, mass_flows, mass_flows_and_slopes
+
+VALVE_PARTIALS = "pneujax.valve_partials"
+"""``checkpoint_name`` of the valve-law partials in the derivative rule of
+:func:`dynamics_and_pressure_slopes` (for ``jax.checkpoint`` policies)."""
 
 
 def chamber_volumes(y, params: PlantParams):
@@ -47,28 +56,92 @@ def dynamics(x, u, params: PlantParams):
     return jnp.stack(dynamics_and_pressure_slopes(x, u, params)[0])
 
 
+def _state_equations(x, u, params: PlantParams, mdot, slope):
+    """The state derivative and pressure slopes from the flows ``mdot`` and slopes ``slope``."""
+    y, v, p1, p2 = x[0], x[1], x[2], x[3]
+    V1, V2 = chamber_volumes(y, params)
+    acc = (piston_force(p1, p2, params) - params.Fv * v) * (1.0 / params.M)  # (2.5)/(2.35)
+    at_low = (y <= 0.0) & (v <= 0.0) & (acc < 0.0)
+    at_high = (y >= params.L) & (v >= 0.0) & (acc > 0.0)
+    stopped = at_low | at_high
+    acc = jnp.where(stopped, 0.0, acc)
+    RT = params.R * params.T
+    g1 = params.gamma / V1
+    g2 = params.gamma / V2
+    dp1 = g1 * (mdot[0] * RT - p1 * params.A1 * v)  # (2.24)/(2.36)
+    dp2 = g2 * (mdot[1] * RT + p2 * params.A2 * v)  # physical sign, cf. (2.37)
+    w1 = g1 * (slope[0] * RT - params.A1 * v)
+    w2 = g2 * (slope[1] * RT + params.A2 * v)
+    return ((v, acc, dp1, dp2), (w1, w2)), (V1, V2, g1, g2, stopped)
+
+
+def _dynamics_and_pressure_slopes(x, u, params: PlantParams):
+    mdot1, mdot2, s1, s2 = mass_flows_and_slopes(x[2], x[3], u, params)
+    return _state_equations(x, u, params, (mdot1, mdot2), (s1, s2))[0]
+
+
+@jax.custom_jvp
 def dynamics_and_pressure_slopes(x, u, params: PlantParams):
     """``([ẏ, ÿ, ṗ1, ṗ2], (w1, w2))``: the state derivative as a tuple, and the slopes
     ``w_i ≈ ∂ṗ_i/∂p_i`` (1/s) that the integrator uses as its W matrix.
 
     ``w_i = γ/V_i (R T s_i ∓ A_i ẏ)`` = ``∂ṗ_i/∂p_i`` exactly, with ``s_i = ∂ṁ_i/∂p_i`` from
     :func:`pneujax.valve.mass_flows_and_slopes`.
+
+    Derivatives: a hand-written rule (:func:`_dynamics_jvp`) gives the exact derivative in
+    ``x`` and ``u`` from the closed-form partials of the valve law
+    (:func:`pneujax.valve.mass_flow_partials`): about 40 operations per call instead of
+    automatic differentiation through the three branches of φ and the nested derivative that
+    gives the slopes. Reverse mode transposes the same rule. Derivatives in the plant
+    parameters fall back to automatic differentiation (only computed when asked for).
     """
+    return _dynamics_and_pressure_slopes(x, u, params)
+
+
+def _dense(t, like):
+    return jnp.zeros_like(like) if isinstance(t, SymbolicZero) else t
+
+
+@partial(dynamics_and_pressure_slopes.defjvp, symbolic_zeros=True)
+def _dynamics_jvp(primals, tangents):
+    x, u, params = primals
+    dx, du, dparams = tangents
     y, v, p1, p2 = x[0], x[1], x[2], x[3]
-    mdot1, mdot2, s1, s2 = mass_flows_and_slopes(p1, p2, u, params)
-    V1, V2 = chamber_volumes(y, params)
-    acc = (piston_force(p1, p2, params) - params.Fv * v) * (1.0 / params.M)  # (2.5)/(2.35)
-    at_low = (y <= 0.0) & (v <= 0.0) & (acc < 0.0)
-    at_high = (y >= params.L) & (v >= 0.0) & (acc > 0.0)
-    acc = jnp.where(at_low | at_high, 0.0, acc)
-    RT = params.R * params.T
-    g1 = params.gamma / V1
-    g2 = params.gamma / V2
-    dp1 = g1 * (mdot1 * RT - p1 * params.A1 * v)  # (2.24)/(2.36)
-    dp2 = g2 * (mdot2 * RT + p2 * params.A2 * v)  # physical sign, cf. (2.37)
-    w1 = g1 * (s1 * RT - params.A1 * v)
-    w2 = g2 * (s2 * RT + params.A2 * v)
-    return (v, acc, dp1, dp2), (w1, w2)
+    # Named so that a rematerialised scan may keep them (pneujax.simulate saves them per sample:
+    # the backward pass then skips re-evaluating the valve law's derivatives).
+    partials = jax.tree_util.tree_map(
+        lambda a: checkpoint_name(a, VALVE_PARTIALS), mass_flow_partials(p1, p2, u, params)
+    )
+    mdot, slope, dmdot_du, dslope_dp, dslope_du = partials
+    out, (V1, V2, g1, g2, stopped) = _state_equations(x, u, params, mdot, slope)
+    (_, acc, f1, f2), (w1, w2) = out
+
+    if isinstance(dx, SymbolicZero):  # x given as one array whose tangent is zero
+        dx = [dx] * 4
+    dy, dv, dp1, dp2 = (_dense(dx[i], x[i]) for i in range(4))
+    du = _dense(du, u)
+    A1, A2, RT = params.A1, params.A2, params.R * params.T
+    # γ/V_i changes with y inside the stroke (chamber_volumes clips y to [0, L]).
+    dy_in = jnp.where((y >= 0.0) & (y <= params.L), dy, 0.0)
+    e1 = -(A1 / V1) * dy_in  # d(γ/V1) / (γ/V1)
+    e2 = (A2 / V2) * dy_in
+    dm1 = slope[0] * dp1 + dmdot_du[0] * du
+    dm2 = slope[1] * dp2 + dmdot_du[1] * du
+    ds1 = dslope_dp[0] * dp1 + dslope_du[0] * du
+    ds2 = dslope_dp[1] * dp2 + dslope_du[1] * du
+    d_acc = jnp.where(stopped, 0.0, (A1 * dp1 - A2 * dp2 - params.Fv * dv) * (1.0 / params.M))
+    d_f1 = e1 * f1 + g1 * (RT * dm1 - A1 * (v * dp1 + p1 * dv))
+    d_f2 = e2 * f2 + g2 * (RT * dm2 + A2 * (v * dp2 + p2 * dv))
+    d_w1 = e1 * w1 + g1 * (RT * ds1 - A1 * dv)
+    d_w2 = e2 * w2 + g2 * (RT * ds2 + A2 * dv)
+    d_out = ((dv, d_acc, d_f1, d_f2), (d_w1, d_w2))
+
+    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+    if not all(is_zero(t) for t in jax.tree_util.tree_leaves(dparams, is_leaf=is_zero)):
+        dparams = jax.tree_util.tree_map(_dense, dparams, params, is_leaf=is_zero)
+        _, d_par = jax.jvp(lambda P: _dynamics_and_pressure_slopes(x, u, P), (params,), (dparams,))
+        d_out = jax.tree_util.tree_map(jnp.add, d_out, d_par)
+    return out, d_out
 
 
 def gamma_bar(x, u, params: PlantParams):

@@ -40,8 +40,11 @@ push further into a stop. Pressures keep evolving at the stop.
 from __future__ import annotations
 
 import math
+from functools import partial
 
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from ._select import clip, maximum, minimum
 from .dynamics import chamber_volumes, dynamics, dynamics_and_pressure_slopes
@@ -62,7 +65,7 @@ def _apply_end_stops(x, params: PlantParams):
     return (y, v, x[2], x[3])
 
 
-def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
+def _limit_plain(x_old, x_new, u, params: PlantParams, h):
     """Keep each chamber pressure from crossing the reservoir it is connected to, beyond what the
     volume change over the step allows.
 
@@ -97,6 +100,78 @@ def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
     return jnp.stack(
         [x_new[0], x_new[1], jnp.where(is_open, lim1, p1), jnp.where(is_open, lim2, p2)]
     )
+
+
+@jax.custom_jvp
+def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
+    """:func:`_limit_plain` with a hand-written derivative rule (:func:`_limit_jvp`).
+
+    The map is piecewise: each output pressure is either the new pressure or its bound. The rule
+    differentiates only the selected piece; automatic differentiation of the ten ``max``/``min``
+    and the ``where`` tree cost seven times the forward evaluation in reverse mode.
+    """
+    return _limit_plain(x_old, x_new, u, params, h)
+
+
+@partial(_limit_reservoir_crossing.defjvp, symbolic_zeros=True)
+def _limit_jvp(primals, tangents):
+    x_old, x_new, u, params, h = primals
+    d_old, d_new, _, dparams, dh = tangents
+    d_old = [_dense(d_old[i], x_old[i]) for i in range(4)]
+    d_new = [_dense(d_new[i], x_new[i]) for i in range(4)]
+    res1, res2, cond = valve_ports(u, params)
+    V1, V2 = chamber_volumes(x_old[0], params)
+    vo, vn = x_old[1], x_new[1]
+    p1o, p2o, p1, p2 = x_old[2], x_old[3], x_new[2], x_new[3]
+    # The branches below mirror _limit_plain (pneujax._select: ties go to the first argument).
+    hi_old = vo >= vn
+    v_hi = jnp.where(hi_old, vo, vn)
+    dv_hi = jnp.where(hi_old, d_old[1], d_new[1])
+    lo_old = vo <= vn
+    v_lo = jnp.where(lo_old, vo, vn)
+    dv_lo = jnp.where(lo_old, d_old[1], d_new[1])
+    m = jnp.where(v_hi >= 0.0, v_hi, 0.0)  # max(v_hi, 0)
+    dm = jnp.where(v_hi >= 0.0, dv_hi, 0.0)
+    n = jnp.where(-v_lo >= 0.0, -v_lo, 0.0)  # max(-v_lo, 0)
+    dn = jnp.where(-v_lo >= 0.0, -dv_lo, 0.0)
+    y_o = x_old[0]
+    dy_in = jnp.where((y_o >= 0.0) & (y_o <= params.L), d_old[0], 0.0)
+    rel_h = 0.0 if isinstance(dh, SymbolicZero) else dh / h
+    is_open = cond > 0.0
+
+    def chamber(p_o, p, dp_o, dp, res, area, volume, dvol_rel, grow, dgrow, shrink, dshrink):
+        above = p_o >= res
+        top_old = p_o >= p
+        pmax = jnp.where(top_old, p_o, p)
+        k = h * params.gamma * area * pmax / volume
+        dk = k * (jnp.where(top_old, dp_o, dp) / pmax - dvol_rel + rel_h)
+        # Above its reservoir the chamber may drop below it only by expanding (rate `grow`),
+        # below it it may rise above it only by being compressed (rate `shrink`).
+        b = jnp.where(above, res - k * grow, res + k * shrink)
+        db = jnp.where(above, -(dk * grow + k * dgrow), dk * shrink + k * dshrink)
+        active = is_open & jnp.where(above, p < b, p > b)
+        return jnp.where(active, b, p), jnp.where(active, db, dp)
+
+    # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
+    P1, dP1 = chamber(
+        p1o, p1, d_old[2], d_new[2], res1, params.A1, V1, params.A1 * dy_in / V1, m, dm, n, dn
+    )
+    P2, dP2 = chamber(
+        p2o, p2, d_old[3], d_new[3], res2, params.A2, V2, -params.A2 * dy_in / V2, n, dn, m, dm
+    )
+    out = jnp.stack([x_new[0], x_new[1], P1, P2])
+    d_out = jnp.stack([d_new[0], d_new[1], dP1, dP2])
+    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+    if not all(is_zero(t) for t in jax.tree_util.tree_leaves(dparams, is_leaf=is_zero)):
+        dparams = jax.tree_util.tree_map(_dense, dparams, params, is_leaf=is_zero)
+        d_out = (
+            d_out + jax.jvp(lambda P: _limit_plain(x_old, x_new, u, P, h), (params,), (dparams,))[1]
+        )
+    return out, d_out
+
+
+def _dense(t, like):
+    return jnp.zeros_like(like) if isinstance(t, SymbolicZero) else t
 
 
 def ros2_step(x, u, params: PlantParams, h):

@@ -19,7 +19,6 @@ no branch that ``jnp.where`` discards can produce a NaN).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from ._select import clip
@@ -78,6 +77,38 @@ def conductance_function(r, b, b_lam):
     return jnp.where(r < b_lam, phi_sub, a + c * s)
 
 
+def conductance_derivatives(r, b, b_lam):
+    """``(φ, φ′, φ″)`` of :func:`conductance_function` in closed form, branch by branch.
+
+    With ``s = 1 − r``, ``β = 1/(1 − b)``, ``q = β (r − b)`` and ``ψ = sqrt(1 − q²)``:
+    ``φ′ = ψ′/s + φ/s`` and ``φ″ = ψ″/s + 2 φ′/s`` with ``ψ′ = −β q/ψ``, ``ψ″ = −β²/ψ³`` on the
+    subsonic branch (``ψ = 1``, ``ψ′ = ψ″ = 0`` when choked); ``φ′ = −c``, ``φ″ = 0`` on the
+    laminar one. The branch tests are those of :func:`conductance_function` (``r <= b`` choked,
+    ``r < b_lam`` subsonic), so these are its derivatives wherever it is differentiable.
+    The simulation's derivative rule (:mod:`pneujax.dynamics`) needs ``φ″``.
+    """
+    a, c = _laminar_coefficients(b, b_lam)
+    beta = 1.0 / (1.0 - b)
+    choked = r <= b
+    laminar = r >= b_lam
+    q = (clip(r, b, b_lam) - b) * beta
+    psi_sub = jnp.sqrt(1.0 - q * q)
+    psi = jnp.where(choked, 1.0, psi_sub)
+    inv_psi = 1.0 / psi_sub
+    dpsi = jnp.where(choked, 0.0, -beta * q * inv_psi)
+    d2psi = jnp.where(choked, 0.0, -(beta * beta) * inv_psi * inv_psi * inv_psi)
+    inv_s = 1.0 / (1.0 - jnp.where(laminar, 0.0, r))  # 1 − r ≥ 1 − b_lam > 0 where used
+    phi_sub = psi * inv_s
+    dphi_sub = (dpsi + phi_sub) * inv_s
+    d2phi_sub = (d2psi + 2.0 * dphi_sub) * inv_s
+    s_lam = 1.0 - clip(r, b_lam, 1.0)
+    return (
+        jnp.where(laminar, a + c * s_lam, phi_sub),
+        jnp.where(laminar, -c, dphi_sub),
+        jnp.where(laminar, 0.0, d2phi_sub),
+    )
+
+
 def orifice_flow(p_from, p_to, conductance, params: PlantParams):
     """Signed mass flow from the port at ``p_from`` to the port at ``p_to``, kg/s, (2.28).
 
@@ -95,16 +126,22 @@ def orifice_rate(p_a, p_b, params: PlantParams):
 
 def _rate_and_slope(p_res, p, params: PlantParams):
     """``φ(r)`` and ``∂φ/∂p`` (1/Pa) for a chamber at ``p`` connected to a port at ``p_res``."""
+    phi, dphi, _ = _rate_derivatives(p_res, p, params)
+    return phi, dphi
+
+
+def _rate_derivatives(p_res, p, params: PlantParams):
+    """``φ``, ``∂φ/∂p`` (1/Pa) and ``∂²φ/∂p²`` (1/Pa²) for a chamber at ``p`` and a port at
+    ``p_res``: ``r = p/p_res`` when the chamber is downstream, else ``r = p_res/p``."""
     forward = p_res >= p  # the chamber is downstream: r = p / p_res
     p_up = jnp.where(forward, p_res, p)
     p_down = jnp.where(forward, p, p_res)
     inv_up = 1.0 / p_up
     r = p_down * inv_up
     dr_dp = jnp.where(forward, inv_up, -r * inv_up)
-    phi, dphi_dr = jax.jvp(
-        lambda q: conductance_function(q, params.b, params.b_lam), (r,), (jnp.ones_like(r),)
-    )
-    return phi, dphi_dr * dr_dp
+    d2r_dp2 = jnp.where(forward, 0.0, 2.0 * r * inv_up * inv_up)
+    phi, dphi_dr, d2phi_dr2 = conductance_derivatives(r, params.b, params.b_lam)
+    return phi, dphi_dr * dr_dp, d2phi_dr2 * dr_dp * dr_dp + dphi_dr * d2r_dp2
 
 
 def valve_ports(u, params: PlantParams):
@@ -144,3 +181,36 @@ def mass_flows_and_slopes(p1, p2, u, params: PlantParams):
     phi2, dphi2 = _rate_and_slope(res2, p2, params)
     d1, d2 = res1 - p1, res2 - p2
     return k * phi1 * d1, k * phi2 * d2, k * (dphi1 * d1 - phi1), k * (dphi2 * d2 - phi2)
+
+
+def mass_flow_partials(p1, p2, u, params: PlantParams):
+    """:func:`mass_flows_and_slopes` and the partial derivatives of its outputs, per chamber.
+
+    Returns ``(mdot, slope, dmdot_du, dslope_dp, dslope_du)``, each a pair (chamber 1, chamber
+    2): ``ṁ_i`` (kg/s), ``s_i = ∂ṁ_i/∂p_i`` (kg/(s·Pa)), ``∂ṁ_i/∂u`` (kg/(s·V)),
+    ``∂s_i/∂p_i`` (kg/(s·Pa²)) and ``∂s_i/∂u`` (kg/(s·Pa·V)). ``ṁ_i`` does not depend on the
+    other chamber's pressure; the reservoir pressures are piecewise constant in ``u``. From
+    ``ṁ = k φ d`` with ``k = C(u) ρ0``, ``d = p_res − p``: ``∂s/∂p = k (φ_pp d − 2 φ_p)``,
+    ``∂ṁ/∂u = k_u φ d`` and ``∂s/∂u = k_u (φ_p d − φ)``, with ``k_u = ± ρ0 c_valve`` (the
+    sign of ``u``, + at 0 like the derivative of ``jnp.abs``) inside ±u_max and 0 outside (the
+    command saturates).
+    """
+    res1, res2, cond = valve_ports(u, params)
+    u_c = clip(u, -params.u_max, params.u_max)
+    inside = (u >= -params.u_max) & (u <= params.u_max)
+    k = cond * params.rho0
+    k_u = jnp.where(inside, params.rho0 * params.c_valve * jnp.where(u_c >= 0.0, 1.0, -1.0), 0.0)
+    out = []
+    for res, p in ((res1, p1), (res2, p2)):
+        phi, phi_p, phi_pp = _rate_derivatives(res, p, params)
+        d = res - p
+        out.append(
+            (
+                k * phi * d,
+                k * (phi_p * d - phi),
+                k_u * phi * d,
+                k * (phi_pp * d - 2.0 * phi_p),
+                k_u * (phi_p * d - phi),
+            )
+        )
+    return tuple(zip(*out, strict=True))

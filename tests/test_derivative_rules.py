@@ -1,0 +1,233 @@
+"""The hand-written derivative rules of the plant agree with automatic differentiation of the
+plain formulas and with finite differences.
+
+``dynamics_and_pressure_slopes`` and the reservoir limiter carry custom JVP rules (reverse mode
+transposes them); the valve law has closed-form φ′, φ″. Each is checked against ``jax.jvp`` /
+``jax.vjp`` of the undecorated implementation, over random states that visit every branch (both
+valve directions, choked / subsonic / laminar ratios, u = 0 and saturated, both end stops, active
+and inactive bounds), and the closed forms also against central differences in float64.
+"""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pneujax import PlantParams
+from pneujax.integrator import _limit_plain, _limit_reservoir_crossing, ros2_step
+from pneujax.valve import (
+    conductance_derivatives,
+    conductance_function,
+    mass_flow_partials,
+    mass_flows_and_slopes,
+)
+
+dyn = importlib.import_module("pneujax.dynamics")
+P = PlantParams()
+
+
+def _rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / (np.max(np.abs(b)) + 1e-300))
+
+
+def _states(n=3000, seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 6)
+    y = P.L * jax.random.uniform(k[0], (n,))
+    y = y.at[:20].set(0.0).at[20:40].set(P.L).at[40:50].set(-1e-4).at[50:60].set(P.L + 1e-4)
+    v = 0.3 * jax.random.normal(k[1], (n,))
+    v = v.at[:10].set(-0.1).at[20:30].set(0.1)  # pushing into the stops
+    p1 = 1.0e5 + 2.1e5 * jax.random.uniform(k[2], (n,))
+    p2 = 1.0e5 + 2.1e5 * jax.random.uniform(k[3], (n,))
+    p1 = p1.at[60:80].set(P.ps).at[80:100].set(P.patm)  # exactly at a reservoir (r = 1)
+    u = 12.0 * jax.random.uniform(k[4], (n,)) - 6.0
+    u = u.at[100:120].set(0.0).at[120:130].set(P.u_max).at[130:140].set(-P.u_max)
+    return (y, v, p1, p2), u, k[5]
+
+
+def _tangents(key, n):
+    t = jax.random.normal(key, (5, n))
+    scale = jnp.asarray([1e-3, 1e-2, 1e3, 1e3, 1.0])[:, None]
+    t = t * scale
+    return (t[0], t[1], t[2], t[3]), t[4]
+
+
+def test_phi_closed_form_derivatives_match_finite_differences():
+    # Interior points of each branch (central differences need both sides in the same branch).
+    r = np.concatenate(
+        [np.linspace(0.01, P.b - 0.01, 50), np.linspace(P.b + 0.005, P.b_lam - 1e-4, 200)]
+        + [np.linspace(P.b_lam + 1e-5, 1.0 - 1e-5, 20)]
+    )
+    h = 1e-7
+    phi, d1, d2 = (np.asarray(a) for a in conductance_derivatives(jnp.asarray(r), P.b, P.b_lam))
+
+    def f(x):
+        return np.asarray(conductance_function(jnp.asarray(x), P.b, P.b_lam))
+
+    np.testing.assert_allclose(phi, f(r), rtol=1e-14)
+    fd1 = (f(r + h) - f(r - h)) / (2 * h)
+    np.testing.assert_allclose(d1, fd1, rtol=1e-6, atol=1e-6)
+    g1 = (
+        np.asarray(conductance_derivatives(jnp.asarray(r + h), P.b, P.b_lam)[1])
+        - np.asarray(conductance_derivatives(jnp.asarray(r - h), P.b, P.b_lam)[1])
+    ) / (2 * h)
+    np.testing.assert_allclose(d2, g1, rtol=1e-5, atol=1e-5)
+
+
+def test_phi_closed_form_derivatives_match_autodiff_incl_branch_points():
+    r = jnp.concatenate([jnp.linspace(0.0, 1.0, 4001), jnp.asarray([P.b, P.b_lam, 1.0])])
+
+    def f(x):
+        return conductance_function(x, P.b, P.b_lam)
+
+    _, d1, d2 = conductance_derivatives(r, P.b, P.b_lam)
+    assert _rel(d1, jax.vmap(jax.grad(f))(r)) < 1e-13
+    assert _rel(d2, jax.vmap(jax.grad(jax.grad(f)))(r)) < 1e-13
+
+
+def test_mass_flow_partials_match_autodiff():
+    (_, _, p1, p2), u, _ = _states()
+    mdot, slope, dm_du, ds_dp, ds_du = mass_flow_partials(p1, p2, u, P)
+    flows = jax.vmap(lambda a, b, c: jnp.stack(mass_flows_and_slopes(a, b, c, P)))
+    jac = jax.vmap(
+        jax.jacfwd(lambda a, b, c: jnp.stack(mass_flows_and_slopes(a, b, c, P)), (0, 1, 2))
+    )
+    values = flows(p1, p2, u)
+    d_p1, d_p2, d_u = jac(p1, p2, u)
+    for i in range(2):
+        assert _rel(mdot[i], values[:, i]) < 1e-14
+        assert _rel(slope[i], values[:, 2 + i]) < 1e-14
+        assert _rel(dm_du[i], d_u[:, i]) < 1e-13
+        assert _rel(ds_du[i], d_u[:, 2 + i]) < 1e-13
+        assert _rel(ds_dp[i], (d_p1, d_p2)[i][:, 2 + i]) < 1e-13
+    assert float(jnp.max(jnp.abs(d_p2[:, 0]))) == 0.0  # ṁ1 does not depend on p2
+
+
+@pytest.mark.parametrize("x_as_array", [False, True])
+def test_dynamics_rule_matches_autodiff_forward_and_reverse(x_as_array):
+    x, u, key = _states()
+    dx, du = _tangents(key, u.shape[0])
+    if x_as_array:
+        x, dx = jnp.stack(x), jnp.stack(dx)
+
+    def rule(x, u):
+        return dyn.dynamics_and_pressure_slopes(x, u, P)
+
+    def plain(x, u):
+        return dyn._dynamics_and_pressure_slopes(x, u, P)
+
+    out_a, tan_a = jax.jvp(rule, (x, u), (dx, du))
+    out_b, tan_b = jax.jvp(plain, (x, u), (dx, du))
+    for a, b in zip(
+        jax.tree_util.tree_leaves((out_a, tan_a)), jax.tree_util.tree_leaves((out_b, tan_b))
+    ):
+        assert _rel(a, b) < 1e-13
+    ya, vjp_a = jax.vjp(rule, x, u)
+    _, vjp_b = jax.vjp(plain, x, u)
+    keys = jax.random.split(jax.random.PRNGKey(7), 6)
+    ct = jax.tree_util.tree_unflatten(
+        jax.tree_util.tree_structure(ya),
+        [jax.random.normal(k, a.shape) for k, a in zip(keys, jax.tree_util.tree_leaves(ya))],
+    )
+    for a, b in zip(jax.tree_util.tree_leaves(vjp_a(ct)), jax.tree_util.tree_leaves(vjp_b(ct))):
+        assert _rel(a, b) < 1e-13
+
+
+def test_dynamics_rule_plant_parameter_derivative_falls_back_to_autodiff():
+    x, u, _ = _states(500)
+    dP = jax.tree_util.tree_map(lambda a: 1e-3 * a, P)
+    a = jax.jvp(lambda Q: dyn.dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
+    b = jax.jvp(lambda Q: dyn._dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
+    for c, d in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert _rel(c, d) < 1e-13
+    # and against a central difference in one parameter (independent of both)
+    g = jax.grad(lambda m: jnp.sum(dyn.dynamics_and_pressure_slopes(x, u, P.replace(M=m))[0][1]))
+    h = 1e-6 * P.M
+    fd = (
+        jnp.sum(dyn._dynamics_and_pressure_slopes(x, u, P.replace(M=P.M + h))[0][1])
+        - jnp.sum(dyn._dynamics_and_pressure_slopes(x, u, P.replace(M=P.M - h))[0][1])
+    ) / (2 * h)
+    assert abs(float(g(P.M)) - float(fd)) <= 1e-6 * abs(float(fd))
+
+
+def _limiter_inputs(n=20000, seed=1):
+    k = jax.random.split(jax.random.PRNGKey(seed), 12)
+    yo = P.L * jax.random.uniform(k[0], (n,))
+    yo = yo.at[:10].set(0.0).at[10:20].set(P.L)
+    vo = 0.3 * jax.random.normal(k[1], (n,))
+    vn = vo + 0.05 * jax.random.normal(k[2], (n,))
+    # Pressures within a few kPa of the reservoirs, so that the bounds are often active.
+    res1 = jnp.where(jax.random.uniform(k[3], (n,)) < 0.5, P.ps, P.patm)
+    res2 = jnp.where(jax.random.uniform(k[4], (n,)) < 0.5, P.ps, P.patm)
+    p1o, p1 = (res1 + 2e3 * jax.random.normal(kk, (n,)) for kk in k[5:7])
+    p2o, p2 = (res2 + 2e3 * jax.random.normal(kk, (n,)) for kk in k[7:9])
+    u = 12.0 * jax.random.uniform(k[9], (n,)) - 6.0
+    u = u.at[30:40].set(0.0)
+    t = jax.random.normal(k[10], (9, n)) * jnp.asarray([1e-3, 1e-2, 1e3, 1e3] * 2 + [1.0])[:, None]
+    return (yo, vo, p1o, p2o), (yo + 1e-4, vn, p1, p2), u, (tuple(t[:4]), tuple(t[4:8]), t[8])
+
+
+def test_limiter_rule_matches_autodiff_with_active_bounds():
+    xo, xn, u, (to, tn, tu) = _limiter_inputs()
+    h = 7.5e-4
+
+    def rule(a, b, c):
+        return _limit_reservoir_crossing(a, b, c, P, h)
+
+    def plain(a, b, c):
+        return _limit_plain(a, b, c, P, h)
+
+    out_a, tan_a = jax.jvp(rule, (xo, xn, u), (to, tn, tu))
+    out_b, tan_b = jax.jvp(plain, (xo, xn, u), (to, tn, tu))
+    active = (out_b[2] != xn[2]) | (out_b[3] != xn[3])
+    assert 0.1 < float(jnp.mean(active)) < 0.9  # the test visits both pieces
+    assert float(jnp.max(jnp.abs(out_a - out_b))) == 0.0
+    assert _rel(tan_a, tan_b) < 1e-13
+    ya, vjp_a = jax.vjp(rule, xo, xn, u)
+    _, vjp_b = jax.vjp(plain, xo, xn, u)
+    ct = jax.random.normal(jax.random.PRNGKey(5), ya.shape)
+    for a, b in zip(jax.tree_util.tree_leaves(vjp_a(ct)), jax.tree_util.tree_leaves(vjp_b(ct))):
+        assert float(jnp.max(jnp.abs(a - b))) <= 1e-13 * (float(jnp.max(jnp.abs(b))) + 1e-300)
+
+
+def test_limiter_rule_step_size_and_parameter_derivatives():
+    xo, xn, u, _ = _limiter_inputs(2000, seed=3)
+    h = 7.5e-4
+    a = jax.jvp(lambda s: _limit_reservoir_crossing(xo, xn, u, P, s), (h,), (1.0,))[1]
+    b = jax.jvp(lambda s: _limit_plain(xo, xn, u, P, s), (h,), (1.0,))[1]
+    assert _rel(a, b) < 1e-13
+    dP = jax.tree_util.tree_map(lambda q: 1e-3 * q, P)
+    a = jax.jvp(lambda Q: _limit_reservoir_crossing(xo, xn, u, Q, h), (P,), (dP,))[1]
+    b = jax.jvp(lambda Q: _limit_plain(xo, xn, u, Q, h), (P,), (dP,))[1]
+    assert _rel(a, b) < 1e-13
+
+
+def test_ros2_step_gradient_matches_central_differences():
+    # End to end through both rules: d(step)/d(p1, u) against central differences.
+    x, u, _ = _states(340, seed=4)
+    # Only the random samples (the first 140 sit exactly on kinks: stops, p = p_res, u = 0 or
+    # u_max, where a central difference straddles two branches), kept off the stops.
+    x = (jnp.clip(x[0][140:], 0.01, P.L - 0.01), x[1][140:], x[2][140:], x[3][140:])
+    u = u[140:]
+    h = 7.5e-4
+
+    def out(p1, uu):
+        return jnp.stack(ros2_step((x[0], x[1], p1, x[3]), uu, P, h))
+
+    jp = jax.jacfwd(lambda a: out(a, u), 0)
+    ju = jax.jacfwd(lambda b: out(x[2], b), 0)
+    dp_ad = jnp.diagonal(jp(x[2]), axis1=1, axis2=2)
+    du_ad = jnp.diagonal(ju(u), axis1=1, axis2=2)
+    ep, eu = 1.0, 1e-5
+    dp_fd = (out(x[2] + ep, u) - out(x[2] - ep, u)) / (2 * ep)
+    du_fd = (out(x[2], u + eu) - out(x[2], u - eu)) / (2 * eu)
+    # Error relative to each output row's scale: >= 99 % of the samples agree to 1e-6 (one may
+    # straddle a branch of the valve law).
+    for ad, fd in ((dp_ad, dp_fd), (du_ad, du_fd)):
+        scale = jnp.max(jnp.abs(fd), axis=1, keepdims=True)
+        # 1e-9: the rounding floor of the difference quotient for the position row, whose exact
+        # derivative in u is 0 over one step (u reaches y through ÿ only at the next step).
+        ok = jnp.abs(ad - fd) <= 1e-6 * scale + 1e-9
+        assert float(jnp.min(jnp.mean(ok, axis=1))) >= 0.99

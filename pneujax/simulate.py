@@ -24,9 +24,9 @@ concrete numbers and are done by :func:`simulate`; structure checks (gains type,
 by all three.
 
 Failure handling: if the plant state, the controller state or ``u`` becomes NaN/inf at some
-sample, the run is flagged (``status = STATUS_NONFINITE``), its state is frozen at the last finite
-value (traces stay finite after that sample) and its RMSE is NaN. A bad member never stops a
-vmapped batch.
+sample, the run is flagged (``status = STATUS_NONFINITE``) and its RMSE is NaN; in
+:func:`rollout` / :func:`simulate` its state is also frozen at the last finite value, so its traces
+stay finite after that sample. A bad member never stops a vmapped batch.
 
 ``pneujax.simulate`` is the function :func:`simulate`; the module's other functions are also
 reachable as its attributes (``pneujax.simulate.rollout``, ``pneujax.simulate.tracking_rmse``,
@@ -44,7 +44,7 @@ import numpy as np
 
 from ._pytree import concrete_values
 from .controllers import Controller, get_controller
-from .dynamics import piston_force
+from .dynamics import VALVE_PARTIALS, piston_force
 from .integrator import advance_tuple, check_method
 from .open_loop import TS, rest_state
 from .params import PlantParams
@@ -149,9 +149,16 @@ def _loop(
         x_new = advance_tuple(x, u, params, dt, substeps, method)
         e = x[0] - ref_k[0]
         now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
-        x_next = tuple(jnp.where(now_bad, a, b) for a, b in zip(x, x_new, strict=True))
-        cs_next = jax.tree_util.tree_map(lambda a, b: jnp.where(now_bad, a, b), cs, cs_new)
-        sq = sq + jnp.where(bad, zero, e * e)
+        if record:
+            # Freeze a failed run at its last finite state, so that its traces stay finite.
+            x_next = tuple(jnp.where(now_bad, a, b) for a, b in zip(x, x_new, strict=True))
+            cs_next = jax.tree_util.tree_map(lambda a, b: jnp.where(now_bad, a, b), cs, cs_new)
+            sq = sq + jnp.where(bad, zero, e * e)
+        else:
+            # RMSE only: the flag is enough (the RMSE of a flagged run is NaN). Not freezing saves
+            # a fifth of the reverse-mode cost; vmapped members stay independent either way.
+            x_next, cs_next = x_new, cs_new
+            sq = sq + e * e
         out = (jnp.stack(x), u, y_hat) if record else None
         return (x_next, cs_next, sq, now_bad), out
 
@@ -162,7 +169,10 @@ def _loop(
     if checkpoint:
         # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
         # it XLA can fuse the recomputation with the backward pass (PID grad/fwd 12x -> 10x).
-        body = jax.checkpoint(body, prevent_cse=False)
+        # The policy keeps the valve-law partials of each sample (10 arrays) instead of
+        # recomputing them: -10 % on the PID gradient.
+        policy = jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
+        body = jax.checkpoint(body, prevent_cse=False, policy=policy)
     (_, _, sq, bad), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
     n = ref_samples.shape[0]
     rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))

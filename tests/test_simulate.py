@@ -132,6 +132,26 @@ def test_nonfinite_member_is_flagged_not_fatal():
     assert float(res.rmse[0]) == pytest.approx(float(one.rmse), rel=1e-12)
 
 
+def test_nonfinite_member_of_tracking_rmse_is_nan_and_leaves_the_others_exact():
+    # tracking_rmse does not freeze a failed run (only rollout does, for its traces): the run's
+    # RMSE is NaN, the others' values and gradients are those of their own runs.
+    samples, y0 = reference_arrays("yd1", DT, 0.3)
+    good = as_f64(pj.thesis_gains("pid", "yd1"))
+    gains = jax.tree.map(lambda a: jnp.stack([a, a]), good)
+    gains = gains._replace(kp=jnp.asarray([65.0, jnp.nan]))
+
+    def batch(kp):
+        g = gains._replace(kp=kp)
+        return jax.vmap(lambda g: tracking_rmse("pid", g, samples, y0, P))(g)
+
+    r, vjp = jax.vjp(batch, gains.kp)
+    (g,) = vjp(jnp.ones(2))
+    assert np.isfinite(float(r[0])) and np.isnan(float(r[1]))
+    one = lambda kp: tracking_rmse("pid", good._replace(kp=kp), samples, y0, P)  # noqa: E731
+    assert float(r[0]) == pytest.approx(float(one(good.kp)), rel=1e-12)
+    assert float(g[0]) == pytest.approx(float(jax.grad(one)(good.kp)), rel=1e-10)
+
+
 CD_CASES = {"pid": ("yd1", 0.0), "smc": ("yd3", 0.2), "npid": ("yd6", 0.2)}
 
 

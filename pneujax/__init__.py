@@ -11,8 +11,15 @@ float64; enable it once at the start of your program::
 
 (or set the environment variable ``JAX_ENABLE_X64=1``). The ``pneujax`` command does this in its
 ``main``.
+
+Speed on CPU: importing pneujax adds one XLA option to ``XLA_FLAGS`` (before JAX's backend
+starts) that compiles each simulation loop into a single kernel, 4-6× faster on CPU; set
+``PNEUJAX_NO_XLA_FLAGS=1`` to opt out. See :mod:`pneujax._xla`.
 """
 
+# First import: pneujax._xla sets the XLA option when it is imported, before anything can start
+# JAX's backend.
+from ._xla import compiled_cpu_loops, enable_compiled_cpu_loops
 from .controllers import (
     CONTROLLERS,
     THESIS_RMSE_MM,
@@ -63,7 +70,9 @@ __all__ = [
     "appendix_a_signal",
     "b_coefficient",
     "chamber_volumes",
+    "compiled_cpu_loops",
     "dynamics",
+    "enable_compiled_cpu_loops",
     "evaluate_grid",
     "flow_function",
     "gamma_bar",

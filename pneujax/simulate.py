@@ -17,11 +17,13 @@ parameters, and differentiable in the gains (and the plant parameters):
 * :func:`tracking_rmse` — only the RMSE, accumulated in the scan carry (no traces stored): the cheap
   objective for tuners and grids.
 
-Gradients: the scan body is wrapped in ``jax.checkpoint`` (only the carry is stored per sample,
-the rest is recomputed in the backward pass); on CPU that makes ``jax.grad`` of the RMSE cost
-≈ 6–10 forward passes instead of 35–55. Value checks (``smoothing ≥ 0``, ``dt > 0``) need
-concrete numbers and are done by :func:`simulate`; structure checks (gains type, shapes, names)
-by all three.
+Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and the
+valve-law partials are stored, the rest is recomputed in the backward pass), and the plant's
+state equations and reservoir limiter have hand-written derivative rules. On CPU (with the XLA
+option of :mod:`pneujax._xla`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9 forward runs at
+1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and costs ~10.
+Value checks (``smoothing ≥ 0``, ``dt > 0``) need concrete numbers and are done by
+:func:`simulate`; structure checks (gains type, shapes, names) by all three.
 
 Failure handling: if the plant state, the controller state or ``u`` becomes NaN/inf at some
 sample, the run is flagged (``status = STATUS_NONFINITE``) and its RMSE is NaN; in
@@ -164,11 +166,11 @@ def _loop(
 
     xs = (ref_samples, meas_noise)
     carry0 = (x0, cs0, zero, jnp.zeros((), bool))
-    # Rematerialise each sample in reverse mode: only the carry is stored per sample. Without it,
-    # jax.grad through the scan costs 35-55 forward passes on CPU; with it about 6-10.
+    # Rematerialise each sample in reverse mode: storing every residual of the body costs ~10
+    # forward runs on CPU (memory traffic), recomputing them ~4 (benchmarks/gradient_cost.py).
     if checkpoint:
         # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
-        # it XLA can fuse the recomputation with the backward pass (PID grad/fwd 12x -> 10x).
+        # it XLA can fuse the recomputation with the backward pass.
         # The policy keeps the valve-law partials of each sample (10 arrays) instead of
         # recomputing them: -10 % on the PID gradient.
         policy = jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)

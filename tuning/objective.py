@@ -12,14 +12,13 @@ of member losses with respect to all gain sets is each member's own gradient.
 
 Gradient methods (``grad_method``):
 
-* ``"reverse"``: reverse mode through the scan with the scan body rematerialised
-  (``jax.checkpoint``), so the backward pass stores one carry per sample instead of the ≈ 500
-  intermediate arrays of the body (they were what made a naive ``jax.grad`` cost 20–40× a forward
-  run on CPU).
+* ``"reverse"`` (default): reverse mode through the scan with the scan body rematerialised
+  (``jax.checkpoint``), so the backward pass stores one carry per sample instead of the
+  intermediate arrays of the body. 3.8× (PID, SMC) and 2.7× (NPID) one forward run on the
+  6-trajectory, 20 s problem (benchmarks/gradient_cost.py).
 * ``"forward"``: forward-mode sensitivities, one tangent per tuned gain, all carried in the same
-  scan as the values (``jax.jacfwd`` per simulation): no stored residuals at all. Cheapest when
-  there are few gains and few simulations (the loop is then dominated by per-step overhead, which
-  the extra tangent lanes share).
+  scan as the values (``jax.jacfwd`` per simulation): no stored residuals at all. 3.5× for the
+  PID (3 gains), but 7.9× for the SMC and 9.5× for the NPID (10 gains).
 """
 
 from __future__ import annotations

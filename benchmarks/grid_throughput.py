@@ -24,9 +24,11 @@ of a 100,000-point PID grid × 6 trajectories × 20 s run (takes tens of minutes
 Run: ``python benchmarks/grid_throughput.py [--points 1024] [--duration 2] [--repeats 3]``
 and once ``python benchmarks/grid_throughput.py --big``.
 
-Measured on a 2-core Xeon (AVX-512, 2.6 GHz) shared with other jobs, so ±40 % between runs:
-JAX float64 5.2–8.5 M steps/s on 1 device, 9.2–18 M on 2 CPU devices, float32 12–14 M on 1
-device; numpy 2.0–2.8 M steps/s; JAX/numpy 3.4–7.9× with 2 devices; numpy = JAX to 2e-15.
+Measured on a 2-core Xeon (AVX-512, 2.6 GHz), ±30 % between runs: JAX float64 9.5–9.8 M
+steps/s on 1 device, 19–20 M on 2 CPU devices, float32 20–24 M on 1 device; numpy 1.7–2.3 M
+steps/s; JAX/numpy 8–12× with 2 devices; numpy = JAX to 2e-15 (after the where-based max/min
+of pneujax._select; before: 5.2–8.5 M and 9.2–18 M). The XLA option of pneujax._xla makes no
+difference here (the batch is large enough that kernel dispatch is negligible).
 numpy is not slow here: vectorised over 6,144 simulations it spends 0.5–0.7 ns per element and
 array op, so 50× numpy (≈ 100–130 M steps/s) would be 2–3× the cores' vector peak at XLA's
 ≈ 1,800 elementwise ops per control step. ``--big``: 100,000 points × 6 × 20 s on 2 devices in

@@ -6,7 +6,7 @@ forward and ~250 in reverse mode, and that dispatch, not arithmetic, was most of
 XLA has a pass that compiles a whole while loop into a single kernel when the loop touches less
 than ``xla_cpu_small_while_loop_byte_threshold`` bytes (1 kB by default). Raising the threshold
 makes every simulation loop eligible (measured on 2 CPU cores, 6 trajectories × 20 s: a forward
-run 4.4× and a value-and-gradient evaluation 6× faster, identical results;
+run 4.4–6.1× and a value-and-gradient evaluation 8.5–14× faster, identical results;
 ``benchmarks/gradient_cost.py --compare-xla``).
 
 :func:`enable_compiled_cpu_loops` adds the option to ``XLA_FLAGS`` at ``import pneujax`` unless

@@ -15,8 +15,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
-from jax.custom_derivatives import SymbolicZero
 
+from ._ad import dense, fallback_tangent, is_zero
 from ._select import clip
 from .params import PlantParams
 from .valve import mass_flow_partials, mass_flows, mass_flows_and_slopes
@@ -98,10 +98,6 @@ def dynamics_and_pressure_slopes(x, u, params: PlantParams):
     return _dynamics_and_pressure_slopes(x, u, params)
 
 
-def _dense(t, like):
-    return jnp.zeros_like(like) if isinstance(t, SymbolicZero) else t
-
-
 @partial(dynamics_and_pressure_slopes.defjvp, symbolic_zeros=True)
 def _dynamics_jvp(primals, tangents):
     x, u, params = primals
@@ -116,10 +112,10 @@ def _dynamics_jvp(primals, tangents):
     out, (V1, V2, g1, g2, stopped) = _state_equations(x, u, params, mdot, slope)
     (_, acc, f1, f2), (w1, w2) = out
 
-    if isinstance(dx, SymbolicZero):  # x given as one array whose tangent is zero
+    if is_zero(dx):  # x given as one array whose tangent is zero
         dx = [dx] * 4
-    dy, dv, dp1, dp2 = (_dense(dx[i], x[i]) for i in range(4))
-    du = _dense(du, u)
+    dy, dv, dp1, dp2 = (dense(dx[i], x[i]) for i in range(4))
+    du = dense(du, u)
     A1, A2, RT = params.A1, params.A2, params.R * params.T
     # γ/V_i changes with y inside the stroke (chamber_volumes clips y to [0, L]).
     dy_in = jnp.where((y >= 0.0) & (y <= params.L), dy, 0.0)
@@ -136,10 +132,8 @@ def _dynamics_jvp(primals, tangents):
     d_w2 = e2 * w2 + g2 * (RT * ds2 + A2 * dv)
     d_out = ((dv, d_acc, d_f1, d_f2), (d_w1, d_w2))
 
-    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
-    if not all(is_zero(t) for t in jax.tree_util.tree_leaves(dparams, is_leaf=is_zero)):
-        dparams = jax.tree_util.tree_map(_dense, dparams, params, is_leaf=is_zero)
-        _, d_par = jax.jvp(lambda P: _dynamics_and_pressure_slopes(x, u, P), (params,), (dparams,))
+    d_par = fallback_tangent(lambda P: _dynamics_and_pressure_slopes(x, u, P), params, dparams)
+    if d_par is not None:
         d_out = jax.tree_util.tree_map(jnp.add, d_out, d_par)
     return out, d_out
 

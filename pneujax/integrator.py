@@ -44,8 +44,8 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jax.custom_derivatives import SymbolicZero
 
+from ._ad import dense, fallback_tangent, is_zero
 from ._select import clip, maximum, minimum
 from .dynamics import chamber_volumes, dynamics, dynamics_and_pressure_slopes
 from .params import PlantParams
@@ -117,8 +117,8 @@ def _limit_reservoir_crossing(x_old, x_new, u, params: PlantParams, h):
 def _limit_jvp(primals, tangents):
     x_old, x_new, u, params, h = primals
     d_old, d_new, _, dparams, dh = tangents
-    d_old = [_dense(d_old[i], x_old[i]) for i in range(4)]
-    d_new = [_dense(d_new[i], x_new[i]) for i in range(4)]
+    d_old = [dense(d_old[i], x_old[i]) for i in range(4)]
+    d_new = [dense(d_new[i], x_new[i]) for i in range(4)]
     res1, res2, cond = valve_ports(u, params)
     V1, V2 = chamber_volumes(x_old[0], params)
     vo, vn = x_old[1], x_new[1]
@@ -136,7 +136,7 @@ def _limit_jvp(primals, tangents):
     dn = jnp.where(-v_lo >= 0.0, -dv_lo, 0.0)
     y_o = x_old[0]
     dy_in = jnp.where((y_o >= 0.0) & (y_o <= params.L), d_old[0], 0.0)
-    rel_h = 0.0 if isinstance(dh, SymbolicZero) else dh / h
+    rel_h = 0.0 if is_zero(dh) else dh / h
     is_open = cond > 0.0
 
     def chamber(p_o, p, dp_o, dp, res, area, volume, dvol_rel, grow, dgrow, shrink, dshrink):
@@ -161,17 +161,8 @@ def _limit_jvp(primals, tangents):
     )
     out = jnp.stack([x_new[0], x_new[1], P1, P2])
     d_out = jnp.stack([d_new[0], d_new[1], dP1, dP2])
-    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
-    if not all(is_zero(t) for t in jax.tree_util.tree_leaves(dparams, is_leaf=is_zero)):
-        dparams = jax.tree_util.tree_map(_dense, dparams, params, is_leaf=is_zero)
-        d_out = (
-            d_out + jax.jvp(lambda P: _limit_plain(x_old, x_new, u, P, h), (params,), (dparams,))[1]
-        )
-    return out, d_out
-
-
-def _dense(t, like):
-    return jnp.zeros_like(like) if isinstance(t, SymbolicZero) else t
+    d_par = fallback_tangent(lambda P: _limit_plain(x_old, x_new, u, P, h), params, dparams)
+    return out, (d_out if d_par is None else d_out + d_par)
 
 
 def ros2_step(x, u, params: PlantParams, h):

@@ -6,7 +6,11 @@ best-of-N wall time and its ratio to the forward evaluation. All methods of a co
 timed **interleaved** (one call of each per round, best of the rounds), so that a slow spell of
 the machine hits them all alike:
 
-* ``forward-only``: ``tracking_rmse`` alone (the reference, ratio 1);
+* ``forward-only``: ``tracking_rmse`` alone (the reference, ratio 1). Caveat, measured: XLA
+  fuses the controller into the inlined plant step and recomputes it there; with the plant behind
+  a real loop boundary (a ``fori_loop`` with a traced trip count, which reverse mode cannot
+  differentiate) the forward run takes 5.0 / 5.3 / 7.6 ms instead of 5.8 / 5.7 / 17.5 ms (PID /
+  SMC / NPID, 1 substep), so against that faster forward the ratios would be ~4.3 / 4.1 / 5.9;
 * ``reverse-ckpt``: ``jax.value_and_grad`` through the rematerialised scan (the tuner's
   ``grad_method="reverse"``);
 * ``reverse-naive``: the same through the plain scan (every residual stored);

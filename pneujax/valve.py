@@ -70,11 +70,7 @@ def conductance_function(r, b, b_lam):
     ``C ρ0 φ`` is also the exact *secant* slope ``−∂ṁ/∂p`` between the chamber and the reservoir.
     The integrator uses that slope (:mod:`pneujax.integrator`).
     """
-    a, c = _laminar_coefficients(b, b_lam)
-    r_sub = jnp.where(r < b_lam, r, 0.0)  # the divisor 1 − r_sub stays ≥ 1 − b_lam > 0
-    phi_sub = jnp.where(r <= b, 1.0, _psi_subsonic(r, b, b_lam)) / (1.0 - r_sub)
-    s = 1.0 - clip(r, b_lam, 1.0)
-    return jnp.where(r < b_lam, phi_sub, a + c * s)
+    return conductance_derivatives(r, b, b_lam)[0]
 
 
 def conductance_derivatives(r, b, b_lam):
@@ -83,9 +79,9 @@ def conductance_derivatives(r, b, b_lam):
     With ``s = 1 − r``, ``β = 1/(1 − b)``, ``q = β (r − b)`` and ``ψ = sqrt(1 − q²)``:
     ``φ′ = ψ′/s + φ/s`` and ``φ″ = ψ″/s + 2 φ′/s`` with ``ψ′ = −β q/ψ``, ``ψ″ = −β²/ψ³`` on the
     subsonic branch (``ψ = 1``, ``ψ′ = ψ″ = 0`` when choked); ``φ′ = −c``, ``φ″ = 0`` on the
-    laminar one. The branch tests are those of :func:`conductance_function` (``r <= b`` choked,
-    ``r < b_lam`` subsonic), so these are its derivatives wherever it is differentiable.
-    The simulation's derivative rule (:mod:`pneujax.dynamics`) needs ``φ″``.
+    laminar one (``r <= b`` choked, ``r < b_lam`` subsonic, as in :func:`flow_function`). ``φ``
+    is :func:`conductance_function` (which returns this first output); the simulation's derivative
+    rule (:mod:`pneujax.dynamics`) needs ``φ″``.
     """
     a, c = _laminar_coefficients(b, b_lam)
     beta = 1.0 / (1.0 - b)
@@ -121,13 +117,7 @@ def orifice_flow(p_from, p_to, conductance, params: PlantParams):
 
 def orifice_rate(p_a, p_b, params: PlantParams):
     """``φ(p_lo / p_hi)`` of two port pressures (symmetric in its arguments), dimensionless."""
-    return _rate_and_slope(p_a, p_b, params)[0]
-
-
-def _rate_and_slope(p_res, p, params: PlantParams):
-    """``φ(r)`` and ``∂φ/∂p`` (1/Pa) for a chamber at ``p`` connected to a port at ``p_res``."""
-    phi, dphi, _ = _rate_derivatives(p_res, p, params)
-    return phi, dphi
+    return _rate_derivatives(p_a, p_b, params)[0]
 
 
 def _rate_derivatives(p_res, p, params: PlantParams):
@@ -175,12 +165,8 @@ def mass_flows_and_slopes(p1, p2, u, params: PlantParams):
     """Flows into the chambers (kg/s) and their slopes ``∂ṁ_i/∂p_i`` (kg/(s·Pa), ≤ 0 in
     practice), from ``ṁ_i = C ρ0 φ(r_i) (p_res,i − p_i)``: the tangent, computed from
     ``φ`` and ``φ'`` only (cheaper than a JVP of the whole state equation)."""
-    res1, res2, cond = valve_ports(u, params)
-    k = cond * params.rho0
-    phi1, dphi1 = _rate_and_slope(res1, p1, params)
-    phi2, dphi2 = _rate_and_slope(res2, p2, params)
-    d1, d2 = res1 - p1, res2 - p2
-    return k * phi1 * d1, k * phi2 * d2, k * (dphi1 * d1 - phi1), k * (dphi2 * d2 - phi2)
+    (mdot1, mdot2), (s1, s2), *_ = mass_flow_partials(p1, p2, u, params)
+    return mdot1, mdot2, s1, s2
 
 
 def mass_flow_partials(p1, p2, u, params: PlantParams):

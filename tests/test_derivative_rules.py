@@ -20,6 +20,7 @@ from pneujax.integrator import _limit_plain, _limit_reservoir_crossing, ros2_ste
 from pneujax.valve import (
     conductance_derivatives,
     conductance_function,
+    flow_function,
     mass_flow_partials,
     mass_flows_and_slopes,
 )
@@ -66,7 +67,10 @@ def test_phi_closed_form_derivatives_match_finite_differences():
     def f(x):
         return np.asarray(conductance_function(jnp.asarray(x), P.b, P.b_lam))
 
-    np.testing.assert_allclose(phi, f(r), rtol=1e-14)
+    # φ = ψ/(1 − r) with ψ from flow_function (tested against the textbook in test_valve.py).
+    np.testing.assert_allclose(
+        phi, np.asarray(flow_function(jnp.asarray(r), P.b, P.b_lam)) / (1 - r), rtol=1e-14
+    )
     fd1 = (f(r + h) - f(r - h)) / (2 * h)
     np.testing.assert_allclose(d1, fd1, rtol=1e-6, atol=1e-6)
     g1 = (

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -65,6 +66,59 @@ def _apply_end_stops(x, params: PlantParams):
     return (y, v, x[2], x[3])
 
 
+class _Bound(NamedTuple):
+    """One chamber's pressure bound in the reservoir limiter, and what it was selected from."""
+
+    above: jax.Array  # the chamber started at or above its reservoir: b is a lower bound
+    top_old: jax.Array  # the old pressure is the larger of the two (pmax = p_old)
+    pmax: jax.Array  # max(p_old, p_new), Pa
+    k: jax.Array  # h γ A pmax / V, Pa/(m/s)
+    b: jax.Array  # the bound, Pa
+    active: jax.Array  # the valve is open and the new pressure crosses the bound
+
+
+class _LimiterPieces(NamedTuple):
+    hi_old: jax.Array  # v_hi = max(v_old, v_new) is v_old
+    lo_old: jax.Array  # v_lo = min(v_old, v_new) is v_old
+    grow: jax.Array  # max(v_hi, 0), m/s: expansion rate of chamber 1
+    grow_on: jax.Array
+    shrink: jax.Array  # max(-v_lo, 0), m/s: expansion rate of chamber 2
+    shrink_on: jax.Array
+    V1: jax.Array
+    V2: jax.Array
+    ch1: _Bound
+    ch2: _Bound
+
+
+def _chamber_bound(p_o, p, res, area, volume, expand, compress, is_open, params, h) -> _Bound:
+    # Above its reservoir the chamber may drop below it only by expanding, below it it may rise
+    # above it only by being compressed. Ties go to the first argument (pneujax._select).
+    above = p_o >= res
+    top_old = p_o >= p
+    pmax = jnp.where(top_old, p_o, p)
+    k = h * params.gamma * area * pmax / volume
+    b = jnp.where(above, res - k * expand, res + k * compress)
+    active = is_open & jnp.where(above, p < b, p > b)
+    return _Bound(above, top_old, pmax, k, b, active)
+
+
+def _limiter_pieces(x_old, x_new, u, params: PlantParams, h) -> _LimiterPieces:
+    """Everything the limiter selects on: shared by its value (:func:`_limit_plain`) and its
+    derivative rule (:func:`_limit_jvp`)."""
+    res1, res2, cond = valve_ports(u, params)
+    V1, V2 = chamber_volumes(x_old[0], params)
+    vo, vn = x_old[1], x_new[1]
+    hi_old, lo_old = vo >= vn, vo <= vn
+    v_hi, v_lo = jnp.where(hi_old, vo, vn), jnp.where(lo_old, vo, vn)
+    grow_on, shrink_on = v_hi >= 0.0, -v_lo >= 0.0
+    grow, shrink = jnp.where(grow_on, v_hi, 0.0), jnp.where(shrink_on, -v_lo, 0.0)
+    is_open = cond > 0.0
+    # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
+    ch1 = _chamber_bound(x_old[2], x_new[2], res1, params.A1, V1, grow, shrink, is_open, params, h)
+    ch2 = _chamber_bound(x_old[3], x_new[3], res2, params.A2, V2, shrink, grow, is_open, params, h)
+    return _LimiterPieces(hi_old, lo_old, grow, grow_on, shrink, shrink_on, V1, V2, ch1, ch2)
+
+
 def _limit_plain(x_old, x_new, u, params: PlantParams, h):
     """Keep each chamber pressure from crossing the reservoir it is connected to, beyond what the
     volume change over the step allows.
@@ -76,29 +130,14 @@ def _limit_plain(x_old, x_new, u, params: PlantParams, h):
     ``p_res ∓ h·(rate of the volume term across p_res)``, with the fastest piston speed of the
     step. Inactive when the valve is closed or the step does not cross the reservoir pressure.
     """
-    res1, res2, cond = valve_ports(u, params)
-    V1, V2 = chamber_volumes(x_old[0], params)
-    v_hi = maximum(x_old[1], x_new[1])
-    v_lo = minimum(x_old[1], x_new[1])
-    p1o, p2o, p1, p2 = x_old[2], x_old[3], x_new[2], x_new[3]
-    pmax1 = maximum(p1o, p1)
-    pmax2 = maximum(p2o, p2)
-    k1 = h * params.gamma * params.A1 * pmax1 / V1
-    k2 = h * params.gamma * params.A2 * pmax2 / V2
-    # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
-    lim1 = jnp.where(
-        p1o >= res1,
-        maximum(p1, res1 - k1 * maximum(v_hi, 0.0)),
-        minimum(p1, res1 + k1 * maximum(-v_lo, 0.0)),
-    )
-    lim2 = jnp.where(
-        p2o >= res2,
-        maximum(p2, res2 - k2 * maximum(-v_lo, 0.0)),
-        minimum(p2, res2 + k2 * maximum(v_hi, 0.0)),
-    )
-    is_open = cond > 0.0
+    q = _limiter_pieces(x_old, x_new, u, params, h)
     return jnp.stack(
-        [x_new[0], x_new[1], jnp.where(is_open, lim1, p1), jnp.where(is_open, lim2, p2)]
+        [
+            x_new[0],
+            x_new[1],
+            jnp.where(q.ch1.active, q.ch1.b, x_new[2]),
+            jnp.where(q.ch2.active, q.ch2.b, x_new[3]),
+        ]
     )
 
 
@@ -119,45 +158,41 @@ def _limit_jvp(primals, tangents):
     d_old, d_new, _, dparams, dh = tangents
     d_old = [dense(d_old[i], x_old[i]) for i in range(4)]
     d_new = [dense(d_new[i], x_new[i]) for i in range(4)]
-    res1, res2, cond = valve_ports(u, params)
-    V1, V2 = chamber_volumes(x_old[0], params)
-    vo, vn = x_old[1], x_new[1]
-    p1o, p2o, p1, p2 = x_old[2], x_old[3], x_new[2], x_new[3]
-    # The branches below mirror _limit_plain (pneujax._select: ties go to the first argument).
-    hi_old = vo >= vn
-    v_hi = jnp.where(hi_old, vo, vn)
-    dv_hi = jnp.where(hi_old, d_old[1], d_new[1])
-    lo_old = vo <= vn
-    v_lo = jnp.where(lo_old, vo, vn)
-    dv_lo = jnp.where(lo_old, d_old[1], d_new[1])
-    m = jnp.where(v_hi >= 0.0, v_hi, 0.0)  # max(v_hi, 0)
-    dm = jnp.where(v_hi >= 0.0, dv_hi, 0.0)
-    n = jnp.where(-v_lo >= 0.0, -v_lo, 0.0)  # max(-v_lo, 0)
-    dn = jnp.where(-v_lo >= 0.0, -dv_lo, 0.0)
+    q = _limiter_pieces(x_old, x_new, u, params, h)
+    dv_hi = jnp.where(q.hi_old, d_old[1], d_new[1])
+    dv_lo = jnp.where(q.lo_old, d_old[1], d_new[1])
+    d_grow = jnp.where(q.grow_on, dv_hi, 0.0)
+    d_shrink = jnp.where(q.shrink_on, -dv_lo, 0.0)
     y_o = x_old[0]
     dy_in = jnp.where((y_o >= 0.0) & (y_o <= params.L), d_old[0], 0.0)
     rel_h = 0.0 if is_zero(dh) else dh / h
-    is_open = cond > 0.0
 
-    def chamber(p_o, p, dp_o, dp, res, area, volume, dvol_rel, grow, dgrow, shrink, dshrink):
-        above = p_o >= res
-        top_old = p_o >= p
-        pmax = jnp.where(top_old, p_o, p)
-        k = h * params.gamma * area * pmax / volume
-        dk = k * (jnp.where(top_old, dp_o, dp) / pmax - dvol_rel + rel_h)
-        # Above its reservoir the chamber may drop below it only by expanding (rate `grow`),
-        # below it it may rise above it only by being compressed (rate `shrink`).
-        b = jnp.where(above, res - k * grow, res + k * shrink)
-        db = jnp.where(above, -(dk * grow + k * dgrow), dk * shrink + k * dshrink)
-        active = is_open & jnp.where(above, p < b, p > b)
-        return jnp.where(active, b, p), jnp.where(active, db, dp)
+    def d_pressure(c: _Bound, p, dp_o, dp, dvol_rel, expand, d_expand, compress, d_compress):
+        dk = c.k * (jnp.where(c.top_old, dp_o, dp) / c.pmax - dvol_rel + rel_h)
+        db = jnp.where(c.above, -(dk * expand + c.k * d_expand), dk * compress + c.k * d_compress)
+        return jnp.where(c.active, c.b, p), jnp.where(c.active, db, dp)
 
-    # Chamber 1 expands for ẏ > 0, chamber 2 for ẏ < 0.
-    P1, dP1 = chamber(
-        p1o, p1, d_old[2], d_new[2], res1, params.A1, V1, params.A1 * dy_in / V1, m, dm, n, dn
+    P1, dP1 = d_pressure(
+        q.ch1,
+        x_new[2],
+        d_old[2],
+        d_new[2],
+        params.A1 * dy_in / q.V1,
+        q.grow,
+        d_grow,
+        q.shrink,
+        d_shrink,
     )
-    P2, dP2 = chamber(
-        p2o, p2, d_old[3], d_new[3], res2, params.A2, V2, -params.A2 * dy_in / V2, n, dn, m, dm
+    P2, dP2 = d_pressure(
+        q.ch2,
+        x_new[3],
+        d_old[3],
+        d_new[3],
+        -params.A2 * dy_in / q.V2,
+        q.shrink,
+        d_shrink,
+        q.grow,
+        d_grow,
     )
     out = jnp.stack([x_new[0], x_new[1], P1, P2])
     d_out = jnp.stack([d_new[0], d_new[1], dP1, dP2])

@@ -3,6 +3,8 @@ is left alone."""
 
 import os
 
+import pytest
+
 from pneujax import _xla
 
 OPT = f"{_xla.SMALL_LOOP_OPTION}={_xla.DEFAULT_THRESHOLD}"
@@ -27,12 +29,11 @@ def test_option_is_merged_into_existing_backend_extra_options():
 
 
 def test_is_active_in_this_test_session():
-    # conftest imports jax but runs nothing before pneujax is imported, so the option is set
-    # (unless the user opted out or set it themselves).
+    # conftest imports jax but runs nothing before pneujax is imported, so the option is set.
     if os.environ.get(_xla.OPT_OUT_ENV):
-        assert not _xla.compiled_cpu_loops() or _xla.SMALL_LOOP_OPTION in os.environ["XLA_FLAGS"]
-    else:
-        assert _xla.compiled_cpu_loops()
+        pytest.skip(f"{_xla.OPT_OUT_ENV} is set")
+    assert f"{_xla.SMALL_LOOP_OPTION}=" in os.environ.get("XLA_FLAGS", "")
+    assert _xla.compiled_cpu_loops()
 
 
 def test_left_alone_when_opted_out_already_set_or_backend_running(monkeypatch):

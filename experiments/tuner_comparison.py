@@ -39,7 +39,16 @@ jax.config.update("jax_enable_x64", True)
 
 from tuning import autotune, make_space, preset  # noqa: E402
 from tuning.objective import Problem, make_layout  # noqa: E402
-from tuning.robust import DEFAULT_ENSEMBLE, draw_ensemble, nominal_plant  # noqa: E402
+from tuning.robust import (  # noqa: E402
+    DEFAULT_ENSEMBLE,
+    HELDOUT_SEED_OFFSET,
+    draw_ensemble,
+    heldout_table,
+    nominal_plant,
+)
+
+HELDOUT_SIZE = 32
+"""Plants in the held-out ensemble of the robust comparison (fresh draws)."""
 
 METHODS = ("default", "gradient", "cmaes", "hybrid", "random")
 
@@ -55,8 +64,9 @@ def _curve_from_history(res):
     return pts
 
 
-def _final_loss(res, cfg):
-    """Exact per-trajectory loss of the returned gains (the report's numbers)."""
+def _cell_losses(res, cfg):
+    """Exact loss of the returned gains on each trajectory (the report's numbers, 2 substeps):
+    ``RMSE/RMSE_thesis + w · Δu/Δu_thesis``; with ``w = 0`` it is the RMSE ratio itself."""
     w = cfg.chatter_weight
     vals = []
     for t in res.trajectories:
@@ -64,11 +74,11 @@ def _final_loss(res, cfg):
         if w > 0:
             loss += w * res.chatter_per_trajectory[t] / max(res.chatter_thesis[t], 1e-3)
         vals.append(loss)
-    return float(np.mean(vals))
+    return np.array(vals)
 
 
 def random_search(controller, trajectories, cfg, budget, seed, ensemble, duration):
-    """Random log-uniform search in the box for ``budget`` seconds; ``(curve, final loss)``."""
+    """Random log-uniform search in the box for ``budget`` seconds; ``(curve, cell losses)``."""
     t0 = time.perf_counter()
     n_per = 8
     space = make_space(controller, trajectories, cfg.band)
@@ -93,24 +103,77 @@ def random_search(controller, trajectories, cfg, budget, seed, ensemble, duratio
         for j in range(len(trajectories)):
             best[j] = min(best[j], loss[p.layout.per_trajectory_members(j)].min())
         curve.append((time.perf_counter() - t0, float(np.mean(best))))
-    return curve, float(np.mean(best))
+    return curve, best.copy()
 
 
-def run_one(method, controller, trajectories, budget, seed, robust, duration):
+def run_one(method, controller, trajectories, budget, seed, robust, duration, chatter=None):
+    """One timed run: ``(curve, cell losses (T,), per-trajectory gains or None)``."""
     cfg = preset(controller)
+    if chatter is not None:
+        cfg.chatter_weight = chatter
     ensemble = None
     if robust:
         cfg.ensemble = DEFAULT_ENSEMBLE
         ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, nominal=nominal_plant())
     if method == "random":
-        return random_search(controller, trajectories, cfg, budget, seed, ensemble, duration)
+        curve, cells = random_search(
+            controller, trajectories, cfg, budget, seed, ensemble, duration
+        )
+        return curve, cells, None
     kw = dict(mode="per_trajectory", config=cfg, seed=seed, time_budget=budget, duration=duration)
     if method != "default":
         kw["method"] = method
     if method in ("cmaes", "hybrid"):  # the budget decides when CMA-ES stops
         kw["cma_generations"] = 10_000
     res = autotune(controller, trajectories, **kw)
-    return _curve_from_history(res), _final_loss(res, cfg)
+    return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory
+
+
+def _geomean(x) -> float:
+    return float(np.exp(np.mean(np.log(np.asarray(x, float)))))
+
+
+def _heldout_p90(controller, gains, trajectories, duration):
+    """p90 RMSE (m) of per-trajectory ``gains`` on a held-out ensemble (fresh draws)."""
+    cfg = preset(controller)
+    held = draw_ensemble(
+        HELDOUT_SIZE, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, nominal=nominal_plant()
+    )
+    rows = heldout_table(controller, {"x": gains}, trajectories, held, duration=duration)
+    return np.array([r["p90"] for r in rows])
+
+
+def cell_table(cells: dict, controllers, objective, methods, trajectories, label) -> list:
+    """Print the per-cell ratio of each method's median (over seeds) to CMA-ES's and the issue's
+    summary (geometric means, worst cell). ``cells[(c, objective, m)]`` is ``(seeds, T)``."""
+    print(f"\n{label}: median over seeds of each method / CMA-ES's, per cell")
+    print("| controller | method | " + " | ".join(trajectories) + " | geomean | max |")
+    print("|---|---|" + "---:|" * (len(trajectories) + 2))
+    summary = []
+    for m in methods:
+        if m == "cmaes":
+            continue
+        all_r = []
+        for c in controllers:
+            key, ref = (c, objective, m), (c, objective, "cmaes")
+            if key not in cells or ref not in cells:
+                continue
+            r = np.median(cells[key], axis=0) / np.median(cells[ref], axis=0)
+            all_r.extend(r)
+            print(
+                f"| {c} | {m} | "
+                + " | ".join(f"{x:.3f}" for x in r)
+                + f" | {_geomean(r):.3f} | {r.max():.3f} |"
+            )
+            summary.append((m, c, _geomean(r), float(r.max())))
+        if all_r:
+            print(
+                f"{m}: geomean over {len(all_r)} cells {_geomean(all_r):.3f} (target <= 0.9), "
+                f"worst controller geomean "
+                f"{max(g for mm, _, g, _ in summary if mm == m):.3f} (target <= 1.0), "
+                f"worst cell {max(all_r):.3f} (target <= 1.1)"
+            )
+    return summary
 
 
 def main(argv=None) -> None:
@@ -122,28 +185,50 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=None, help="run length, s (20)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--no-robust", action="store_true", help="nominal objective only")
+    ap.add_argument("--robust-only", action="store_true", help="robust objective only")
+    ap.add_argument(
+        "--chatter-weight",
+        default="0",
+        help="chatter weight of every method's loss: a number, or 'preset' for each "
+        "controller's default (0: the plain RMSE ratio, issue 11's comparison)",
+    )
     ap.add_argument("--out", default="results/tuner_comparison")
     args = ap.parse_args(argv)
+    chatter = None if args.chatter_weight == "preset" else float(args.chatter_weight)
     cache = tempfile.mkdtemp(prefix="pneujax-jax-cache-")
     jax.config.update("jax_compilation_cache_dir", cache)
     trajs = args.trajectories.split(",")
     methods = args.methods.split(",")
-    objectives = ["nominal"] + ([] if args.no_robust else ["robust"])
+    ctrls = args.controllers.split(",")
+    objectives = [] if args.robust_only else ["nominal"]
+    objectives += [] if args.no_robust else ["robust"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, curves = [], {}
-    for c in args.controllers.split(","):
+    rows, curves, cells, p90 = [], {}, {}, {}
+    print(
+        f"budget {args.budget:g} s per run, {args.seeds} seeds, chatter weight "
+        f"{args.chatter_weight}, per-trajectory mode",
+        flush=True,
+    )
+    for c in ctrls:
         for obj in objectives:
+            robust = obj == "robust"
             for m in methods:  # warm-up: fills the compilation cache
-                run_one(m, c, trajs, min(args.budget, 2.0), 10_000, obj == "robust", args.duration)
+                run_one(m, c, trajs, min(args.budget, 2.0), 10_000, robust, args.duration, chatter)
             for m in methods:
-                finals = []
+                per_seed, per_seed_p90 = [], []
                 for s in range(args.seeds):
-                    curve, final = run_one(
-                        m, c, trajs, args.budget, s, obj == "robust", args.duration
+                    curve, cell, gains = run_one(
+                        m, c, trajs, args.budget, s, robust, args.duration, chatter
                     )
-                    finals.append(final)
+                    per_seed.append(cell)
                     curves[(c, obj, m, s)] = curve
+                    if robust and gains is not None:
+                        per_seed_p90.append(_heldout_p90(c, gains, trajs, args.duration))
+                cells[(c, obj, m)] = np.array(per_seed)
+                if per_seed_p90:
+                    p90[(c, obj, m)] = np.array(per_seed_p90)
+                finals = np.array(per_seed).mean(axis=1)
                 rows.append(
                     {
                         "controller": c,
@@ -152,6 +237,7 @@ def main(argv=None) -> None:
                         "median": float(np.median(finals)),
                         "min": float(np.min(finals)),
                         "max": float(np.max(finals)),
+                        **{f"{t}_median": float(v) for t, v in zip(trajs, np.median(per_seed, 0))},
                     }
                 )
                 print(
@@ -171,16 +257,24 @@ def main(argv=None) -> None:
             f"| {r['controller']} | {r['objective']} | {r['method']} | {r['median']:.4f} | "
             f"{r['min']:.4f} | {r['max']:.4f} | {r['median'] / ref:.3f} |"
         )
+    for obj in objectives:
+        cell_table(cells, ctrls, obj, methods, trajs, f"{obj} objective, training loss")
+    if p90:
+        cell_table(p90, ctrls, "robust", methods, trajs, "robust objective, held-out p90 RMSE")
     with open(out / "tuner_comparison.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    np.savez(
+        out / "tuner_comparison_cells.npz",
+        **{"|".join(k): v for k, v in cells.items()},
+        **{"p90|" + "|".join(k): v for k, v in p90.items()},
+    )
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ctrls = args.controllers.split(",")
     fig, axes = plt.subplots(
         len(objectives), len(ctrls), figsize=(4 * len(ctrls), 3 * len(objectives)), squeeze=False
     )
@@ -207,7 +301,7 @@ def main(argv=None) -> None:
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "tuner_comparison.png", dpi=120)
-    print(f"wrote {out}/tuner_comparison.png and .csv")
+    print(f"wrote {out}/tuner_comparison.png, .csv and _cells.npz")
 
 
 if __name__ == "__main__":

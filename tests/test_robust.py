@@ -31,15 +31,26 @@ def test_latin_hypercube_uses_every_stratum_once_per_column():
 
 def test_ensemble_draws_only_existing_fields_within_their_ranges():
     e = draw_ensemble(6, seed=0)
-    assert set(e.factors) == {f for f in DEFAULT_RANGES if f in PlantParams._field_names}
+    assert set(e.factors) == {f for f in DEFAULT_RANGES if f in PlantParams._field_names} | {"Fs"}
+    np.testing.assert_array_equal(e.factors["Fs"], e.factors["Fc"])  # Fs follows Fc
     for f, fac in e.factors.items():
-        lo, hi = DEFAULT_RANGES[f]
+        lo, hi = DEFAULT_RANGES["Fc" if f == "Fs" else f]
         assert np.all((fac >= lo) & (fac <= hi)), f
         np.testing.assert_allclose(
             np.asarray(getattr(e.params, f)), getattr(nominal_plant(), f) * fac
         )
     again = draw_ensemble(6, seed=0)
     np.testing.assert_array_equal(again.factors["M"], e.factors["M"])  # common random numbers
+
+
+def test_large_ensemble_keeps_static_above_coulomb_friction():
+    # 32 draws put some Coulomb factors above Fs/Fc of the test bed (1.49): a Coulomb level above
+    # the breakaway force is not a plant (PlantParams refuses it), so Fs follows Fc.
+    nom = nominal_plant()
+    assert 1.5 * nom.Fc > nom.Fs  # the draw below would cross Fs if Fs stayed put
+    e = draw_ensemble(32, seed=1_000_003)
+    assert e.factors["Fc"].max() * nom.Fc > nom.Fs
+    assert np.all(np.asarray(e.params.Fs) >= np.asarray(e.params.Fc))
 
 
 def test_risk_measures():

@@ -56,12 +56,19 @@ DEFAULT_RANGES = {
 
 * ``M``: moved mass ±30 % (payload).
 * ``Fv``: viscous friction a third to 1.5× (seals wear in and warm up; the issue's probe).
-* ``Fc``: Coulomb friction ±50 % (extended plant only).
+* ``Fc``: Coulomb friction ±50 % (extended plant only); the static friction ``Fs`` follows with the
+  same factor (:data:`COUPLED`) unless the set gives ``Fs`` a range of its own.
 * ``c_valve``: valve conductance ±20 % (unit-to-unit spread of proportional valves).
 * ``valve_wn``: spool bandwidth ±30 % (extended plant only).
 * ``V10``, ``V20``: dead volumes 0.5–2× (tubing length between valve and cylinder).
 * ``ps``: supply pressure ±10 % (regulator setting and droop).
 """
+
+COUPLED = {"Fs": "Fc"}
+"""``{field: leader}``: a field without a range of its own that is scaled by its leader's factor.
+The static friction follows the Coulomb friction, so that a draw keeps the bench's Stribeck ratio
+``Fs/Fc`` (and ``Fs >= Fc``, which :class:`PlantParams` requires) instead of putting a Coulomb
+level above the breakaway force."""
 
 RISKS = ("mean", "cvar", "worst")
 DEFAULT_RISK = "cvar"
@@ -172,6 +179,10 @@ def draw_ensemble(
     for k, f in enumerate(fields):
         lo, hi = ranges[f]
         factors[f] = lo * (hi / lo) ** u[:, k]
+    for f, leader in COUPLED.items():
+        if f not in factors and leader in factors and f in PlantParams._field_names:
+            factors[f] = factors[leader]
+    fields = sorted(factors)
     values = {f: float(getattr(nominal, f)) * factors[f] for f in fields}
     params = nominal.replace(**{f: jnp.asarray(v) for f, v in values.items()})
     params = _shard(params, fields, n)

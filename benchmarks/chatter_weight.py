@@ -17,6 +17,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import pneujax  # noqa: E402
+
+pneujax.enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one CPU kernel
+
 from tuning import autotune, preset  # noqa: E402
 
 

@@ -516,6 +516,9 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from pneujax import enable_compiled_cpu_loops
+
+    enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one CPU kernel
     import pneujax as pj
 
     out = pathlib.Path(args.out)

@@ -37,6 +37,10 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+import pneujax  # noqa: E402
+
+pneujax.enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one CPU kernel
+
 from tuning import autotune, make_space, preset  # noqa: E402
 from tuning.objective import Problem, make_layout  # noqa: E402
 from tuning.robust import (  # noqa: E402

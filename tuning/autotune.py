@@ -459,12 +459,21 @@ def autotune(
             temperature=config.risk_temperature,
         )
 
+    # The problem whose final exact evaluation (at the report's substeps) the result comes
+    # from. With a time budget it is compiled and timed first, and the search stops when only
+    # that much time is left: ``reserve`` is an estimate (2x one report run + 0.1 s, which also
+    # covers the last step's exact evaluation), not a bound.
+    one = make_problem(1) if config.method in ("cmaes", "hybrid") else None
+    problem = one if config.method == "cmaes" else make_problem(config.n_starts)
+    reserve = 0.0
+    if deadline is not None:
+        probe = initial_theta(problem, config.seed, config.start_spread)
+        reserve = 2.0 * problem.time_report(probe, config.report_substeps) + 0.1
     cma_best = None
     if config.method in ("cmaes", "hybrid"):
-        cma_deadline = deadline
+        cma_deadline = None if deadline is None else deadline - reserve
         if deadline is not None and config.method == "hybrid":
             cma_deadline = t_call + config.hybrid_fraction * config.time_budget
-        one = make_problem(1)
         cma_best = _cma_phase(one, make_problem, config, cma_deadline, callback, t_call)
         if config.method == "cmaes":
             state = TuneState(
@@ -477,11 +486,9 @@ def autotune(
             )
             return _result(one, state, time.perf_counter() - t_call, config.report_substeps)
 
-    problem = make_problem(config.n_starts)
     layout = problem.layout
     tx = make_optimizer(config)
     update = make_update(problem, tx)
-    t_first = time.perf_counter()
     if resume is None:
         theta0 = initial_theta(problem, config.seed, config.start_spread)
         if cma_best is not None:  # hybrid: CMA-ES's best is start 1 (start 0 if only one)
@@ -504,9 +511,6 @@ def autotune(
                 f"cannot resume: saved state has shape {state.carry.theta.shape}, this problem "
                 f"needs {(layout.n_members, len(space.fields))}"
             )
-    # Time the final exact evaluation is estimated to need (an exact evaluation with its
-    # compilation, at the report's finer substeps): the loop stops when only that is left.
-    reserve = 2.0 * (time.perf_counter() - t_first)
     # A hybrid's history starts with its CMA-ES generations; its steps are numbered after them.
     step_offset = 0 if cma_best is None else len(cma_best[3])
 
@@ -514,9 +518,11 @@ def autotune(
     carry = jax.tree_util.tree_map(jnp.asarray, state.carry)
     reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at > 0 else -1
     try:
+        t_step = 0.0  # duration of the last step (the first one includes its compilation)
         for step in range(state.step, config.steps):
-            if deadline is not None and time.perf_counter() + reserve >= deadline:
+            if deadline is not None and time.perf_counter() + t_step + reserve >= deadline:
                 break
+            t_start = time.perf_counter()
             eps = config.smoothing_at(step)
             restarts = []
             if step == reseed_step:
@@ -549,6 +555,7 @@ def autotune(
                 callback(record)
             if on_state is not None and (state.step % config.eval_every == 0):
                 on_state(state)
+            t_step = time.perf_counter() - t_start
         # The final gains have not been evaluated yet.
         final = np.asarray(carry.theta)
         _best_update(state, np.asarray(problem.exact_loss(final)), final)
@@ -607,11 +614,7 @@ def _cma_phase(one: Problem, make_problem, config: TuneConfig, deadline, callbac
         deadline,
         record,
     )
-    # The thesis' gains (the centre) stay candidates.
-    start_loss = np.asarray(one.exact_loss(center))
-    better = start_loss < best_loss
-    best_theta = np.where(better[:, None], center, best_theta)
-    best_loss = np.where(better, start_loss, best_loss)
+    # The thesis' gains (the centre) stay candidates: :func:`_result` compares with them.
     return best_theta, best_loss, gens, history
 
 

@@ -50,7 +50,8 @@ def run_cmaes(
         generations: Maximum number of generations.
         sigma0: Initial step size, log-gain units.
         seed: Seed (CMA-ES member ``m`` uses ``seed + m``).
-        deadline: ``time.perf_counter()`` value after which no new generation starts.
+        deadline: ``time.perf_counter()`` value by which the last generation should end: no
+            generation starts that would end after it at the last generation's pace.
         callback: ``callback(generation, best_loss (M,))`` after each generation.
 
     Returns:
@@ -77,8 +78,8 @@ def run_cmaes(
     best_loss = np.full(n_m, np.inf)
     theta = np.zeros((lay.n_members, center.shape[1]))
     done = evals = 0
-    t_gen = 0.0  # duration of the first generation (with compilation): the reserve for the
-    # caller's final evaluation, which compiles and runs once more
+    t_gen = 0.0  # duration of the last generation (the first one includes its compilation):
+    # no generation starts that would end after the deadline
     for gen in range(generations):
         if deadline is not None and time.perf_counter() + t_gen >= deadline:
             break
@@ -95,8 +96,7 @@ def run_cmaes(
             if lm[i] < best_loss[m]:
                 best_loss[m], best_theta[m] = lm[i], cands[m][i]
         done, evals = gen + 1, evals + theta.shape[0]
-        if gen == 0:
-            t_gen = time.perf_counter() - t_start
+        t_gen = time.perf_counter() - t_start
         if callback is not None:
             callback(gen + 1, best_loss)
     return best_theta, best_loss, done, evals

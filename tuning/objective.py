@@ -24,6 +24,7 @@ Gradient methods (``grad_method``):
 from __future__ import annotations
 
 import dataclasses
+import time
 from functools import partial
 
 import jax
@@ -185,6 +186,7 @@ class Problem:
             check_risk(risk_measure, alpha, temperature)
         self.ensemble = ensemble
         self._risk = partial(risk, measure=risk_measure, alpha=alpha, temperature=temperature)
+        self._report_fns = {}
         refs, y0 = stack_references(self.trajectories, dt, duration)
         self.refs, self.y0 = refs, y0
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
@@ -239,19 +241,44 @@ class Problem:
         """Exact RMSE (m) and chatter Δu_RMS (V) of every simulation at ``substeps`` (the
         accuracy results are reported at, which may be finer than the tuning's), and of the
         thesis' gains: ``(rmse (S,), du (S,), rmse_thesis (T,), du_thesis (T,))``."""
-        tuned = self._batch(
-            self.gains_for_sims(theta),
-            self.refs[self._sim_traj],
-            self.y0[self._sim_traj],
-            substeps,
-        )
-        thesis = self._batch(self.base, self.refs, self.y0, substeps)
-        return tuple(np.asarray(x) for x in (*tuned, *thesis))
+        return tuple(np.asarray(x) for x in self._report_fn(substeps)(jnp.asarray(theta)))
+
+    def time_report(self, theta, substeps: int) -> float:
+        """Compile :meth:`report_metrics` at ``substeps`` (once per problem) and return the wall
+        seconds of one run of it, compilation excluded: what a time-budgeted tuner must keep
+        for its final evaluation."""
+        fn = self._report_fn(substeps)
+        theta = jnp.asarray(theta)
+        jax.block_until_ready(fn(theta))  # compiles (or reads the compilation cache)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(theta))
+        return time.perf_counter() - t0
+
+    def _report_fn(self, substeps: int):
+        """The jitted ``theta -> (rmse, du, rmse_thesis, du_thesis)`` at ``substeps`` (one
+        compilation per substep count and problem)."""
+        if substeps not in self._report_fns:
+
+            def report(theta):
+                tuned = self._batch_raw(
+                    self.gains_for_sims(theta),
+                    self.refs[self._sim_traj],
+                    self.y0[self._sim_traj],
+                    substeps,
+                )
+                thesis = self._batch_raw(self.base, self.refs, self.y0, substeps)
+                return (*tuned, *thesis)
+
+            self._report_fns[substeps] = jax.jit(report)
+        return self._report_fns[substeps]
 
     def _batch(self, gains, refs, y0, substeps: int):
         """Exact ``(RMSE (B,), Δu_RMS (B,))`` of a batch (on the ensemble: its risk / mean)."""
+        return jax.jit(partial(self._batch_raw, substeps=substeps))(gains, refs, y0)
+
+    def _batch_raw(self, gains, refs, y0, substeps: int):
         one = partial(self._one, smoothing=0.0, substeps=substeps, chatter=True)
-        return jax.jit(jax.vmap(one))(gains, refs, y0)
+        return jax.vmap(one)(gains, refs, y0)
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:

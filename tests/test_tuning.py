@@ -114,25 +114,25 @@ def test_jitted_update_does_not_recompile(pid_problem):
     update = make_update(pid_problem, tx)
     theta = jnp.asarray(np.vstack([pid_problem.thesis_theta(), pid_problem.thesis_theta().mean(0)]))
     carry, _ = update(init_carry(tx, theta), jnp.asarray(0.1))
-    n = update._cache_size()
+    n = update.jitted._cache_size()
     carry, info = update(carry, jnp.asarray(0.0))  # new smoothing
     jax.block_until_ready(carry)
-    assert update._cache_size() == n == 1
+    assert update.jitted._cache_size() == n == 1
 
 
 def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     p = pid_problem
     theta = jnp.asarray(np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]))
     good_theta = theta - 0.05
-    real = p.value_and_grad
+    real = p.value_and_grad_with
 
-    def poisoned(th, s):  # member 1's loss and gradient become NaN
-        loss, g, r = real(th, s)
+    def poisoned(th, s, data):  # member 1's loss and gradient become NaN
+        loss, g, r = real(th, s, data)
         return loss.at[1].set(jnp.nan), g.at[1].set(jnp.nan), r
 
     p_nan = object.__new__(Problem)
     p_nan.__dict__.update(p.__dict__)
-    p_nan.value_and_grad = poisoned
+    p_nan.value_and_grad_with = poisoned
     tx = make_optimizer(TuneConfig(learning_rate=0.1))
     update = make_update(p_nan, tx)
     carry = init_carry(tx, theta)
@@ -283,3 +283,19 @@ def test_cmaes_and_hybrid_methods_and_time_budget():
         autotune("pid", TRAJS, method="annealing")
     with pytest.raises(ValueError, match="time_budget"):
         autotune("pid", TRAJS, time_budget=-1.0)
+
+
+def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
+    kw = dict(mode="per_trajectory", steps=2, n_starts=1, seed=1, duration=0.6)
+    res = autotune("pid", ("yd3",), tune_duration=0.3, **kw)
+    # Reported numbers are over the whole 0.6 s run, computed here independently by simulate.
+    for gains, reported in (
+        (res.per_trajectory["yd3"], res.rmse_per_trajectory["yd3"]),
+        (thesis_gains("pid", "yd3"), res.rmse_thesis["yd3"]),
+    ):
+        whole = float(simulate("pid", gains, "yd3", duration=0.6).rmse)
+        prefix = float(simulate("pid", gains, "yd3", duration=0.3).rmse)
+        assert reported == pytest.approx(whole, rel=1e-9)
+        assert abs(whole - prefix) > 1e-3 * whole  # the two horizons are distinguishable
+    with pytest.raises(ValueError, match="tune_duration"):
+        autotune("pid", ("yd3",), tune_duration=0.9, **kw)

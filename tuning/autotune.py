@@ -68,7 +68,13 @@ class TuneConfig:
             (log-uniform), clipped to the box: near the thesis' gains, where the closed loop is
             stable (uniform starts over a 10-D box are mostly unstable for the cascade NPID).
         grad_method: ``"reverse"`` (checkpointed) or ``"forward"`` (sensitivities).
-        duration: Run length, s (None: the references' own, 20 s).
+        duration: Run length, s (None: the references' own, 20 s). Every reported RMSE is over
+            the whole run.
+        tune_duration: Run length of the tuning loss, s (None: ``duration``): the search sees
+            the first ``tune_duration`` s of each run only, which makes each evaluation that
+            much cheaper; the final choice between starts and every reported number use the
+            whole run. 10 s covers one period of the slowest thesis sine (0.1 Hz) and two of the
+            square waves.
         substeps: Integrator substeps per sample while tuning (1: position within ~0.05 mm and
             pressures within ~1.2 kPa of Radau, and half the cost of 2).
         report_substeps: Substeps of the final exact evaluation that every reported RMSE and
@@ -108,6 +114,7 @@ class TuneConfig:
     start_spread: float = 3.0
     grad_method: str = "reverse"
     duration: float | None = None
+    tune_duration: float | None = None
     substeps: int = 1
     report_substeps: int = 2
     chatter_weight: float = 0.0
@@ -165,8 +172,16 @@ class TuneConfig:
                 validate_ranges(self.uncertainty)
         if self.grad_method not in GRAD_METHODS:
             bad("grad_method", self.grad_method, f"one of {list(GRAD_METHODS)}")
-        if self.duration is not None and not (np.isfinite(self.duration) and self.duration > 0):
-            bad("duration", self.duration, "a positive number of seconds")
+        for name in ("duration", "tune_duration"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                bad(name, value, "a positive number of seconds or None")
+        if (
+            self.tune_duration is not None
+            and self.duration is not None
+            and self.tune_duration > self.duration
+        ):
+            bad("tune_duration", self.tune_duration, f"<= duration = {self.duration} s")
         for name in ("substeps", "report_substeps"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -373,13 +388,17 @@ def make_update(problem: Problem, tx: optax.GradientTransformationExtraArgs):
     hi = jnp.asarray(problem.space.log_hi)
 
     @jax.jit
-    def update(carry: TuneCarry, smoothing):
-        loss, grad, rmse = problem.value_and_grad(carry.theta, smoothing)
+    def jitted(carry: TuneCarry, smoothing, data):
+        loss, grad, rmse = problem.value_and_grad_with(carry.theta, smoothing, data)
         updates, opt_state = tx.update(grad, carry.opt_state, carry.theta, value=loss)
         theta = jnp.clip(optax.apply_updates(carry.theta, updates), lo, hi)
         info = {"loss": loss, "ok": member_finite(grad, loss), "rmse": rmse}
         return TuneCarry(theta, opt_state), info
 
+    def update(carry: TuneCarry, smoothing):
+        return jitted(carry, smoothing, problem.data)
+
+    update.jitted = jitted  # the compiled step (its cache can be inspected)
     return update
 
 
@@ -442,6 +461,22 @@ def autotune(
             config.ensemble, config.ensemble_seed, config.uncertainty, nominal=params
         )
 
+    report_duration = None  # None: the tuning loss already sees the whole run
+    if config.tune_duration is not None:
+        report_duration = config.duration
+        if report_duration is None:
+            own = {get_reference(t).duration for t in trajectories}
+            if len(own) != 1:
+                raise ValueError(
+                    f"trajectories have different durations {sorted(own)}; pass duration"
+                )
+            report_duration = own.pop()
+        if config.tune_duration > report_duration:
+            raise ValueError(
+                f"tune_duration must be <= the run length {report_duration} s, "
+                f"got {config.tune_duration}"
+            )
+
     def make_problem(n_starts):
         n_per, n_shared = member_counts(mode, n_starts)
         return Problem(
@@ -449,7 +484,7 @@ def autotune(
             trajectories,
             make_layout(len(trajectories), n_per, n_shared),
             params,
-            config.duration,
+            config.tune_duration if config.tune_duration is not None else config.duration,
             config.substeps,
             config.grad_method,
             chatter_weight=config.chatter_weight,
@@ -457,6 +492,7 @@ def autotune(
             risk_measure=config.risk,
             alpha=config.cvar_alpha,
             temperature=config.risk_temperature,
+            report_duration=report_duration,
         )
 
     # The problem whose final exact evaluation (at the report's substeps) the result comes

@@ -140,7 +140,11 @@ class Problem:
         trajectories: Trajectory names.
         layout: Member/simulation layout.
         params: Plant parameters (nominal by default).
-        duration: Run length, s (default: each reference's own, 20 s for the thesis' six).
+        duration: Run length of the tuning loss, s (default: each reference's own, 20 s for
+            the thesis' six).
+        report_duration: Run length of :meth:`report_metrics`, s (default: ``duration``): the
+            tuning loss may use the first part of each run only, every reported number uses
+            the whole run.
         substeps: Integrator substeps per sample.
         grad_method: ``"reverse"`` or ``"forward"``.
         chatter_weight: Weight ``λ`` of the chatter penalty (>= 0): a simulation adds
@@ -168,6 +172,7 @@ class Problem:
         risk_measure: str = "cvar",
         alpha: float = 0.75,
         temperature: float = 0.1,
+        report_duration: float | None = None,
     ):
         if not (np.isfinite(chatter_weight) and chatter_weight >= 0):
             raise ValueError(f"chatter_weight must be a finite number >= 0, got {chatter_weight!r}")
@@ -209,17 +214,36 @@ class Problem:
         self._thesis = jnp.asarray(self.thesis_rmse)
         # A thesis command that never changes (0 V chatter) would divide by zero: floor 1 mV.
         self._thesis_du = jnp.asarray(np.maximum(self.thesis_chatter, 1e-3))
-        self.value_and_grad = jax.jit(self._value_and_grad)
+        # The references enter every jitted function as an argument, never as a closed-over
+        # constant: XLA would otherwise fold their gathers at compile time (2-3 s and an
+        # array of every simulation's samples baked into the program).
+        self.data = (refs, y0)
+        self.report_data = (
+            self.data
+            if report_duration is None or report_duration == duration
+            else stack_references(self.trajectories, dt, report_duration)
+        )
+        self._vg = jax.jit(self._value_and_grad)
         self._exact = jax.jit(partial(self._sim_metrics, smoothing=0.0))
-        self._cross = jax.jit(lambda g, traj: self._runs(g, traj, 0.0))
+        self._cross = jax.jit(lambda g, traj, data: self._runs(g, traj, 0.0, data))
+
+    def value_and_grad(self, theta, smoothing):
+        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (jitted;
+        inside another jitted function call :meth:`value_and_grad_with` with :attr:`data`)."""
+        return self._vg(theta, smoothing, self.data)
+
+    def value_and_grad_with(self, theta, smoothing, data):
+        """:meth:`value_and_grad` with the references ``data`` (:attr:`data`) passed in, for use
+        inside a caller's ``jax.jit`` (not jitted itself)."""
+        return self._value_and_grad(theta, smoothing, data)
 
     def exact_rmse(self, theta):
         """Exact RMSE (m) of every simulation, ``(S,)``."""
-        return self._exact(theta)[0]
+        return self._exact(theta, data=self.data)[0]
 
     def exact_loss(self, theta):
         """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``."""
-        return self.member_loss(*self._exact(theta))
+        return self.member_loss(*self._exact(theta, data=self.data))
 
     def cross_rmse(self, theta_c):
         """Exact normalised loss terms of every candidate log-gain row on every trajectory,
@@ -228,7 +252,7 @@ class Problem:
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        r, du = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj)
+        r, du = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj, self.data)
         r = (
             np.asarray(r)
             + self.chatter_weight
@@ -241,7 +265,8 @@ class Problem:
         """Exact RMSE (m) and chatter Δu_RMS (V) of every simulation at ``substeps`` (the
         accuracy results are reported at, which may be finer than the tuning's), and of the
         thesis' gains: ``(rmse (S,), du (S,), rmse_thesis (T,), du_thesis (T,))``."""
-        return tuple(np.asarray(x) for x in self._report_fn(substeps)(jnp.asarray(theta)))
+        fn = self._report_fn(substeps)
+        return tuple(np.asarray(x) for x in fn(jnp.asarray(theta), self.report_data))
 
     def time_report(self, theta, substeps: int) -> float:
         """Compile :meth:`report_metrics` at ``substeps`` (once per problem) and return the wall
@@ -249,9 +274,10 @@ class Problem:
         for its final evaluation."""
         fn = self._report_fn(substeps)
         theta = jnp.asarray(theta)
-        jax.block_until_ready(fn(theta))  # compiles (or reads the compilation cache)
+        data = self.report_data
+        jax.block_until_ready(fn(theta, data))  # compiles (or reads the compilation cache)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(theta))
+        jax.block_until_ready(fn(theta, data))
         return time.perf_counter() - t0
 
     def _report_fn(self, substeps: int):
@@ -259,14 +285,12 @@ class Problem:
         compilation per substep count and problem)."""
         if substeps not in self._report_fns:
 
-            def report(theta):
+            def report(theta, data):
+                refs, y0 = data
                 tuned = self._batch_raw(
-                    self.gains_for_sims(theta),
-                    self.refs[self._sim_traj],
-                    self.y0[self._sim_traj],
-                    substeps,
+                    self.gains_for_sims(theta), refs[self._sim_traj], y0[self._sim_traj], substeps
                 )
-                thesis = self._batch_raw(self.base, self.refs, self.y0, substeps)
+                thesis = self._batch_raw(self.base, refs, y0, substeps)
                 return (*tuned, *thesis)
 
             self._report_fns[substeps] = jax.jit(report)
@@ -322,15 +346,14 @@ class Problem:
         r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(self.ensemble.params)
         return self._risk(r), jnp.mean(du)
 
-    def _runs(self, gains, traj, smoothing):
+    def _runs(self, gains, traj, smoothing, data):
         """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``."""
-        return jax.vmap(self._one, (0, 0, 0, None))(
-            gains, self.refs[traj], self.y0[traj], smoothing
-        )
+        refs, y0 = data
+        return jax.vmap(self._one, (0, 0, 0, None))(gains, refs[traj], y0[traj], smoothing)
 
-    def _sim_metrics(self, theta, smoothing):
+    def _sim_metrics(self, theta, smoothing, data):
         """``(RMSE (S,), Δu_RMS (S,))`` of every simulation."""
-        return self._runs(self.gains_for_sims(theta), self._sim_traj, smoothing)
+        return self._runs(self.gains_for_sims(theta), self._sim_traj, smoothing, data)
 
     def sim_loss(self, sim_rmse, sim_du):
         """Normalised loss of each simulation ``(S,)``: ``RMSE/RMSE_thesis + λ Δu/Δu_thesis``."""
@@ -345,12 +368,13 @@ class Problem:
         du = jnp.zeros_like(sim_rmse) if sim_du is None else sim_du
         return self.layout.member_loss(self.sim_loss(sim_rmse, du), jnp.ones(len(self._thesis)))
 
-    def _value_and_grad(self, theta, smoothing):
+    def _value_and_grad(self, theta, smoothing, data):
         """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
+        refs, y0 = data
         if self.grad_method == "reverse":
 
             def total(th):
-                r, du = self._sim_metrics(th, smoothing)
+                r, du = self._sim_metrics(th, smoothing, data)
                 return jnp.sum(self.member_loss(r, du)), (r, du)
 
             (_, (r, du)), g = jax.value_and_grad(total, has_aux=True)(theta)
@@ -359,7 +383,7 @@ class Problem:
         # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]
-            r, du = self._one(self.gains_at(th_s, j), self.refs[j], self.y0[j], smoothing)
+            r, du = self._one(self.gains_at(th_s, j), refs[j], y0[j], smoothing)
             loss = r / self._thesis[j]
             if self.chatter_weight > 0:
                 loss = loss + self.chatter_weight * du / self._thesis_du[j]

@@ -116,9 +116,11 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
     if chatter is not None:
         cfg.chatter_weight = chatter
     ensemble = None
-    if robust:
-        cfg.ensemble = DEFAULT_ENSEMBLE
+    if robust:  # the default's ensemble (same draws for every method)
+        cfg.ensemble = cfg.ensemble or DEFAULT_ENSEMBLE
         ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, nominal=nominal_plant())
+    else:  # the nominal thesis plant, PlantParams()
+        cfg.ensemble = 0
     if method == "random":
         curve, cells = random_search(
             controller, trajectories, cfg, budget, seed, ensemble, duration
@@ -127,8 +129,9 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
     kw = dict(mode="per_trajectory", config=cfg, seed=seed, time_budget=budget, duration=duration)
     if method != "default":
         kw["method"] = method
-    if method in ("cmaes", "hybrid"):  # the budget decides when CMA-ES stops
-        kw["cma_generations"] = 10_000
+    # The budget decides when each phase stops (steps and generations are only maximums; with
+    # a budget the gradient's smoothing schedule follows the clock).
+    kw["cma_generations"] = kw["steps"] = 100_000
     res = autotune(controller, trajectories, **kw)
     return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory
 

@@ -89,6 +89,8 @@ class TuneConfig:
         time_budget: Wall seconds from the call of :func:`autotune` to its return (None: no
             limit). The tuner stops starting steps/generations when the time left is what its
             final exact evaluation is estimated to need, and returns its best so far.
+            ``steps`` and ``cma_generations`` stay maximums; within the budget, the gradient
+            phase's smoothing and reseeding follow the share of its time that has passed.
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         cma_sigma: CMA-ES initial step size, log-gain units (0.5: a factor e^0.5 ≈ 1.6).
         hybrid_fraction: Share of ``time_budget`` given to the CMA-ES phase of ``"hybrid"``.
@@ -193,6 +195,14 @@ class TuneConfig:
         if self.smoothing == 0 or step >= n_smooth:
             return 0.0
         return float(self.smoothing * 0.01 ** (step / max(n_smooth - 1, 1)))
+
+    def smoothing_at_fraction(self, done: float) -> float:
+        """Smoothing when a share ``done`` (0–1) of a time-budgeted gradient phase has passed:
+        the same geometric decay as :meth:`smoothing_at`, over time instead of steps."""
+        smooth_share = 1.0 - self.exact_fraction
+        if self.smoothing == 0 or done >= smooth_share:
+            return 0.0
+        return float(self.smoothing * 0.01 ** (done / smooth_share))
 
 
 @dataclasses.dataclass
@@ -553,15 +563,30 @@ def autotune(
     t0 = time.perf_counter()
     carry = jax.tree_util.tree_map(jnp.asarray, state.carry)
     reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at > 0 else -1
+    reseeded = False
+    # With a time budget the schedule (smoothing, reseeding) follows the share of the phase's
+    # time that has passed, or of its steps if that is further along: a budgeted run may set
+    # ``steps`` high and let the clock end it.
+    t_phase = time.perf_counter()
+    phase_end = None if deadline is None else deadline - reserve
     try:
         t_step = 0.0  # duration of the last step (the first one includes its compilation)
         for step in range(state.step, config.steps):
-            if deadline is not None and time.perf_counter() + t_step + reserve >= deadline:
+            if phase_end is not None and time.perf_counter() + t_step >= phase_end:
                 break
             t_start = time.perf_counter()
-            eps = config.smoothing_at(step)
+            if phase_end is None:
+                eps = config.smoothing_at(step)
+                due = step == reseed_step
+            else:
+                done = max(
+                    step / config.steps, (t_start - t_phase) / max(phase_end - t_phase, 1e-9)
+                )
+                eps = config.smoothing_at_fraction(done)
+                due = config.reseed_at > 0 and not reseeded and done >= config.reseed_at
             restarts = []
-            if step == reseed_step:
+            if due:
+                reseeded = True
                 moves = reseed(problem, state)
                 if moves:
                     carry = _restart(tx, moves, state, carry)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from .autotune import TuneConfig
+from .robust import DEFAULT_ENSEMBLE
 
 # Chosen so that `pneujax autotune` tunes all three controllers on the six 20 s trajectories in
 # both modes in about three minutes on a 2-core CPU (benchmarks/autotune_time.py measures it):
@@ -21,7 +22,17 @@ from .autotune import TuneConfig
 # thesis' gains: 0.1 for the SMC, 1 for the NPID (its tuned RMSE is then 0.68-0.97x the
 # thesis', against 0.19-0.90x unpenalised). The PID does not chatter: no penalty, and the
 # cheaper RMSE-only scan.
-_COMMON = dict(steps=40, learning_rate=0.2, n_starts=2, band=100.0, substeps=1)
+_COMMON = dict(
+    learning_rate=0.2,
+    n_starts=2,
+    band=100.0,
+    substeps=1,
+    method="hybrid",
+    cma_generations=10,
+    steps=15,
+    ensemble=DEFAULT_ENSEMBLE,
+    tune_duration=10.0,
+)
 _PRESETS = {
     "pid": TuneConfig(**_COMMON),
     "smc": TuneConfig(**_COMMON, chatter_weight=0.1),
@@ -29,8 +40,12 @@ _PRESETS = {
 }
 
 
-def preset(controller: str) -> TuneConfig:
-    """A copy of the default :class:`TuneConfig` of ``controller``."""
+def preset(controller: str, robust: bool = True) -> TuneConfig:
+    """A copy of the default :class:`TuneConfig` of ``controller``: robust (an ensemble of
+    :data:`tuning.robust.DEFAULT_ENSEMBLE` plants around ``PlantParams.test_bed()``), or on the
+    nominal plant alone with ``robust=False`` (``ensemble = 0``, the rest unchanged)."""
     if controller not in _PRESETS:
         raise ValueError(f"no tuning preset for {controller!r}; valid: {list(_PRESETS)}")
-    return dataclasses.replace(_PRESETS[controller])
+    return dataclasses.replace(
+        _PRESETS[controller], ensemble=_PRESETS[controller].ensemble * robust
+    )

@@ -126,8 +126,8 @@ def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     good_theta = theta - 0.05
     real = p.value_and_grad
 
-    def poisoned(th, s):  # member 1's loss and gradient become NaN
-        loss, g, r = real(th, s)
+    def poisoned(th, s, plants=None):  # member 1's loss and gradient become NaN
+        loss, g, r = real(th, s, plants)
         return loss.at[1].set(jnp.nan), g.at[1].set(jnp.nan), r
 
     p_nan = object.__new__(Problem)

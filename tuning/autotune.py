@@ -38,6 +38,7 @@ from pneujax.controllers import get_controller, reference_gains
 from pneujax.params import PlantParams
 from pneujax.references import THESIS_TRAJECTORIES, get_reference
 
+from .collective import stop_together
 from .objective import GRAD_METHODS, Problem, make_layout
 from .robust import check_risk, draw_ensemble, nominal_plant, validate_ranges
 from .rollback import RollbackState, member_finite, reset_members, rollback_nonfinite
@@ -82,7 +83,9 @@ class TuneConfig:
             its starts; the best of both is kept).
         time_budget: Wall seconds from the call of :func:`autotune` to its return (None: no
             limit). The tuner stops starting steps/generations when the time left is what its
-            final exact evaluation is estimated to need, and returns its best so far.
+            final exact evaluation is estimated to need, and returns its best so far. In a
+            ``jax.distributed`` run process 0's clock decides for all processes
+            (:func:`tuning.collective.stop_together`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         cma_sigma: CMA-ES initial step size, log-gain units (0.5: a factor e^0.5 ≈ 1.6).
         hybrid_fraction: Share of ``time_budget`` given to the CMA-ES phase of ``"hybrid"``.
@@ -362,25 +365,26 @@ def reseed(problem: Problem, state: TuneState) -> list:
 
 
 def make_update(problem: Problem, tx: optax.GradientTransformationExtraArgs):
-    """The jitted step ``update(carry, smoothing) -> (carry, info)``.
+    """The jitted step ``update(carry, smoothing, plants=None) -> (carry, info)``.
 
     ``info`` holds the member losses ``loss`` ``(M,)`` and simulation RMSEs ``rmse`` ``(S,)``
     at the gains the step evaluated (``carry.theta``), and ``ok`` ``(M,)``: whether they were
     finite. ``tx`` (:func:`make_optimizer`) rolls non-finite members back; the new log-gains are
-    projected onto the box.
+    projected onto the box. ``plants``: ``problem.plants`` (None: closed over; a robust
+    ensemble sharded over several processes must be passed in). With a sharded ensemble the
+    outputs are replicated on its mesh (:meth:`tuning.objective.Problem.jit`).
     """
     lo = jnp.asarray(problem.space.log_lo)
     hi = jnp.asarray(problem.space.log_hi)
 
-    @jax.jit
-    def update(carry: TuneCarry, smoothing):
-        loss, grad, rmse = problem.value_and_grad(carry.theta, smoothing)
+    def update(carry: TuneCarry, smoothing, plants=None):
+        loss, grad, rmse = problem.value_and_grad(carry.theta, smoothing, plants)
         updates, opt_state = tx.update(grad, carry.opt_state, carry.theta, value=loss)
         theta = jnp.clip(optax.apply_updates(carry.theta, updates), lo, hi)
         info = {"loss": loss, "ok": member_finite(grad, loss), "rmse": rmse}
         return TuneCarry(theta, opt_state), info
 
-    return update
+    return problem.jit(update)
 
 
 def _best_update(state: TuneState, loss_exact: np.ndarray, theta: np.ndarray) -> None:
@@ -422,7 +426,10 @@ def autotune(
 
     Returns:
         :class:`TuneResult`. A ``KeyboardInterrupt`` ends the loop early and still returns the
-        best gains so far (``steps_done`` says how far it got).
+        best gains so far (``steps_done`` says how far it got). In a ``jax.distributed`` run
+        call it with the same arguments in every process; an interrupt then cannot be handled
+        consistently (it reaches the processes at different steps, and the others wait in a
+        collective): stop such a run with ``time_budget`` or end all its processes.
     """
     t_call = time.perf_counter()
     ctrl = get_controller(controller)
@@ -515,7 +522,8 @@ def autotune(
     reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at > 0 else -1
     try:
         for step in range(state.step, config.steps):
-            if deadline is not None and time.perf_counter() + reserve >= deadline:
+            # Process 0's clock decides for every process (tuning.collective).
+            if deadline is not None and stop_together(time.perf_counter() + reserve >= deadline):
                 break
             eps = config.smoothing_at(step)
             restarts = []
@@ -525,7 +533,7 @@ def autotune(
                     carry = _restart(tx, moves, state, carry)
                     restarts = [[m, c] for m, c, _ in moves]
             evaluated = np.asarray(carry.theta)
-            carry, info = update(carry, jnp.asarray(eps))
+            carry, info = update(carry, jnp.asarray(eps), problem.plants)
             loss, ok = np.asarray(info["loss"]), np.asarray(info["ok"])
             state.nan_count = state.nan_count + (~ok)
             if eps == 0.0:

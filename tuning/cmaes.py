@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from .collective import stop_together
 from .objective import Problem
 
 _BAD = 1e6
@@ -80,8 +81,8 @@ def run_cmaes(
     t_gen = 0.0  # duration of the first generation (with compilation): the reserve for the
     # caller's final evaluation, which compiles and runs once more
     for gen in range(generations):
-        if deadline is not None and time.perf_counter() + t_gen >= deadline:
-            break
+        if deadline is not None and stop_together(time.perf_counter() + t_gen >= deadline):
+            break  # process 0's clock decides for every process (tuning.collective)
         t_start = time.perf_counter()
         cands = [np.asarray(e.ask()) for e in es]
         for m in range(n_m):

@@ -150,6 +150,13 @@ class Problem:
             mean); the thesis' normalising RMSE is the same risk of the thesis' gains. Every
             RMSE this problem reports is then that risk RMSE.
         risk_measure, alpha, temperature: :func:`tuning.robust.risk`'s arguments.
+
+    Devices. A sharded ensemble (:attr:`tuning.robust.Ensemble.mesh`, over every process's
+    devices in a ``jax.distributed`` run) is passed as an argument of every jitted call (JAX
+    refuses to close over an array on another process's devices), and the outputs are fully
+    replicated on that mesh (:attr:`replicated`): every process reads the same losses,
+    gradients and RMSEs, so host-side decisions (best updates, reseeding, CMA-ES) agree.
+    Without an ensemble the plant is a constant of the computation and nothing is sharded.
     """
 
     def __init__(
@@ -184,6 +191,10 @@ class Problem:
         if ensemble is not None:
             check_risk(risk_measure, alpha, temperature)
         self.ensemble = ensemble
+        self.plants = None if ensemble is None else ensemble.params
+        """The ensemble's batched plants (the argument of every jitted call), or None."""
+        self.replicated = None if ensemble is None else ensemble.replicated
+        """``out_shardings`` of the jitted calls (None: not sharded, JAX's default)."""
         self._risk = partial(risk, measure=risk_measure, alpha=alpha, temperature=temperature)
         refs, y0 = stack_references(self.trajectories, dt, duration)
         self.refs, self.y0 = refs, y0
@@ -207,17 +218,28 @@ class Problem:
         self._thesis = jnp.asarray(self.thesis_rmse)
         # A thesis command that never changes (0 V chatter) would divide by zero: floor 1 mV.
         self._thesis_du = jnp.asarray(np.maximum(self.thesis_chatter, 1e-3))
-        self.value_and_grad = jax.jit(self._value_and_grad)
-        self._exact = jax.jit(partial(self._sim_metrics, smoothing=0.0))
-        self._cross = jax.jit(lambda g, traj: self._runs(g, traj, 0.0))
+        self._value_and_grad_jit = self.jit(self.loss_and_grad)
+        self._exact = self.jit(lambda theta, plants: self._sim_metrics(theta, 0.0, plants))
+        self._cross = self.jit(lambda g, traj, plants: self._runs(plants, g, traj, 0.0))
+
+    def jit(self, fn):
+        """``jax.jit(fn)``, with replicated outputs when the ensemble is sharded."""
+        if self.replicated is None:
+            return jax.jit(fn)
+        return jax.jit(fn, out_shardings=self.replicated)
+
+    def value_and_grad(self, theta, smoothing, plants=None):
+        """Jitted :meth:`loss_and_grad`; ``plants`` defaults to :attr:`plants` (inside another
+        jitted function, pass them in as that function's argument)."""
+        return self._value_and_grad_jit(theta, smoothing, self.plants if plants is None else plants)
 
     def exact_rmse(self, theta):
         """Exact RMSE (m) of every simulation, ``(S,)``."""
-        return self._exact(theta)[0]
+        return self._exact(theta, self.plants)[0]
 
     def exact_loss(self, theta):
         """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``."""
-        return self.member_loss(*self._exact(theta))
+        return self.member_loss(*self._exact(theta, self.plants))
 
     def cross_rmse(self, theta_c):
         """Exact normalised loss terms of every candidate log-gain row on every trajectory,
@@ -226,7 +248,7 @@ class Problem:
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        r, du = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj)
+        r, du = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj, self.plants)
         r = (
             np.asarray(r)
             + self.chatter_weight
@@ -250,8 +272,12 @@ class Problem:
 
     def _batch(self, gains, refs, y0, substeps: int):
         """Exact ``(RMSE (B,), Δu_RMS (B,))`` of a batch (on the ensemble: its risk / mean)."""
-        one = partial(self._one, smoothing=0.0, substeps=substeps, chatter=True)
-        return jax.jit(jax.vmap(one))(gains, refs, y0)
+
+        def batch(gains, refs, y0, plants):
+            one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
+            return jax.vmap(one)(gains, refs, y0)
+
+        return self.jit(batch)(gains, refs, y0, self.plants)
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:
@@ -276,9 +302,10 @@ class Problem:
         return self.gains_at(theta[self._sim_member], self._sim_traj)
 
     # -- evaluations ---------------------------------------------------------------------
-    def _one(self, gains, ref, y0, smoothing, substeps=None, chatter=None):
+    def _one(self, plants, gains, ref, y0, smoothing, substeps=None, chatter=None):
         """``(RMSE m, Δu_RMS V)`` of one simulation (chatter 0 when it is neither penalised nor
-        asked for); on an ensemble, the risk of the RMSEs and the mean chatter."""
+        asked for); on an ensemble (``plants``, batched), the risk of the RMSEs and the mean
+        chatter."""
         sub = self.substeps if substeps is None else substeps
         with_du = self.chatter_weight > 0 if chatter is None else chatter
 
@@ -292,18 +319,18 @@ class Problem:
 
         if self.ensemble is None:
             return run(self.params)
-        r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(self.ensemble.params)
+        r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(plants)
         return self._risk(r), jnp.mean(du)
 
-    def _runs(self, gains, traj, smoothing):
+    def _runs(self, plants, gains, traj, smoothing):
         """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``."""
-        return jax.vmap(self._one, (0, 0, 0, None))(
+        return jax.vmap(partial(self._one, plants), (0, 0, 0, None))(
             gains, self.refs[traj], self.y0[traj], smoothing
         )
 
-    def _sim_metrics(self, theta, smoothing):
+    def _sim_metrics(self, theta, smoothing, plants):
         """``(RMSE (S,), Δu_RMS (S,))`` of every simulation."""
-        return self._runs(self.gains_for_sims(theta), self._sim_traj, smoothing)
+        return self._runs(plants, self.gains_for_sims(theta), self._sim_traj, smoothing)
 
     def sim_loss(self, sim_rmse, sim_du):
         """Normalised loss of each simulation ``(S,)``: ``RMSE/RMSE_thesis + λ Δu/Δu_thesis``."""
@@ -318,12 +345,14 @@ class Problem:
         du = jnp.zeros_like(sim_rmse) if sim_du is None else sim_du
         return self.layout.member_loss(self.sim_loss(sim_rmse, du), jnp.ones(len(self._thesis)))
 
-    def _value_and_grad(self, theta, smoothing):
-        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
+    def loss_and_grad(self, theta, smoothing, plants):
+        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (traceable;
+        ``plants``: :attr:`plants`, an argument so that a sharded ensemble is never closed over).
+        """
         if self.grad_method == "reverse":
 
             def total(th):
-                r, du = self._sim_metrics(th, smoothing)
+                r, du = self._sim_metrics(th, smoothing, plants)
                 return jnp.sum(self.member_loss(r, du)), (r, du)
 
             (_, (r, du)), g = jax.value_and_grad(total, has_aux=True)(theta)
@@ -332,7 +361,7 @@ class Problem:
         # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]
-            r, du = self._one(self.gains_at(th_s, j), self.refs[j], self.y0[j], smoothing)
+            r, du = self._one(plants, self.gains_at(th_s, j), self.refs[j], self.y0[j], smoothing)
             loss = r / self._thesis[j]
             if self.chatter_weight > 0:
                 loss = loss + self.chatter_weight * du / self._thesis_du[j]

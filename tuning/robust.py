@@ -24,8 +24,16 @@ The default is ``"cvar"``: it is smooth almost everywhere (a sort), it weighs th
 issue is about (30 % more mass, a third of the friction) without being driven by one plant, and
 it is the standard coherent risk measure. (Not yet chosen by a measurement of the three.)
 
-The ensemble axis is vmapped; with more than one local device, its leaves are sharded over the
-devices (``jax.sharding``), so the vmapped simulations split across them.
+Devices. The ensemble axis is vmapped. With several devices (``jax.devices()``: the local ones, or
+every process's in a ``jax.distributed`` run) whose count divides ``n``, its leaves are global
+arrays (``jax.Array``) sharded over a 1-D mesh of all devices (:attr:`Ensemble.mesh`), so the
+vmapped simulations split across them. Every process draws the same Latin hypercube from the same
+seed and builds its own shards (``jax.make_array_from_callback``).
+:class:`tuning.objective.Problem` passes the plants as arguments of its jitted calls and asks for
+fully replicated outputs (:attr:`Ensemble.replicated`), so the losses, gradients and RMSEs that
+host code reads are the same in every process. Padding the ensemble by repeating plants would bias
+the risk, so a count that does not divide ``n`` is refused in a multi-process run (``ValueError``
+naming both numbers) and, with one process, leaves the plants unsharded on the default device.
 """
 
 from __future__ import annotations
@@ -150,18 +158,35 @@ class Ensemble:
         axes: The matching ``vmap`` ``in_axes`` (``PlantParams.axes``).
         factors: ``{field: (n,) factors}`` drawn.
         n: Number of plants.
+        mesh: The 1-D device mesh (axis ``"plants"``) the uncertain fields are sharded over, or
+            None (not sharded: one device, or a count that does not divide ``n``).
     """
 
     params: PlantParams
     axes: PlantParams
     factors: dict
     n: int
+    mesh: jax.sharding.Mesh | None = None
+
+    @property
+    def replicated(self) -> jax.sharding.NamedSharding | None:
+        """Fully replicated sharding on :attr:`mesh` (the ``out_shardings`` of a jitted call
+        whose outputs host code reads), or None when the plants are not sharded."""
+        if self.mesh is None:
+            return None
+        return jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
 
 
 def draw_ensemble(
     n: int, seed: int = 0, ranges: dict | None = None, nominal: PlantParams | None = None
 ) -> Ensemble:
-    """``n`` plants by Latin hypercube sampling, log-uniform in each factor range."""
+    """``n`` plants by Latin hypercube sampling, log-uniform in each factor range, sharded over
+    ``jax.devices()`` when their count divides ``n`` (module docstring).
+
+    Raises:
+        ValueError: ``n`` < 1, a bad range, or (several processes) a device count that does not
+            divide ``n``.
+    """
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"ensemble size must be a positive integer, got {n!r}")
     nominal = nominal_plant() if nominal is None else nominal
@@ -173,20 +198,42 @@ def draw_ensemble(
         lo, hi = ranges[f]
         factors[f] = lo * (hi / lo) ** u[:, k]
     values = {f: float(getattr(nominal, f)) * factors[f] for f in fields}
-    params = nominal.replace(**{f: jnp.asarray(v) for f, v in values.items()})
-    params = _shard(params, fields, n)
-    return Ensemble(params, PlantParams.axes(None, **{f: 0 for f in fields}), factors, n)
+    mesh = ensemble_mesh(n)
+    if mesh is None:
+        placed = {f: jnp.asarray(v) for f, v in values.items()}
+    else:
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plants"))
+        placed = {  # each process builds its own shards from the same draws
+            f: jax.make_array_from_callback(v.shape, sharding, lambda idx, v=v: v[idx])
+            for f, v in values.items()
+        }
+    params = nominal.replace(**placed)
+    axes = PlantParams.axes(None, **{f: 0 for f in fields})
+    return Ensemble(params, axes, factors, n, mesh)
 
 
-def _shard(params: PlantParams, fields, n: int) -> PlantParams:
-    """Shard the ensemble axis over the local devices when there are several (and they divide
-    ``n``); otherwise leave the arrays where they are."""
-    devices = jax.local_devices()
-    if len(devices) < 2 or n % len(devices):
-        return params
-    mesh = jax.sharding.Mesh(np.array(devices), ("plants",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plants"))
-    return params.replace(**{f: jax.device_put(getattr(params, f), sharding) for f in fields})
+def ensemble_mesh(n: int) -> jax.sharding.Mesh | None:
+    """The mesh an ``n``-plant ensemble is sharded over: all of ``jax.devices()`` when there are
+    several and they divide ``n``, else None (module docstring).
+
+    Raises:
+        ValueError: several processes (``jax.distributed``) and a device count that does not
+            divide ``n`` (the error names the nearest multiples).
+    """
+    devices = jax.devices()
+    d = len(devices)
+    if d < 2:
+        return None
+    if n % d:
+        if jax.process_count() > 1:
+            lo, hi = (n // d) * d, (n // d + 1) * d
+            near = f"{lo} or {hi}" if lo else f"{hi}"
+            raise ValueError(
+                f"an ensemble of {n} plants cannot be split over the {d} devices of "
+                f"{jax.process_count()} processes; use a multiple of {d} (e.g. {near})"
+            )
+        return None
+    return jax.sharding.Mesh(np.array(devices), ("plants",))
 
 
 def risk(r, measure: str = DEFAULT_RISK, alpha: float = DEFAULT_ALPHA, temperature: float = 0.1):
@@ -238,12 +285,12 @@ def heldout_table(
     from pneujax import reference_arrays, tracking_rmse
 
     nominal = nominal_plant() if nominal is None else nominal
-    run = jax.jit(
-        jax.vmap(
-            lambda g, ref, y0, prm: tracking_rmse(controller, g, ref, y0, prm, substeps=substeps),
-            (None, None, None, ensemble.axes),
-        )
+    each = jax.vmap(
+        lambda g, ref, y0, prm: tracking_rmse(controller, g, ref, y0, prm, substeps=substeps),
+        (None, None, None, ensemble.axes),
     )
+    rep = ensemble.replicated  # every process reads the whole (n,) result
+    run = jax.jit(each) if rep is None else jax.jit(each, out_shardings=rep)
     nom = jax.jit(
         lambda g, ref, y0: tracking_rmse(controller, g, ref, y0, nominal, substeps=substeps)
     )

@@ -198,16 +198,19 @@ def draw_ensemble(
         lo, hi = ranges[f]
         factors[f] = lo * (hi / lo) ** u[:, k]
     values = {f: float(getattr(nominal, f)) * factors[f] for f in fields}
+    params = nominal.replace(**{f: jnp.asarray(v) for f, v in values.items()})  # checked here
     mesh = ensemble_mesh(n)
-    if mesh is None:
-        placed = {f: jnp.asarray(v) for f, v in values.items()}
-    else:
+    if mesh is not None:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plants"))
-        placed = {  # each process builds its own shards from the same draws
-            f: jax.make_array_from_callback(v.shape, sharding, lambda idx, v=v: v[idx])
-            for f, v in values.items()
-        }
-    params = nominal.replace(**placed)
+
+        def place(path, leaf):  # each process builds its own shards from the same draws
+            v = values.get(path[-1].name)
+            if v is None:
+                return leaf
+            return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
+
+        # Through the pytree, not replace(): PlantParams' checks would fetch the global values.
+        params = jax.tree_util.tree_map_with_path(place, params)
     axes = PlantParams.axes(None, **{f: 0 for f in fields})
     return Ensemble(params, axes, factors, n, mesh)
 

@@ -14,6 +14,24 @@ Writes into ``--out`` (default ``results/autotune``):
 
 An interrupted run (Ctrl-C) still writes everything for the best gains found so far, and
 ``--resume`` continues from the checkpoints.
+
+Several processes (``--coordinator HOST:PORT --num-processes N --process-id I``, or detected
+under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the same tuning.
+
+* ``--robust``: the plant ensemble is sharded over the devices of all processes
+  (:mod:`tuning.robust`); ``--ensemble`` and ``--heldout`` must be multiples of the total device
+  count (else exit 2 naming the numbers: padding by repeated plants would bias the risk). The
+  losses every process reads are replicated, so all processes take the same steps and process
+  0's ``gains.json`` equals a one-process run's.
+* nominal runs (no ``--robust``) are replicated: every process computes the whole problem, and
+  more processes do not make it faster.
+* Only process 0 writes (``--out``, checkpoints, tables, plots) and prints; the others print
+  only errors. A check that can fail in one process only (process 0's output folder, a
+  ``--resume`` checkpoint: every process reads ``--out/checkpoint/``, so ``--out`` must be on a
+  file system all processes see) ends every process with exit code 2.
+* ``--time-budget`` is decided by process 0's clock for all processes. Ctrl-C cannot be handled
+  consistently (it reaches the processes at different steps): end every process (e.g.
+  ``scancel``) and continue with ``--resume`` from process 0's last checkpoint.
 """
 
 from __future__ import annotations
@@ -38,6 +56,13 @@ from .common import (
     positive_int,
     progress,
     progress_done,
+)
+from .distributed import (
+    add_distributed_args,
+    agree_on_input,
+    check_distributed_args,
+    init_distributed,
+    supervise_if_needed,
 )
 from .inputs import add_plant_arg, add_trajectory_file_arg, load_plant_arg, load_trajectory_file_arg
 
@@ -237,6 +262,14 @@ def add_parser(sub) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_plant_arg(p)
     add_trajectory_file_arg(p)
+    add_distributed_args(
+        p,
+        "Every process runs the same tuning. --robust: the plant ensemble is sharded over all "
+        "processes' devices (--ensemble and --heldout: multiples of the device count). "
+        "Without --robust the run is replicated (every process computes all of it). Only "
+        "process 0 writes; --resume reads --out/checkpoint/ in every process (a shared file "
+        "system).",
+    )
     p.set_defaults(run=run)
 
 
@@ -309,7 +342,7 @@ def _key(controller, trajectories, mode, cfg, plant=None) -> dict:
 def run(args) -> int:
     from tuning import autotune
     from tuning.autotune import best_summary, member_counts, state_template
-    from tuning.checkpoint import CheckpointError, load_state, save_state
+    from tuning.checkpoint import save_state
 
     from ..gains_io import gains_document
 
@@ -336,22 +369,35 @@ def run(args) -> int:
             raise CLIError(f"--nominal-gains: {err}") from None
     if args.resume and any(cfg.method != "gradient" for cfg in configs.values()):
         raise CLIError("--resume continues a gradient run; it cannot be used with --method")
+    check_distributed_args(args)
+    code = supervise_if_needed(args)  # a multi-process run: in a watched child
+    if code is not None:
+        return code
+    dist = init_distributed(args)  # before the first JAX computation
     ckpt_dir = Path(args.out) / "checkpoint"
-    # Every checkpoint is read and checked before anything is written (bad input writes nothing).
-    resume = {}
-    if args.resume:
-        for c in controllers:
-            path = ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}"
-            if not path.is_file():
-                raise CLIError(f"--resume: no checkpoint {str(path)!r}")
-            template = state_template(c, trajectories, args.mode, configs[c])
-            try:
-                resume[c] = load_state(
-                    path, _key(c, trajectories, args.mode, configs[c], params), template
+    # Every checkpoint is read and checked before anything is written (bad input writes nothing);
+    # a refusal in any process ends all of them (agree_on_input).
+    resume, out, error = {}, None, None
+    try:
+        if robust:
+            _check_ensemble_split(robust["ensemble"], args.heldout)
+        if args.resume:
+            for c in controllers:
+                resume[c] = _load_checkpoint(
+                    ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}",
+                    _key(c, trajectories, args.mode, configs[c], params),
+                    state_template(c, trajectories, args.mode, configs[c]),
                 )
-            except CheckpointError as err:
-                raise CLIError(f"--resume: {err}") from None
-    out = OutputDir(args.out)
+        if dist.is_writer:
+            out = OutputDir(args.out)
+    except CLIError as err:
+        error = err
+    try:
+        agree_on_input(error, dist)
+    except CLIError:
+        if out is not None:  # another process refused: nothing is written here either
+            out.discard()
+        raise
     enable_compile_cache(args)
     results, interrupted = {}, False
     try:
@@ -367,6 +413,8 @@ def run(args) -> int:
             n_per, n_shared = member_counts(args.mode, cfg.n_starts)
 
             def show(rec, c=c, cfg=cfg, t0=t0, n_per=n_per, n_shared=n_shared):
+                if not dist.is_writer:
+                    return
                 per, shared = best_summary(rec["best"], len(trajectories), n_per, n_shared)
                 progress(
                     f"[{c}] step {rec['step']}/{cfg.steps}  smoothing {rec['smoothing']:.3g}"
@@ -375,6 +423,8 @@ def run(args) -> int:
                 )
 
             def keep(state, c=c, cfg=cfg):
+                if not dist.is_writer:
+                    return
                 ckpt_dir.mkdir(parents=True, exist_ok=True)
                 path = ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}"
                 save_state(path, state, _key(c, trajectories, args.mode, cfg, params))
@@ -391,12 +441,19 @@ def run(args) -> int:
                     on_state=keep,
                 )
             finally:
-                progress_done()
+                if dist.is_writer:
+                    progress_done()
             results[c] = res
             if res.steps_done < cfg.steps and cfg.time_budget is None and cfg.method == "gradient":
                 interrupted = True
                 break
         seconds = time.perf_counter() - t_all
+        if robust:  # a collective computation on a sharded ensemble: in every process
+            held_md, held_csv = heldout_tables(
+                results, trajectories, configs, args.heldout, nominal_gains
+            )
+        if out is None:  # another process writes
+            return 130 if interrupted else 0
         doc = gains_document(
             {
                 c: {"per_trajectory": r.per_trajectory, "shared": r.shared}
@@ -415,9 +472,6 @@ def run(args) -> int:
         out.write_text("rmse.md", table_md)
         out.write_text("rmse.csv", table_csv)
         if robust:
-            held_md, held_csv = heldout_tables(
-                results, trajectories, configs, args.heldout, nominal_gains
-            )
             out.write_text("robust_heldout.md", held_md)
             out.write_text("robust_heldout.csv", held_csv)
         for c, r in results.items():
@@ -441,7 +495,8 @@ def run(args) -> int:
                 tracking_before_after(r, out.file(f"tracking_{c}.png"), configs[c].duration)
         path = out.commit()
     except BaseException:
-        out.discard()
+        if out is not None:
+            out.discard()
         raise
     print(table_md)
     for c, r in results.items():
@@ -453,6 +508,31 @@ def run(args) -> int:
         print("interrupted: best gains so far written; continue with --resume")
         return 130
     return 0
+
+
+def _check_ensemble_split(ensemble: int, heldout: int) -> None:
+    """CLIError unless ``--ensemble`` and ``--heldout`` split evenly over the devices of a
+    multi-process run (:func:`tuning.robust.ensemble_mesh`)."""
+    from tuning.robust import ensemble_mesh
+
+    for flag, n in (("--ensemble", ensemble), ("--heldout", heldout)):
+        try:
+            ensemble_mesh(n)
+        except ValueError as err:
+            raise CLIError(f"{flag} {n}: {err}") from None
+
+
+def _load_checkpoint(path: Path, key: dict, template):
+    """The :class:`tuning.autotune.TuneState` saved in ``path``; CLIError if it is missing or
+    refused."""
+    from tuning.checkpoint import CheckpointError, load_state
+
+    if not path.is_file():
+        raise CLIError(f"--resume: no checkpoint {str(path)!r}")
+    try:
+        return load_state(path, key, template)
+    except CheckpointError as err:
+        raise CLIError(f"--resume: {err}") from None
 
 
 def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None):

@@ -31,7 +31,7 @@ code is the command's. A wrong ``--num-processes`` that JAX does not notice (onl
 count reaches the coordinator) is caught by an all-gather of every process's flags right after
 initialisation: then every process exits 2.
 
-Use in a subcommand (``pneujax simulate`` does this; ``pneujax autotune`` can do the same)::
+Use in a subcommand (``pneujax simulate`` and ``pneujax autotune`` do this)::
 
     from .distributed import add_distributed_args, init_distributed
 
@@ -102,10 +102,12 @@ def _nonnegative_int(text: str) -> int:
     return v
 
 
-def add_distributed_args(parser) -> None:
-    """Add ``--coordinator``, ``--num-processes``, ``--process-id`` and ``--init-timeout``."""
+def add_distributed_args(parser, description: str | None = None) -> None:
+    """Add ``--coordinator``, ``--num-processes``, ``--process-id`` and ``--init-timeout``
+    (``description``: what several processes do in this command, shown by ``--help``)."""
     g = parser.add_argument_group(
-        "multi-process runs (jax.distributed; detected automatically under SLURM / Open MPI)"
+        "multi-process runs (jax.distributed; detected automatically under SLURM / Open MPI)",
+        description,
     )
     g.add_argument(
         "--coordinator",
@@ -253,6 +255,32 @@ def _check_agreement(wanted: Distributed, coordinator: str) -> None:
             f"{sorted(set(int(v) for v in every[:, 0]))}, --process-id {ids}"
             + ("" if len(set(every[:, 2])) == 1 else ", different --coordinator")
         )
+
+
+def agree_on_input(error: CLIError | None, dist: Distributed) -> None:
+    """Raise in every process if the input was refused in any of them.
+
+    For checks whose outcome may differ between processes (a file that one host cannot read,
+    process 0's output folder): a process that went on alone would wait for the others in its
+    first collective. With several processes this is an all-gather of one flag, so every process
+    must call it at the same point.
+
+    Raises:
+        CLIError: ``error`` itself in the process that had it; in the others, one line naming
+            the processes that refused the input.
+    """
+    if dist.num_processes > 1:
+        import numpy as np
+        from jax.experimental import multihost_utils
+
+        every = np.asarray(multihost_utils.process_allgather(np.array([error is not None])))
+        bad = [int(i) for i in np.flatnonzero(every.reshape(-1))]
+        if error is None and bad:
+            raise CLIError(
+                f"process {', '.join(map(str, bad))} refused the input (see its error line)"
+            )
+    if error is not None:
+        raise error
 
 
 def _report_started() -> None:

@@ -5,6 +5,7 @@ a one-process run bit for bit (every simulation is computed alone, on a device b
 layout). Bad flags exit with 2 and one line, write nothing and never hang (timeouts).
 """
 
+import json
 import os
 import socket
 import subprocess
@@ -42,9 +43,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def cli(argv):
+def cli(argv, xla_flags=""):
     """Start ``python -m pneujax.cli argv`` with one CPU device (returns the Popen)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    flags = f"--xla_force_host_platform_device_count=1 {xla_flags}".strip()
+    env = dict(os.environ, XLA_FLAGS=flags)
     return subprocess.Popen(
         [sys.executable, "-m", "pneujax.cli", *argv],
         cwd=ROOT,
@@ -141,3 +143,86 @@ def test_cluster_detection():
     ompi = {"OMPI_MCA_orte_hnp_uri": "1;tcp://10.0.0.1:1", "OMPI_COMM_WORLD_SIZE": "4"}
     assert detect_cluster(ompi) == "Open MPI"
     assert detect_cluster({}) is None
+
+
+# ----------------------------------------------------------------------------- autotune
+
+TUNE = [
+    "autotune",
+    "--controllers",
+    "pid",
+    "--trajectories",
+    "yd1",
+    "--mode",
+    "per_trajectory",
+    "--duration",
+    "0.3",
+    "--steps",
+    "2",
+    "--starts",
+    "1",
+    "--grad",
+    "forward",
+    "--ensemble",
+    "2",  # one plant per process
+    "--heldout",
+    "2",
+    "--time-budget",
+    "3600",  # never reached, but every step's stop decision is then broadcast
+    "--no-plots",
+]
+
+
+def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch):
+    monkeypatch.setenv("PNEUJAX_NO_COMPILE_CACHE", "1")  # the children inherit it
+
+    def start(out, *extra):  # XLA's LLVM at -O0: a third less compile time, same in every run
+        return cli([*TUNE, "--out", str(out), *extra], "--xla_backend_optimization_level=0")
+
+    def dist(port, i):
+        return ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", i]
+
+    port, port_bad = free_port(), free_port()
+    two, one = tmp_path / "two", tmp_path / "one"
+    procs = [start(two, *dist(port, str(i))) for i in (0, 1)]
+    reference = start(one)  # one process, one device: the ensemble is not sharded
+    # Process 0 cannot write its output folder, process 1 could: both exit 2, neither hangs.
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    outs = [blocker / "sub", tmp_path / "never"]
+    refused = [start(outs[i], *dist(port_bad, str(i))) for i in (0, 1)]
+    refusals = [finish(p, timeout=120) for p in refused]
+    for code, _, err in refusals:
+        lines = [x for x in err.splitlines() if x.startswith("pneujax autotune:")]
+        assert code == 2 and len(lines) == 1, err[-2000:]
+    assert "cannot write output folder" in refusals[0][2]
+    assert "process 0 refused the input" in refusals[1][2]
+    results = [finish(p, timeout=400) for p in (*procs, reference)]
+    for code, _, err in results:
+        assert code == 0, err[-2000:]
+    own = [[x for x in out.splitlines() if not x.startswith("[Gloo]")] for _, out, _ in results]
+    assert own[0][-1].startswith("tuned pid") and own[1] == []  # only process 0 prints
+    assert not [x for x in results[1][2].splitlines() if x.startswith(("pneujax", "[pid]"))]
+    for name in ("gains.json", "rmse.csv", "robust_heldout.csv"):
+        assert (two / name).read_bytes() == (one / name).read_bytes(), name
+    h2, h1 = (json.loads((d / "history_pid.json").read_text()) for d in (two, one))
+    assert h2["steps_done"] == h1["steps_done"] == 2
+    for r2, r1 in zip(h2["history"], h1["history"], strict=True):
+        assert (r2["loss"], r2["best"]) == (r1["loss"], r1["best"])  # bitwise (JSON repr)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "one", "two"]
+
+
+def test_autotune_ensemble_must_split_over_the_devices_of_a_multiprocess_run(
+    tmp_path, capsys, monkeypatch
+):
+    import jax
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)  # as if 2 processes x 2 devices
+    monkeypatch.setattr(jax, "devices", lambda: ["d0", "d1", "d2", "d3"])
+    for flag, n, near in (("--ensemble", "6", "e.g. 4 or 8"), ("--heldout", "2", "e.g. 4)")):
+        argv = [*TUNE, "--ensemble", "4", flag, n, "--out", str(tmp_path / "x")]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and f"{flag} {n}:" in err and near in err, err
+        assert "4 devices of 2 processes" in err
+    assert list(tmp_path.iterdir()) == []

@@ -110,3 +110,48 @@ def test_ensemble_loss_is_the_risk_of_separate_runs():
         runs.append(float(simulate("pid", g, "yd3", prm, duration=0.3, substeps=1).rmse))
     assert float(rmse[0]) == pytest.approx(np.mean(runs), rel=1e-10)
     assert float(loss[0]) == pytest.approx(np.mean(runs) / p.thesis_rmse[0], rel=1e-10)
+
+
+SHARDED = """
+import json
+import jax
+import numpy as np
+jax.config.update("jax_enable_x64", True)
+from tuning import make_space
+from tuning.objective import Problem, make_layout
+from tuning.robust import draw_ensemble
+ens = draw_ensemble(4, seed=5)  # 2 plants per device
+assert ens.mesh is not None and ens.mesh.devices.size == 2
+assert len(ens.params.M.sharding.device_set) == 2 and not ens.params.M.is_fully_replicated
+p = Problem(make_space("pid", ["yd2"], band=10.0), ["yd2"], make_layout(1, 2, 0), duration=0.3,
+            substeps=1, grad_method="forward", ensemble=ens, risk_measure="cvar", alpha=0.5)
+theta = np.vstack([p.thesis_theta(), p.thesis_theta() + 0.2])
+sharded = p.value_and_grad(theta, 0.3)  # smoothed: no saturation, a non-zero gradient
+assert all(x.is_fully_replicated for x in sharded)
+whole = jax.tree.map(lambda x: jax.numpy.asarray(np.asarray(x)), ens.params)  # uncommitted
+single = p.value_and_grad(theta, 0.3, whole)  # the same plants on one device, replicated
+print(json.dumps([[np.asarray(x).tolist() for x in r] for r in (sharded, single)]))
+"""
+
+
+def test_sharded_ensemble_gives_the_losses_of_an_unsharded_one():
+    # Two CPU devices in a subprocess: the plants split 2 + 2; CVaR_0.5 (the worst two of four)
+    # needs plants of both devices. Loss, gradient and RMSE equal the one-device computation.
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
+    env = dict(os.environ, XLA_FLAGS=flags)  # LLVM -O0: a third less compile time
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    sharded, single = json.loads(out.stdout.strip().splitlines()[-1])
+    for a, b in zip(sharded, single, strict=True):
+        np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-13, atol=0)
+    assert np.all(np.isfinite(np.array(sharded[1]))) and np.any(np.array(sharded[1]) != 0)

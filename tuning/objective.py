@@ -206,6 +206,7 @@ class Problem:
         self._sim_member = jnp.asarray(layout.sim_member)
         self._sim_traj = jnp.asarray(layout.sim_traj)
         self._weight = jnp.asarray(layout.sim_weight)
+        self._batch_fns = {}
         thesis_rmse, thesis_du = self._batch(self.base, refs, y0, substeps)
         self.thesis_rmse, self.thesis_chatter = np.asarray(thesis_rmse), np.asarray(thesis_du)
         if not np.all(np.isfinite(self.thesis_rmse)):
@@ -272,12 +273,15 @@ class Problem:
 
     def _batch(self, gains, refs, y0, substeps: int):
         """Exact ``(RMSE (B,), Δu_RMS (B,))`` of a batch (on the ensemble: its risk / mean)."""
+        fn = self._batch_fns.get(substeps)
+        if fn is None:  # one jitted function per substeps: same shapes, one compilation
 
-        def batch(gains, refs, y0, plants):
-            one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
-            return jax.vmap(one)(gains, refs, y0)
+            def batch(gains, refs, y0, plants):
+                one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
+                return jax.vmap(one)(gains, refs, y0)
 
-        return self.jit(batch)(gains, refs, y0, self.plants)
+            fn = self._batch_fns[substeps] = self.jit(batch)
+        return fn(gains, refs, y0, self.plants)
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:

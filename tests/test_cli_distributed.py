@@ -113,9 +113,10 @@ def test_two_processes_equal_one_process_bitwise(tmp_path, capsys):
         (["--coordinator", "h:99999", "--num-processes", "2", "--process-id", "0"], "1..65535"),
     ],
 )
-def test_bad_flags_exit_2_one_line_nothing_written(tmp_path, capsys, extra, message):
+@pytest.mark.parametrize("command", ["simulate", "autotune"])
+def test_bad_flags_exit_2_one_line_nothing_written(tmp_path, capsys, extra, message, command):
     out = tmp_path / "x"
-    assert main([*GRID, "--out", str(out), *extra]) == 2
+    assert main([*(GRID if command == "simulate" else TUNE), "--out", str(out), *extra]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and message in err, err
     assert list(tmp_path.iterdir()) == []

@@ -114,25 +114,25 @@ def test_jitted_update_does_not_recompile(pid_problem):
     update = make_update(pid_problem, tx)
     theta = jnp.asarray(np.vstack([pid_problem.thesis_theta(), pid_problem.thesis_theta().mean(0)]))
     carry, _ = update(init_carry(tx, theta), jnp.asarray(0.1))
-    n = update.jitted._cache_size()
+    n = update._cache_size()
     carry, info = update(carry, jnp.asarray(0.0))  # new smoothing
     jax.block_until_ready(carry)
-    assert update.jitted._cache_size() == n == 1
+    assert update._cache_size() == n == 1
 
 
 def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     p = pid_problem
     theta = jnp.asarray(np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]))
     good_theta = theta - 0.05
-    real = p.value_and_grad_with
+    real = p.value_and_grad
 
-    def poisoned(th, s, data):  # member 1's loss and gradient become NaN
+    def poisoned(th, s, data=None):  # member 1's loss and gradient become NaN
         loss, g, r = real(th, s, data)
         return loss.at[1].set(jnp.nan), g.at[1].set(jnp.nan), r
 
     p_nan = object.__new__(Problem)
     p_nan.__dict__.update(p.__dict__)
-    p_nan.value_and_grad_with = poisoned
+    p_nan.value_and_grad = poisoned
     tx = make_optimizer(TuneConfig(learning_rate=0.1))
     update = make_update(p_nan, tx)
     carry = init_carry(tx, theta)

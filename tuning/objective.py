@@ -142,9 +142,6 @@ class Problem:
         params: Plant parameters (nominal by default).
         duration: Run length of the tuning loss, s (default: each reference's own, 20 s for
             the thesis' six).
-        report_duration: Run length of :meth:`report_metrics`, s (default: ``duration``): the
-            tuning loss may use the first part of each run only, every reported number uses
-            the whole run.
         substeps: Integrator substeps per sample.
         grad_method: ``"reverse"`` or ``"forward"``.
         chatter_weight: Weight ``λ`` of the chatter penalty (>= 0): a simulation adds
@@ -155,6 +152,20 @@ class Problem:
             mean); the thesis' normalising RMSE is the same risk of the thesis' gains. Every
             RMSE this problem reports is then that risk RMSE.
         risk_measure, alpha, temperature: :func:`tuning.robust.risk`'s arguments.
+        report_duration: Run length of :meth:`report_metrics`, s (default: ``duration``): the
+            tuning loss may use the first part of each run only, every reported number uses
+            the whole run.
+
+    Devices. A sharded ensemble (:attr:`tuning.robust.Ensemble.mesh`, over every process's
+    devices in a ``jax.distributed`` run) is passed as an argument of every jitted call (JAX
+    refuses to close over an array on another process's devices), and the outputs are fully
+    replicated on that mesh (:attr:`replicated`): every process reads the same losses,
+    gradients and RMSEs, so host-side decisions (best updates, reseeding, CMA-ES) agree.
+    Without an ensemble the plant is a constant of the computation and nothing is sharded.
+
+    Inputs. Every jitted call takes :attr:`data` ``(refs, y0, plants)`` as an argument: the
+    references are never closed-over constants, which XLA would fold at compile time (2–3 s
+    per compilation and every simulation's samples baked into the program).
     """
 
     def __init__(
@@ -190,8 +201,11 @@ class Problem:
         if ensemble is not None:
             check_risk(risk_measure, alpha, temperature)
         self.ensemble = ensemble
+        self.plants = None if ensemble is None else ensemble.params
+        """The ensemble's batched plants (the argument of every jitted call), or None."""
+        self.replicated = None if ensemble is None else ensemble.replicated
+        """``out_shardings`` of the jitted calls (None: not sharded, JAX's default)."""
         self._risk = partial(risk, measure=risk_measure, alpha=alpha, temperature=temperature)
-        self._report_fns = {}
         refs, y0 = stack_references(self.trajectories, dt, duration)
         self.refs, self.y0 = refs, y0
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
@@ -202,6 +216,7 @@ class Problem:
         self._sim_member = jnp.asarray(layout.sim_member)
         self._sim_traj = jnp.asarray(layout.sim_traj)
         self._weight = jnp.asarray(layout.sim_weight)
+        self._batch_fns = {}
         thesis_rmse, thesis_du = self._batch(self.base, refs, y0, substeps)
         self.thesis_rmse, self.thesis_chatter = np.asarray(thesis_rmse), np.asarray(thesis_du)
         if not np.all(np.isfinite(self.thesis_rmse)):
@@ -214,36 +229,44 @@ class Problem:
         self._thesis = jnp.asarray(self.thesis_rmse)
         # A thesis command that never changes (0 V chatter) would divide by zero: floor 1 mV.
         self._thesis_du = jnp.asarray(np.maximum(self.thesis_chatter, 1e-3))
-        # The references enter every jitted function as an argument, never as a closed-over
-        # constant: XLA would otherwise fold their gathers at compile time (2-3 s and an
-        # array of every simulation's samples baked into the program).
-        self.data = (refs, y0)
-        self.report_data = (
-            self.data
-            if report_duration is None or report_duration == duration
-            else stack_references(self.trajectories, dt, report_duration)
-        )
-        self._vg = jax.jit(self._value_and_grad)
-        self._exact = jax.jit(partial(self._sim_metrics, smoothing=0.0))
-        self._cross = jax.jit(lambda g, traj, data: self._runs(g, traj, 0.0, data))
+        self.data = (self._place(refs), self._place(y0), self.plants)
+        """``(refs (T, n, 4), y0 (T,), plants)``: the argument of every jitted call."""
+        self.report_data = self.data
+        """:attr:`data` over the report's run length."""
+        if report_duration is not None and report_duration != duration:
+            r_refs, r_y0 = stack_references(self.trajectories, dt, report_duration)
+            self.report_data = (self._place(r_refs), self._place(r_y0), self.plants)
+        self._report_fns = {}
+        self._value_and_grad_jit = self.jit(self.loss_and_grad)
+        self._exact = self.jit(lambda theta, data: self._sim_metrics(theta, 0.0, data))
+        self._cross = self.jit(lambda g, traj, data: self._runs(data, g, traj, 0.0))
 
-    def value_and_grad(self, theta, smoothing):
-        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (jitted;
-        inside another jitted function call :meth:`value_and_grad_with` with :attr:`data`)."""
-        return self._vg(theta, smoothing, self.data)
+    def _place(self, x):
+        """``x`` as a fully replicated array on the ensemble's mesh when it is sharded (every
+        process holds the same values), else unchanged."""
+        if self.replicated is None:
+            return x
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, self.replicated, lambda idx: x[idx])
 
-    def value_and_grad_with(self, theta, smoothing, data):
-        """:meth:`value_and_grad` with the references ``data`` (:attr:`data`) passed in, for use
-        inside a caller's ``jax.jit`` (not jitted itself)."""
-        return self._value_and_grad(theta, smoothing, data)
+    def jit(self, fn):
+        """``jax.jit(fn)``, with replicated outputs when the ensemble is sharded."""
+        if self.replicated is None:
+            return jax.jit(fn)
+        return jax.jit(fn, out_shardings=self.replicated)
+
+    def value_and_grad(self, theta, smoothing, data=None):
+        """Jitted :meth:`loss_and_grad`; ``data`` defaults to :attr:`data` (inside another
+        jitted function, pass it in as that function's argument)."""
+        return self._value_and_grad_jit(theta, smoothing, self.data if data is None else data)
 
     def exact_rmse(self, theta):
         """Exact RMSE (m) of every simulation, ``(S,)``."""
-        return self._exact(theta, data=self.data)[0]
+        return self._exact(theta, self.data)[0]
 
     def exact_loss(self, theta):
         """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``."""
-        return self.member_loss(*self._exact(theta, data=self.data))
+        return self.member_loss(*self._exact(theta, self.data))
 
     def cross_rmse(self, theta_c):
         """Exact normalised loss terms of every candidate log-gain row on every trajectory,
@@ -263,8 +286,9 @@ class Problem:
 
     def report_metrics(self, theta, substeps: int):
         """Exact RMSE (m) and chatter Δu_RMS (V) of every simulation at ``substeps`` (the
-        accuracy results are reported at, which may be finer than the tuning's), and of the
-        thesis' gains: ``(rmse (S,), du (S,), rmse_thesis (T,), du_thesis (T,))``."""
+        accuracy results are reported at, which may be finer than the tuning's) over the
+        report's run length, and of the thesis' gains: ``(rmse (S,), du (S,), rmse_thesis
+        (T,), du_thesis (T,))``."""
         fn = self._report_fn(substeps)
         return tuple(np.asarray(x) for x in fn(jnp.asarray(theta), self.report_data))
 
@@ -274,35 +298,39 @@ class Problem:
         for its final evaluation."""
         fn = self._report_fn(substeps)
         theta = jnp.asarray(theta)
-        data = self.report_data
-        jax.block_until_ready(fn(theta, data))  # compiles (or reads the compilation cache)
+        jax.block_until_ready(fn(theta, self.report_data))  # compiles (or reads the cache)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(theta, data))
+        jax.block_until_ready(fn(theta, self.report_data))
         return time.perf_counter() - t0
 
     def _report_fn(self, substeps: int):
-        """The jitted ``theta -> (rmse, du, rmse_thesis, du_thesis)`` at ``substeps`` (one
-        compilation per substep count and problem)."""
+        """The jitted ``(theta, data) -> (rmse, du, rmse_thesis, du_thesis)`` at ``substeps``
+        (one compilation per substep count and problem)."""
         if substeps not in self._report_fns:
 
             def report(theta, data):
-                refs, y0 = data
-                tuned = self._batch_raw(
-                    self.gains_for_sims(theta), refs[self._sim_traj], y0[self._sim_traj], substeps
+                refs, y0, plants = data
+                one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
+                tuned = jax.vmap(one)(
+                    self.gains_for_sims(theta), refs[self._sim_traj], y0[self._sim_traj]
                 )
-                thesis = self._batch_raw(self.base, refs, y0, substeps)
+                thesis = jax.vmap(one)(self.base, refs, y0)
                 return (*tuned, *thesis)
 
-            self._report_fns[substeps] = jax.jit(report)
+            self._report_fns[substeps] = self.jit(report)
         return self._report_fns[substeps]
 
     def _batch(self, gains, refs, y0, substeps: int):
         """Exact ``(RMSE (B,), Δu_RMS (B,))`` of a batch (on the ensemble: its risk / mean)."""
-        return jax.jit(partial(self._batch_raw, substeps=substeps))(gains, refs, y0)
+        fn = self._batch_fns.get(substeps)
+        if fn is None:  # one jitted function per substeps: same shapes, one compilation
 
-    def _batch_raw(self, gains, refs, y0, substeps: int):
-        one = partial(self._one, smoothing=0.0, substeps=substeps, chatter=True)
-        return jax.vmap(one)(gains, refs, y0)
+            def batch(gains, refs, y0, plants):
+                one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
+                return jax.vmap(one)(gains, refs, y0)
+
+            fn = self._batch_fns[substeps] = self.jit(batch)
+        return fn(gains, refs, y0, self.plants)
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:
@@ -327,9 +355,10 @@ class Problem:
         return self.gains_at(theta[self._sim_member], self._sim_traj)
 
     # -- evaluations ---------------------------------------------------------------------
-    def _one(self, gains, ref, y0, smoothing, substeps=None, chatter=None):
+    def _one(self, plants, gains, ref, y0, smoothing, substeps=None, chatter=None):
         """``(RMSE m, Δu_RMS V)`` of one simulation (chatter 0 when it is neither penalised nor
-        asked for); on an ensemble, the risk of the RMSEs and the mean chatter."""
+        asked for); on an ensemble (``plants``, batched), the risk of the RMSEs and the mean
+        chatter."""
         sub = self.substeps if substeps is None else substeps
         with_du = self.chatter_weight > 0 if chatter is None else chatter
 
@@ -343,17 +372,19 @@ class Problem:
 
         if self.ensemble is None:
             return run(self.params)
-        r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(self.ensemble.params)
+        r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(plants)
         return self._risk(r), jnp.mean(du)
 
-    def _runs(self, gains, traj, smoothing, data):
+    def _runs(self, data, gains, traj, smoothing):
         """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``."""
-        refs, y0 = data
-        return jax.vmap(self._one, (0, 0, 0, None))(gains, refs[traj], y0[traj], smoothing)
+        refs, y0, plants = data
+        return jax.vmap(partial(self._one, plants), (0, 0, 0, None))(
+            gains, refs[traj], y0[traj], smoothing
+        )
 
     def _sim_metrics(self, theta, smoothing, data):
         """``(RMSE (S,), Δu_RMS (S,))`` of every simulation."""
-        return self._runs(self.gains_for_sims(theta), self._sim_traj, smoothing, data)
+        return self._runs(data, self.gains_for_sims(theta), self._sim_traj, smoothing)
 
     def sim_loss(self, sim_rmse, sim_du):
         """Normalised loss of each simulation ``(S,)``: ``RMSE/RMSE_thesis + λ Δu/Δu_thesis``."""
@@ -368,9 +399,11 @@ class Problem:
         du = jnp.zeros_like(sim_rmse) if sim_du is None else sim_du
         return self.layout.member_loss(self.sim_loss(sim_rmse, du), jnp.ones(len(self._thesis)))
 
-    def _value_and_grad(self, theta, smoothing, data):
-        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
-        refs, y0 = data
+    def loss_and_grad(self, theta, smoothing, data):
+        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (traceable;
+        ``data``: :attr:`data`, an argument so that neither the references nor a sharded
+        ensemble is closed over)."""
+        refs, y0, plants = data
         if self.grad_method == "reverse":
 
             def total(th):
@@ -383,7 +416,7 @@ class Problem:
         # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]
-            r, du = self._one(self.gains_at(th_s, j), refs[j], y0[j], smoothing)
+            r, du = self._one(plants, self.gains_at(th_s, j), refs[j], y0[j], smoothing)
             loss = r / self._thesis[j]
             if self.chatter_weight > 0:
                 loss = loss + self.chatter_weight * du / self._thesis_du[j]

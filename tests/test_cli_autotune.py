@@ -27,6 +27,9 @@ SMALL = [
     "1",
     "--duration",
     "0.3",
+    "--nominal",  # one plant, gradient descent: the cheap path, and the resumable one
+    "--method",
+    "gradient",
 ]
 
 
@@ -112,6 +115,7 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
                 "1",
                 "--duration",
                 "0.3",
+                *SMALL[-3:],
                 "--no-plots",
                 "--resume",
                 "--out",
@@ -134,6 +138,7 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
                 "2",
                 "--duration",
                 "0.3",
+                *SMALL[-3:],
                 "--no-plots",
                 "--resume",
                 "--out",
@@ -206,7 +211,8 @@ def test_trajectory_file_and_plant_file(tmp_path, capsys):
     pj.PlantParams(M=7.0).save(plant)
     out = tmp_path / "o"
     argv = ["autotune", "--controllers", "pid", "--steps", "2", "--starts", "1", "--duration",
-            "0.3", "--no-plots", "--trajectory-file", str(traj), "--plant", str(plant)]  # fmt: skip
+            "0.3", "--no-plots", "--trajectory-file", str(traj), "--plant", str(plant),
+            "--nominal"]  # fmt: skip
     assert main([*argv, "--out", str(out)]) == 0
     rows = [ln for ln in (out / "rmse.md").read_text().splitlines() if ln.startswith("| pid |")]
     assert [r.split("|")[2].strip() for r in rows] == ["wave"]  # only the file's trajectory

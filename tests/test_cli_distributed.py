@@ -164,6 +164,8 @@ TUNE = [
     "1",
     "--grad",
     "forward",
+    "--method",
+    "gradient",
     "--ensemble",
     "2",  # one plant per process
     "--heldout",

@@ -71,11 +71,11 @@ class TuneConfig:
         grad_method: ``"reverse"`` (checkpointed) or ``"forward"`` (sensitivities).
         duration: Run length, s (None: the references' own, 20 s). Every reported RMSE is over
             the whole run.
-        tune_duration: Run length of the tuning loss, s (None: ``duration``): the search sees
-            the first ``tune_duration`` s of each run only, which makes each evaluation that
-            much cheaper; the final choice between starts and every reported number use the
-            whole run. 10 s covers one period of the slowest thesis sine (0.1 Hz) and two of the
-            square waves.
+        tune_duration: Run length of the tuning loss, s (None, or at least the run length:
+            the whole run): the search sees the first ``tune_duration`` s of each run only,
+            which makes each evaluation that much cheaper; the final choice between starts and
+            every reported number use the whole run. 10 s covers one period of the slowest
+            thesis sine (0.1 Hz) and two of the square waves.
         substeps: Integrator substeps per sample while tuning (1: position within ~0.05 mm and
             pressures within ~1.2 kPa of Radau, and half the cost of 2).
         report_substeps: Substeps of the final exact evaluation that every reported RMSE and
@@ -181,12 +181,6 @@ class TuneConfig:
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
                 bad(name, value, "a positive number of seconds or None")
-        if (
-            self.tune_duration is not None
-            and self.duration is not None
-            and self.tune_duration > self.duration
-        ):
-            bad("tune_duration", self.tune_duration, f"<= duration = {self.duration} s")
         for name in ("substeps", "report_substeps"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -485,11 +479,8 @@ def autotune(
                     f"trajectories have different durations {sorted(own)}; pass duration"
                 )
             report_duration = own.pop()
-        if config.tune_duration > report_duration:
-            raise ValueError(
-                f"tune_duration must be <= the run length {report_duration} s, "
-                f"got {config.tune_duration}"
-            )
+        if config.tune_duration >= report_duration:  # the search sees the whole run
+            report_duration = None
 
     def make_problem(n_starts):
         n_per, n_shared = member_counts(mode, n_starts)
@@ -498,7 +489,7 @@ def autotune(
             trajectories,
             make_layout(len(trajectories), n_per, n_shared),
             params,
-            config.tune_duration if config.tune_duration is not None else config.duration,
+            config.duration if report_duration is None else config.tune_duration,
             config.substeps,
             config.grad_method,
             chatter_weight=config.chatter_weight,

@@ -1,5 +1,11 @@
 """``pneujax autotune``: tune the three controllers on the six trajectories, both modes.
 
+By default the tuning is **robust**: over an ensemble of plants drawn around the nominal one
+(``PlantParams.test_bed()``, or ``--plant FILE``; :mod:`tuning.robust`), by CMA-ES then gradient
+descent (:mod:`tuning.presets`), and the tuned gains are checked on fresh plant draws
+(``robust_heldout.md``). ``--nominal`` tunes the nominal plant alone (``PlantParams()`` unless
+``--plant`` is given), the tool's behaviour before robust tuning.
+
 Writes into ``--out`` (default ``results/autotune``):
 
 * ``gains.json`` — tuned gains (format of :mod:`pneujax.gains_io`; ``pneujax simulate --gains``
@@ -8,6 +14,9 @@ Writes into ``--out`` (default ``results/autotune``):
   tuned per-trajectory, tuned shared, and the thesis' experimental Table 5.4, each labelled;
 * ``history_<controller>.json`` and ``loss_curves.png`` — the optimisation history;
 * ``tracking_<controller>.png`` — before/after tracking on every trajectory;
+* ``robust_heldout.md`` and ``.csv`` (robust runs) — per controller, trajectory and gain set
+  (thesis, tuned per trajectory, tuned shared): RMSE on the nominal plant, and mean, p90 and
+  worst over ``--heldout`` fresh plants;
 * ``checkpoint/<controller>.npz`` — resumable state (``--resume``), data only
   (:mod:`tuning.checkpoint`: loading it never runs code; a truncated, foreign or edited file is
   refused with one line and exit code 2).
@@ -218,7 +227,12 @@ def add_parser(sub) -> None:
         "--robust",
         action="store_true",
         help="tune over an ensemble of plants around the nominal one (tuning.robust) and "
-        "write a held-out report (robust_heldout.md) on fresh draws",
+        "write a held-out report (robust_heldout.md) on fresh draws (the default)",
+    )
+    p.add_argument(
+        "--nominal",
+        action="store_true",
+        help="tune the nominal plant alone (PlantParams(), or --plant), no ensemble",
     )
     p.add_argument(
         "--ensemble",
@@ -277,10 +291,14 @@ def _robust_changes(args) -> dict:
     """TuneConfig changes of --robust/--ensemble/--risk/--cvar-alpha/--uncertainty."""
     from tuning.robust import DEFAULT_ENSEMBLE, load_ranges
 
-    robust = args.robust or any(
-        getattr(args, a) is not None for a in ("ensemble", "risk", "uncertainty")
-    )
-    if not robust:
+    asked = [
+        f"--{a.replace('_', '-')}"
+        for a in ("robust", "ensemble", "risk", "cvar_alpha", "uncertainty", "nominal_gains")
+        if getattr(args, a) not in (None, False)
+    ]
+    if args.nominal:
+        if asked:
+            raise CLIError(f"--nominal tunes one plant: it cannot be combined with {asked[0]}")
         return {}
     changes = {"ensemble": args.ensemble or DEFAULT_ENSEMBLE}
     if args.risk is not None:
@@ -298,7 +316,7 @@ def _robust_changes(args) -> dict:
 def _config(args, controller: str, robust: dict | None = None):
     from tuning.presets import preset
 
-    cfg = preset(controller)
+    cfg = preset(controller, robust=bool(robust))
     changes = {"seed": args.seed, **(robust or {})}
     for attr, name in (
         ("band", "band"),
@@ -450,7 +468,7 @@ def run(args) -> int:
         seconds = time.perf_counter() - t_all
         if robust:  # a collective computation on a sharded ensemble: in every process
             held_md, held_csv = heldout_tables(
-                results, trajectories, configs, args.heldout, nominal_gains
+                results, trajectories, configs, args.heldout, nominal_gains, params
             )
         if out is None:  # another process writes
             return 130 if interrupted else 0
@@ -535,25 +553,30 @@ def _load_checkpoint(path: Path, key: dict, template):
         raise CLIError(f"--resume: {err}") from None
 
 
-def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None):
+def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None):
     """Markdown and CSV of the held-out robustness report: per controller, trajectory and gain
     set (thesis, nominally tuned if given, robustly tuned), RMSE (mm) on the nominal plant and
-    mean, p90 and worst over ``n_heldout`` fresh plant draws."""
-    from tuning.robust import HELDOUT_SEED_OFFSET, draw_ensemble, heldout_table
+    mean, p90 and worst over ``n_heldout`` fresh plant draws around ``nominal`` (the tuning's
+    nominal plant: ``--plant``, else :func:`tuning.robust.nominal_plant`)."""
+    from tuning.robust import HELDOUT_SEED_OFFSET, draw_ensemble, heldout_table, nominal_plant
+
+    nominal = nominal_plant() if nominal is None else nominal
 
     from ..controllers import reference_gains
 
     rows = []
     for c, r in results.items():
         cfg = configs[c]
-        heldout = draw_ensemble(n_heldout, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, cfg.uncertainty)
+        heldout = draw_ensemble(
+            n_heldout, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, cfg.uncertainty, nominal
+        )
         sets = {"thesis": {t: reference_gains(c, t) for t in trajectories}}
         if nominal_gains is not None:
             sets["tuned nominal"] = nominal_gains[c]
         sets["tuned robust"] = r.per_trajectory
         if r.shared is not None:
             sets["tuned robust shared"] = {t: r.shared for t in trajectories}
-        rows += heldout_table(c, sets, trajectories, heldout, duration=cfg.duration)
+        rows += heldout_table(c, sets, trajectories, heldout, nominal, duration=cfg.duration)
     lines = [
         f"Held-out robustness: RMSE (mm) on the nominal plant and over {n_heldout} fresh plant "
         "draws (Latin hypercube over the uncertainty set, never used while tuning).",

@@ -36,7 +36,7 @@ _COMMON = dict(
 _PRESETS = {
     "pid": TuneConfig(**_COMMON),
     "smc": TuneConfig(**_COMMON, chatter_weight=0.1),
-    "npid": TuneConfig(**_COMMON, chatter_weight=1.0),
+    "npid": TuneConfig(**_COMMON, chatter_weight=1.0, hybrid_fraction=0.75),
 }
 
 

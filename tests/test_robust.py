@@ -140,7 +140,7 @@ theta = np.vstack([p.thesis_theta(), p.thesis_theta() + 0.2])
 sharded = p.value_and_grad(theta, 0.3)  # smoothed: no saturation, a non-zero gradient
 assert all(x.is_fully_replicated for x in sharded)
 whole = jax.tree.map(lambda x: jax.numpy.asarray(np.asarray(x)), ens.params)  # uncommitted
-single = p.value_and_grad(theta, 0.3, whole)  # the same plants on one device, replicated
+single = p.value_and_grad(theta, 0.3, (*p.data[:2], whole))  # the same plants on one device
 print(json.dumps([[np.asarray(x).tolist() for x in r] for r in (sharded, single)]))
 """
 

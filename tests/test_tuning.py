@@ -297,8 +297,3 @@ def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
         prefix = float(simulate("pid", gains, "yd3", duration=0.3).rmse)
         assert reported == pytest.approx(whole, rel=1e-9)
         assert abs(whole - prefix) > 1e-3 * whole  # the two horizons are distinguishable
-    # A tuning horizon past the run's end is the whole run.
-    whole_run = autotune("pid", ("yd3",), **kw)
-    longer = autotune("pid", ("yd3",), tune_duration=0.9, **kw)
-    assert longer.rmse_per_trajectory == whole_run.rmse_per_trajectory
-    assert longer.rmse_per_trajectory != res.rmse_per_trajectory

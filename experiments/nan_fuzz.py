@@ -61,8 +61,16 @@ def draw_gains(controller: str, n: int, seed: int, lo: float = 0.01, hi: float =
     return thesis + factor, traj, batched
 
 
-def fuzz(controller: str, n: int = 128, duration: float = 20.0, seed: int = 0, substeps: int = 1):
-    """Counts ``{"nan_rmse", "nan_grad", "n"}`` and the per-set ``(rmse, grad)`` arrays."""
+def fuzz(
+    controller: str,
+    n: int = 128,
+    duration: float = 20.0,
+    seed: int = 0,
+    substeps: int = 1,
+    grad_guard: str = "reverse",
+):
+    """Counts ``{"nan_rmse", "nan_grad", "n"}`` and the per-set ``(rmse, grad)`` arrays
+    (``grad_guard``: the loop's derivative guard, ``"none"`` for the true derivative)."""
     ctrl = get_controller(controller)
     log_g, traj, base = draw_gains(controller, n, seed)
     refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
@@ -75,7 +83,9 @@ def fuzz(controller: str, n: int = 128, duration: float = 20.0, seed: int = 0, s
             for k, i in enumerate(idx):
                 leaves[i] = jnp.exp(lg[k])
             g = ctrl.gains_type(*leaves)
-            return tracking_rmse(ctrl.name, g, refs[j], y0[j], params, substeps=substeps)
+            return tracking_rmse(
+                ctrl.name, g, refs[j], y0[j], params, substeps=substeps, grad_guard=grad_guard
+            )
 
         return jax.value_and_grad(rmse)(lg)
 
@@ -97,11 +107,12 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="run length, s (20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--controllers", default="pid,smc,npid")
+    ap.add_argument("--grad-guard", default="reverse", help="reverse (default) or none")
     args = ap.parse_args(argv)
     total = {"n": 0, "nan_rmse": 0, "nan_grad": 0}
     for c in args.controllers.split(","):
         t0 = time.perf_counter()
-        counts, _, _ = fuzz(c, args.n, args.duration, args.seed)
+        counts, _, _ = fuzz(c, args.n, args.duration, args.seed, grad_guard=args.grad_guard)
         for k in total:
             total[k] += counts[k]
         print(

@@ -56,6 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._guard import GUARD_BOUND, check_guard, guard
 from ._open_loop import rest_state
 from ._pytree import concrete_values
 from ._timing import TS
@@ -96,6 +97,12 @@ class LoopOptions(NamedTuple):
             (:func:`tracking_rmse`).
         checkpoint: Rematerialise the scan body in reverse mode (False: the plain scan, kept for
             the gradient-cost benchmark).
+        grad_guard: Derivative guard on the scan carry, ``"reverse"`` (default), ``"forward"``
+            (for ``jax.jvp``/``jacfwd``) or ``"none"`` (:mod:`pneujax._guard`): keeps the
+            carry's adjoint (tangent) at most ``guard_bound`` in max-abs, so that a finite RMSE
+            always has a finite gradient; identical to the true derivative below the bound.
+        guard_bound: That bound, in the carry's units per unit of the loss
+            (:data:`pneujax._guard.GUARD_BOUND`, 1e50).
     """
 
     substeps: int = 2
@@ -103,6 +110,8 @@ class LoopOptions(NamedTuple):
     unroll: int = 1
     record: bool = False
     checkpoint: bool = True
+    grad_guard: str = "reverse"
+    guard_bound: float = GUARD_BOUND
 
 
 class SimResult(NamedTuple):
@@ -198,6 +207,8 @@ def _loop(
     zero = jnp.zeros((), dtype)
 
     def body(carry, inp):
+        # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound.
+        carry = guard(carry, options.grad_guard, options.guard_bound)
         x, cs, sq, sq_du, u_prev, bad, hit = carry
         started = u_prev[1]
         u_prev = u_prev[0]
@@ -263,6 +274,7 @@ def _prepare(controller, gains, ref_samples, options: LoopOptions):
     """
     ctrl = get_controller(controller)
     check_method(options.method, options.substeps)
+    check_guard(options.grad_guard)
     ref_samples = jnp.asarray(ref_samples)
     _check_inputs(ctrl, gains, ref_samples)
     return ctrl, ref_samples
@@ -291,7 +303,7 @@ def _check_values(smoothing, dt):
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll"))
+@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll", "grad_guard"))
 def rollout(
     controller: str | Controller,
     gains,
@@ -305,6 +317,7 @@ def rollout(
     meas_noise=None,
     unroll: int = 1,
     key=None,
+    grad_guard: str = "reverse",
 ) -> SimResult:
     """Closed-loop run on explicit arrays; pure, jit-compiled, vmappable, differentiable.
 
@@ -325,12 +338,17 @@ def rollout(
         unroll: ``lax.scan`` unroll factor (static; speed only).
         key: ``jax.random`` key of the pressure-sensor noise ``params.p_noise``; ``None`` uses
             :func:`pneujax.plant.default_key` (key 0), so a run is always deterministic.
+        grad_guard: Derivative guard (static): ``"reverse"`` (default: ``jax.grad`` of a
+            finite RMSE is finite), ``"forward"`` (pass it for ``jax.jvp`` / ``jacfwd``) or
+            ``"none"`` (:class:`LoopOptions`, :mod:`pneujax._guard`).
 
     Returns:
         :class:`SimResult`. A run that failed (``status`` 1) has its traces held at their last
         finite values from the failing sample on.
     """
-    options = LoopOptions(substeps=substeps, method=method, unroll=unroll, record=True)
+    options = LoopOptions(
+        substeps=substeps, method=method, unroll=unroll, record=True, grad_guard=grad_guard
+    )
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, _, _, status, (xs, u, y_hat, bad_k) = _loop(
         ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options
@@ -371,16 +389,17 @@ class Metrics(NamedTuple):
     status: jax.Array
 
 
-_METRIC_STATICS = ("controller", "substeps", "method", "unroll", "checkpoint")
+_METRIC_STATICS = ("controller", "substeps", "method", "unroll", "checkpoint", "grad_guard")
 
 
 def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method,
-             meas_noise, unroll, checkpoint, key) -> Metrics:  # fmt: skip
+             meas_noise, unroll, checkpoint, key, grad_guard) -> Metrics:  # fmt: skip
     """The traceless run behind :func:`tracking_metrics` and :func:`tracking_rmse` (whatever a
     caller does not use, XLA drops)."""
     options = LoopOptions(
-        substeps=substeps, method=method, unroll=unroll, record=False, checkpoint=checkpoint
-    )
+        substeps=substeps, method=method, unroll=unroll, record=False, checkpoint=checkpoint,
+        grad_guard=grad_guard,
+    )  # fmt: skip
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, du_rms, _, status, _ = _loop(
         ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options
@@ -404,12 +423,13 @@ def tracking_metrics(
     unroll: int = 1,
     checkpoint: bool = True,
     key=None,
+    grad_guard: str = "reverse",
 ) -> Metrics:
     """RMSE and command chatter of a closed-loop run without storing traces (:class:`Metrics`;
     arguments as :func:`tracking_rmse`)."""
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method, meas_noise,
-        unroll, checkpoint, key,
+        unroll, checkpoint, key, grad_guard,
     )  # fmt: skip
 
 
@@ -429,11 +449,13 @@ def tracking_rmse(
     unroll: int = 1,
     checkpoint: bool = True,
     key=None,
+    grad_guard: str = "reverse",
 ):
     """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
 
     ``checkpoint`` (static, default True) rematerialises the scan body in reverse mode; False
-    gives the plain scan (for the gradient-cost benchmark). ``key``: the sensor-noise key, as in
+    gives the plain scan (for the gradient-cost benchmark). ``key``: the sensor-noise key and
+    ``grad_guard`` the derivative guard (``"forward"`` for ``jax.jvp`` / ``jacfwd``), as in
     :func:`rollout`.
 
     The squared error is accumulated in the scan carry, so memory does not grow with the batch
@@ -441,7 +463,7 @@ def tracking_rmse(
     """
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method, meas_noise,
-        unroll, checkpoint, key,
+        unroll, checkpoint, key, grad_guard,
     ).rmse  # fmt: skip
 
 
@@ -477,6 +499,7 @@ def simulate(
     noise_std=None,
     key=None,
     unroll: int = 1,
+    grad_guard: str = "reverse",
 ) -> SimResult:
     """Simulate the closed loop of ``controller`` with ``gains`` tracking ``reference``.
 
@@ -503,6 +526,7 @@ def simulate(
             deterministic, and two calls without a key see the same noise. Pass different keys
             to see different noise realisations.
         unroll: ``lax.scan`` unroll factor (speed only).
+        grad_guard: Derivative guard, as in :func:`rollout` (``"forward"`` for ``jax.jvp``).
 
     Returns:
         :class:`SimResult` (``rmse`` in m, ``rmse_mm`` in mm).
@@ -513,6 +537,7 @@ def simulate(
     """
     get_controller(controller)
     check_method(method, substeps)
+    check_guard(grad_guard)
     _check_values(smoothing, dt)
     params = PlantParams() if params is None else params
     if isinstance(reference, (str, Reference)):
@@ -551,4 +576,5 @@ def simulate(
         meas_noise=meas_noise,
         unroll=unroll,
         key=key,
+        grad_guard=grad_guard,
     )

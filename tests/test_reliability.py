@@ -1,6 +1,6 @@
 """Reliability (issue 11): random gains at 0.01–100x the thesis' never give a NaN RMSE, a finite
 RMSE has a finite gradient, the controllers' state bounds are never reached by the thesis' gains,
-and a zero gain does not poison a bound's gradient. Short horizon (0.6 s), all sets vmapped."""
+and a zero gain does not poison a bound's gradient. Short horizon (2.5 s), all sets vmapped."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import pneujax
+from pneujax import _guard as pneujax_guard
 from pneujax import simulate, thesis_gains
 from pneujax.controllers import get_controller
 from pneujax.controllers._base import bound_by_gain
@@ -26,8 +27,11 @@ _spec.loader.exec_module(nan_fuzz)
 
 @pytest.mark.parametrize("controller", ["pid", "smc", "npid"])
 def test_random_gains_give_finite_rmse_and_finite_gradient(controller):
-    # 128 sets per controller, 384 in all (the issue's count), on 0.6 s of each trajectory.
-    counts, rmse, grad = nan_fuzz.fuzz(controller, n=128, duration=0.6, seed=1)
+    # 128 sets per controller, 384 in all (the issue's count), on 2.5 s of each trajectory. Seed 0
+    # holds NPID set 34 (y_d5, κ 0.38, λ_z 12, k_d 694): bounded chattering whose true derivative
+    # is 1e190 after 1.5 s and overflows (NaN gradient) by 2.5 s without the loop's derivative
+    # guard (pneujax._guard); the guard keeps it finite.
+    counts, rmse, grad = nan_fuzz.fuzz(controller, n=128, duration=2.5, seed=0)
     assert counts["nan_rmse"] == 0, counts
     assert counts["nan_grad"] == 0, counts
     assert np.all(rmse > 0)
@@ -90,3 +94,36 @@ def test_zero_gain_bound_has_finite_gradient():
     assert float(f(0.0)) == 3.0 and float(f(10.0)) == 1.0
     assert np.isfinite(float(jax.grad(f)(0.0)))
     assert float(jax.grad(f)(10.0)) == pytest.approx(-10.0 / 100.0)
+
+
+def _doubling_map(theta, guard_mode, bound=pneujax_guard.GUARD_BOUND, n=1100):
+    """x_{k+1} = 2θ x_k mod 1: bounded, but the derivative grows like 2^k (2^1100 overflows),
+    like the chattering closed loops of the fuzz. Returns x_n (in [0, 1))."""
+
+    def body(x, _):
+        x, flag = pneujax_guard.guard((x, jnp.isfinite(x)), guard_mode, bound)
+        return jnp.where(flag, jnp.mod(2.0 * theta * x, 1.0), x), None
+
+    x, _ = jax.lax.scan(body, jnp.asarray(0.3), None, length=n)
+    return x
+
+
+@pytest.mark.parametrize("mode", ["reverse", "forward"])
+def test_guard_is_exact_below_its_bound_and_finite_above(mode):
+    d = jax.grad if mode == "reverse" else jax.jacfwd
+    theta = 1.0
+    # 40 steps: adjoints ~2^40 = 1e12, below the bound: the same bits as the plain derivative.
+    short = lambda m: float(d(lambda t: _doubling_map(t, m, n=40))(theta))  # noqa: E731
+    assert short(mode) == short("none") and np.isfinite(short("none"))
+    # 1100 steps: the plain derivative overflows (inf, then inf·0 = NaN); the guarded one is
+    # finite and huge (each of the ~1000 samples past the bound contributes ≤ 2·B).
+    assert not np.isfinite(float(d(lambda t: _doubling_map(t, "none"))(theta)))
+    g = float(d(lambda t: _doubling_map(t, mode))(theta))
+    assert np.isfinite(g) and 1e48 < abs(g) < 1e55
+    # The forward value is the identity in every mode.
+    assert float(_doubling_map(theta, mode)) == float(_doubling_map(theta, "none"))
+
+
+def test_unknown_grad_guard_is_a_value_error():
+    with pytest.raises(ValueError, match="grad_guard 'sideways'"):
+        simulate("pid", thesis_gains("pid", "yd1"), "yd1", duration=0.1, grad_guard="sideways")

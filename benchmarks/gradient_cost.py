@@ -13,6 +13,8 @@ the machine hits them all alike:
   SMC / NPID, 1 substep), so against that faster forward the ratios would be ~4.3 / 4.1 / 5.9;
 * ``reverse-ckpt``: ``jax.value_and_grad`` through the rematerialised scan (the tuner's
   ``grad_method="reverse"``);
+* ``reverse-unguarded``: the same without the derivative guard on the scan carry
+  (``grad_guard="none"``, :mod:`pneujax._guard`): the guard's cost in reverse mode;
 * ``reverse-naive``: the same through the plain scan (every residual stored);
 * ``forward-ckpt`` / ``forward``: forward-mode sensitivities (``jax.jacfwd``, one tangent per tuned
   gain; the tuner's ``grad_method="forward"``), with and without the rematerialised body.
@@ -21,7 +23,16 @@ the machine hits them all alike:
 ``PNEUJAX_NO_XLA_FLAGS=1``, i.e. without the XLA option that compiles each loop into one CPU
 kernel (see ``pneujax._xla``), and prints the speed-up of each entry.
 
-Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]``
+``--public-api`` (issue 11) times the public entry point instead, at :func:`pneujax.simulate`'s
+defaults (2 substeps, 20 s): the loss is the mean of six ``simulate(c, g_j, y_dj).rmse`` calls,
+one per thesis trajectory with its own thesis gains (log-gains, one parameter vector per
+trajectory); the forward reference is that loss alone, and the methods are
+``simulate-grad`` (``jax.value_and_grad`` of it), ``simulate-grad-unguarded`` (the same with
+``grad_guard="none"``) and ``tracking_rmse-grad`` (value and gradient of the same loss through the
+traceless :func:`pneujax.tracking_rmse`, for comparison; its ratio is also to simulate's forward).
+
+Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
+[--public-api]``
 """
 
 from __future__ import annotations
@@ -33,7 +44,8 @@ import subprocess
 import sys
 import time
 
-METHODS = ("reverse-ckpt", "reverse-naive", "forward-ckpt", "forward")
+METHODS = ("reverse-ckpt", "reverse-unguarded", "reverse-naive", "forward-ckpt", "forward")
+PUBLIC_METHODS = ("simulate-grad", "simulate-grad-unguarded", "tracking_rmse-grad")
 
 
 def measure(args) -> dict:
@@ -78,42 +90,125 @@ def measure(args) -> dict:
                 leaves[i] = jnp.full(n_sim, jnp.exp(theta[k]))
             return ctrl.gains_type(*leaves)
 
-        def loss(theta, ckpt=True, name=name, gains_of=gains_of):
+        def loss(theta, ckpt=True, guard="reverse", name=name, gains_of=gains_of):
             def one(g, rf, y):
                 return tracking_rmse(
-                    name, g, rf, y, params, substeps=args.substeps, checkpoint=ckpt
-                )
+                    name, g, rf, y, params, substeps=args.substeps, checkpoint=ckpt,
+                    grad_guard=guard,
+                )  # fmt: skip
 
             return jnp.mean(jax.vmap(one)(gains_of(theta), refs, y0))
 
         fns = {
             "forward-only": jax.jit(loss),
             "reverse-ckpt": jax.jit(jax.value_and_grad(loss)),
+            "reverse-unguarded": jax.jit(
+                jax.value_and_grad(lambda th, f=loss: f(th, True, "none"))
+            ),
             "reverse-naive": jax.jit(jax.value_and_grad(lambda th, f=loss: f(th, False))),
-            "forward-ckpt": jax.jit(jax.jacfwd(lambda th, f=loss: (f(th),) * 2, has_aux=True)),
-            "forward": jax.jit(jax.jacfwd(lambda th, f=loss: (f(th, False),) * 2, has_aux=True)),
+            "forward-ckpt": jax.jit(
+                jax.jacfwd(lambda th, f=loss: (f(th, True, "forward"),) * 2, has_aux=True)
+            ),
+            "forward": jax.jit(
+                jax.jacfwd(lambda th, f=loss: (f(th, False, "forward"),) * 2, has_aux=True)
+            ),
         }
         chosen = ["forward-only"] + [m for m in args.methods.split(",") if m]
-        for m in chosen:
-            jax.block_until_ready(fns[m](theta0))  # compile
-        best = {m: float("inf") for m in chosen}
-        for _ in range(args.repeats):
-            for m in chosen:
-                t0 = time.perf_counter()
-                jax.block_until_ready(fns[m](theta0))
-                best[m] = min(best[m], time.perf_counter() - t0)
-        for m in chosen:
-            table["rows"].append((name, m, len(idx), best[m], best[m] / best["forward-only"]))
+        _interleaved(fns, chosen, theta0, args, table, name, len(idx))
     return table
+
+
+def measure_public(args) -> dict:
+    """The ``--public-api`` table: value-and-gradient through ``pneujax.simulate(...).rmse``."""
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    from pneujax import enable_compiled_cpu_loops
+
+    enable_compiled_cpu_loops()
+    from pneujax import (
+        PlantParams,
+        compiled_cpu_loops,
+        reference_arrays,
+        simulate,
+        thesis_gains,
+        tracking_rmse,
+    )
+    from pneujax.controllers import get_controller
+    from pneujax.references import THESIS_TRAJECTORIES
+
+    params = PlantParams()
+    table = {
+        "header": f"mean of {len(THESIS_TRAJECTORIES)} simulate(...).rmse at simulate's defaults "
+        f"(2 substeps, {args.duration:g} s), float64, {jax.devices()[0].platform}, best of "
+        f"{args.repeats} interleaved rounds, compiled CPU loops: {compiled_cpu_loops()}",
+        "rows": [],
+    }
+    arrays = [reference_arrays(t, duration=args.duration) for t in THESIS_TRAJECTORIES]
+    for name in args.controllers.split(","):
+        ctrl = get_controller(name)
+        base = [thesis_gains(name, t) for t in THESIS_TRAJECTORIES]
+        idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
+        theta0 = jnp.log(jnp.asarray([[float(b[i]) for i in idx] for b in base]))
+
+        def gains_of(theta, j, base=base, idx=idx):
+            leaves = list(base[j])
+            for k, i in enumerate(idx):
+                leaves[i] = jnp.exp(theta[j, k])
+            return type(base[j])(*leaves)
+
+        def loss_sim(theta, guard="reverse", name=name, gains_of=gains_of):
+            r = [
+                simulate(name, gains_of(theta, j), t, params, duration=args.duration,
+                         grad_guard=guard).rmse
+                for j, t in enumerate(THESIS_TRAJECTORIES)
+            ]  # fmt: skip
+            return jnp.mean(jnp.stack(r))
+
+        def loss_trm(theta, name=name, gains_of=gains_of):
+            r = [
+                tracking_rmse(name, gains_of(theta, j), s, y, params)
+                for j, (s, y) in enumerate(arrays)
+            ]
+            return jnp.mean(jnp.stack(r))
+
+        fns = {
+            "forward-only": jax.jit(loss_sim),
+            "simulate-grad": jax.jit(jax.value_and_grad(loss_sim)),
+            "simulate-grad-unguarded": jax.jit(
+                jax.value_and_grad(lambda th, f=loss_sim: f(th, "none"))
+            ),
+            "tracking_rmse-grad": jax.jit(jax.value_and_grad(loss_trm)),
+        }
+        chosen = ["forward-only"] + [m for m in args.methods.split(",") if m in fns]
+        _interleaved(fns, chosen, theta0, args, table, name, len(idx))
+    return table
+
+
+def _interleaved(fns, chosen, theta0, args, table, name, n_par) -> None:
+    """Best-of-``args.repeats`` interleaved wall times of ``fns[m](theta0)``, appended as rows."""
+    import jax
+
+    for m in chosen:
+        jax.block_until_ready(fns[m](theta0))  # compile
+    best = {m: float("inf") for m in chosen}
+    for _ in range(args.repeats):
+        for m in chosen:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fns[m](theta0))
+            best[m] = min(best[m], time.perf_counter() - t0)
+    for m in chosen:
+        table["rows"].append((name, m, n_par, best[m], best[m] / best["forward-only"]))
 
 
 def print_table(table, speedup=None) -> None:
     print(f"# {table['header']}")
     extra = f" {'xla-opt speed-up':>17}" if speedup else ""
-    print(f"{'controller':<10} {'method':<14} {'P':>2} {'time s':>9} {'ratio':>7}{extra}")
+    print(f"{'controller':<10} {'method':<24} {'P':>2} {'time s':>9} {'ratio':>7}{extra}")
     for i, (name, m, p, t, r) in enumerate(table["rows"]):
         more = f" {speedup[i]:>16.1f}x" if speedup else ""
-        print(f"{name:<10} {m:<14} {p:>2} {t:>9.4f} {r:>7.2f}{more}", flush=True)
+        print(f"{name:<10} {m:<24} {p:>2} {t:>9.4f} {r:>7.2f}{more}", flush=True)
 
 
 def main(argv=None) -> None:
@@ -122,7 +217,17 @@ def main(argv=None) -> None:
     ap.add_argument("--substeps", type=int, default=1, help="integrator steps per sample")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--controllers", default="pid,smc,npid")
-    ap.add_argument("--methods", default="reverse-ckpt,forward-ckpt")
+    ap.add_argument(
+        "--methods",
+        default=None,
+        help=f"comma list of {METHODS} (default reverse-ckpt,forward-ckpt), or with "
+        f"--public-api of {PUBLIC_METHODS} (default all)",
+    )
+    ap.add_argument(
+        "--public-api",
+        action="store_true",
+        help="time value_and_grad through pneujax.simulate(...).rmse at its defaults",
+    )
     ap.add_argument(
         "--replicas",
         type=int,
@@ -132,7 +237,9 @@ def main(argv=None) -> None:
     ap.add_argument("--compare-xla", action="store_true", help="also time without the XLA option")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # child process mode
     args = ap.parse_args(argv)
-    table = measure(args)
+    if args.methods is None:
+        args.methods = ",".join(PUBLIC_METHODS) if args.public_api else "reverse-ckpt,forward-ckpt"
+    table = measure_public(args) if args.public_api else measure(args)
     if args.json:
         print(json.dumps(table))
         return

@@ -10,23 +10,32 @@ log-gains (``jax.value_and_grad``), all sets of a controller in one vmapped call
 
 Run from the repository root: ``PYTHONPATH=. python experiments/nan_fuzz.py [--n 128]
 [--duration 20] [--seed 0]`` (the issue's setting: 128 sets per controller, 384 in all, 20 s).
-tests/test_reliability.py runs the same fuzz on a 0.6 s horizon.
+tests/test_reliability.py runs the same fuzz on a 2.5 s horizon.
 
 Measured (seed 0, 1 substep, 2-core CPU shared with other jobs, ~30 s per controller at 20 s):
 
 * before the bounded states (main): NPID 90 of 128 sets with a NaN RMSE on 2 s runs (the issue
   counted 91 at 20 s); SMC 8 sets with a finite RMSE and a NaN gradient at 20 s; PID none;
 * with them, 20 s: NaN RMSE 0 / 0 / 0 (PID / SMC / NPID); finite RMSE with a NaN gradient
-  0 / 8 / 3.
+  0 / 8 / 3;
+* with the derivative guard on the scan carry (:mod:`pneujax._guard`, ``grad_guard="reverse"``,
+  the default), 20 s: NaN RMSE 0 / 0 / 0, finite RMSE with a NaN gradient **0 / 0 / 0** (384
+  sets, ~100 s per controller on the shared 2-core CPU). ``--grad-guard none`` gives the
+  unguarded counts again.
 
-The remaining NaN gradients are not a NaN in the model: they are an overflow of the true
+The NaN gradients without the guard are not a NaN in the model: they are an overflow of the true
 derivative. These gain sets chatter (the command is saturated on 90–99 % of the samples, the
 boundary layer φ is 0.01–0.9× the thesis'), and inside the boundary layer the linearised closed
 loop is unstable: on one set the gradient of the RMSE is 1e13 after 0.3 s, 1e33 after 2 s,
-1e180 after 7.5 s and overflows (inf − inf = NaN) before 20 s. No bound on a controller's state
-changes that (the SMC has no integrator); it needs a cotangent guard on the scan carry of the
-simulation loop (see the tuning branch's report). The tuner already treats such a step as a
-rollback (:mod:`tuning.rollback`).
+1e180 after 7.5 s and overflows (inf − inf = NaN) before 20 s; NPID set 34 of seed 0 (y_d5) is at
+1e190 after 1.5 s and NaN by 2.5 s (tests/test_reliability.py). No bound on a controller's state
+changes that (the SMC has no integrator). The guard rescales the carry's adjoint to max-abs 1e50
+when it grows past that, so these sets now get a finite gradient of ~1e40–1e50: the true
+per-sample contributions with those before the blow-up discounted. Below the bound it is the true
+gradient (on the thesis' gains equal to the unguarded one within 1.2e-12 relative, rounding of
+the differently fused reverse pass; the forward RMSE is bitwise the same). Where the two differ
+the true derivative was > 1e50 anyway; the tuner still treats a step that makes the loss
+non-finite as a rollback (:mod:`tuning.rollback`).
 """
 
 from __future__ import annotations

@@ -26,6 +26,11 @@ state equations and reservoir limiter have hand-written derivative rules. On CPU
 :func:`pneujax.enable_compiled_cpu_loops`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9
 forward runs at 1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and
 costs ~10.
+A derivative guard on the scan carry (``grad_guard``, :mod:`pneujax._guard`) keeps the carry's
+adjoint at most 1e50 in max-abs, so that a finite RMSE always has a finite gradient: it is the true
+gradient bit for bit below that bound and a discounted (truncated) one on chattering, locally
+unstable loops whose true derivative overflows. ``jax.grad`` needs the default ``"reverse"``;
+``jax.jvp``/``jacfwd`` need ``grad_guard="forward"`` (or ``"none"``).
 Value checks (``smoothing ≥ 0``, ``dt > 0``) need concrete numbers and are done by
 :func:`simulate`; structure checks (gains type, shapes, names) by all three.
 

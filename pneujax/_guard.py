@@ -8,30 +8,30 @@ Jacobians: on one SMC set 1e13 after 0.3 s, 1e180 after 7.5 s, then it overflows
 ``inf − inf`` gives a NaN gradient. Such a derivative is correct but useless; a NaN poisons a
 whole vmapped batch of gradients.
 
-What the guard does. At the entry of every sample ``k`` of the scan, the cotangent ``λ_k`` of the
-carry (plant state, controller state, accumulators: all float leaves, jointly) passes through
+What the guard does. At the entry of every sample ``k`` of the scan, the cotangent ``λ_{k,i}`` of
+each float leaf ``i`` of the carry (y, v, p1, p2, the spool and friction states, the delay line,
+each controller state, the accumulators; an array leaf as one) passes through
 
 .. math::
 
-    λ_k ← s_k λ_k, \\qquad s_k = \\begin{cases} 1 & \\max_i |λ_{k,i}| \\le B \\\\
-    B / \\max_i |λ_{k,i}| & \\text{finite, larger} \\\\ 0 & \\text{some entry NaN/inf}
-    \\end{cases}
+    λ_{k,i} ← s_{k,i} λ_{k,i}, \qquad s_{k,i} = \begin{cases} 1 & \max |λ_{k,i}| \le B \\
+    B / \max |λ_{k,i}| & \text{finite, larger} \\ 0 & \text{NaN/inf}
+    \end{cases}
 
-with ``B`` = :data:`GUARD_BOUND` (1e50, in the carry's own units: 1/m, 1/Pa, … per unit of the
-loss). Rescaling the *whole* cotangent by one positive factor keeps its direction, so the guarded
-gradient is
+with ``B`` = :data:`GUARD_BOUND` (1e50, in that leaf's units per unit of the loss: 1/m, s/m,
+1/Pa, …). The guarded gradient is the one of the adjoint recursion
+``λ_k = S_k (J_kᵀ λ_{k+1} + ∂ℓ_k/∂x_k)`` with ``S_k = diag(s_{k,i})``: a truncated derivative,
+as gradient clipping in back-propagation through time (Pascanu et al. 2013), whose samples before
+a blow-up contribute at most ``B``-sized adjoints. **It equals the true gradient bit for bit
+whenever no adjoint exceeds B** (``s = 1`` selects ``λ`` itself): on the thesis' gains the largest
+carry adjoint is many orders of magnitude below 1e50 (tests/test_reliability.py, benchmarks:
+see experiments/nan_fuzz.py). It differs only on runs whose true derivative is astronomically
+large (> ~1e50), where it gives a finite, huge gradient instead of NaN.
 
-.. math::
-
-    \\tilde g = \\sum_k \\Big(\\prod_{j > k} s_j\\Big) g_k,
-
-the true per-sample contributions ``g_k`` with those of the samples before a blow-up discounted
-(a truncated derivative, as gradient-norm clipping in back-propagation through time, Pascanu et
-al. 2013). **It equals the true gradient bit for bit whenever no adjoint exceeds B** (``s_k = 1``
-selects ``λ_k`` itself): on the thesis' gains the largest carry adjoint is many orders of magnitude
-below 1e50 (tests/test_reliability.py checks bitwise equality and central differences). It differs
-only on runs whose true derivative is astronomically large (> ~1e50), where it is a finite
-descent-meaningful direction with an honest, huge magnitude instead of NaN.
+Each leaf is guarded by its own ``custom_vjp`` call rather than all leaves by one (which would
+keep the direction of the whole adjoint): one joint call marks every leaf as differentiated and
+keeps unused ones alive, which cost 1.8x in reverse mode (PID, benchmarks/gradient_cost.py);
+leaf by leaf the guard costs nothing measurable.
 
 Mode. ``jax.custom_vjp`` cannot be differentiated in forward mode and ``jax.custom_jvp`` cannot
 have a non-linear transpose, so the guard is chosen by mode (``grad_guard``, static):
@@ -63,7 +63,8 @@ def check_guard(grad_guard: str) -> None:
 
 
 def _rescale(bound, leaves):
-    """The leaves scaled jointly by ``s`` (see the module docstring); unchanged bits if s = 1."""
+    """The leaves scaled jointly by ``s`` (see the module docstring; :func:`guard` passes one
+    leaf at a time); unchanged bits if s = 1."""
     big = jnp.max(jnp.stack([jnp.max(jnp.abs(c)) for c in leaves]))
     finite = jnp.isfinite(big)
     over = big > bound
@@ -103,7 +104,8 @@ def guard(tree, grad_guard: str = "reverse", bound: float = GUARD_BOUND):
     """``tree`` unchanged; its float leaves' derivative guarded (module docstring).
 
     Args:
-        tree: The scan carry (any pytree; non-float leaves, e.g. flags, pass untouched).
+        tree: The scan carry (any pytree; non-float leaves, e.g. flags, pass untouched); each
+            float leaf is guarded on its own.
         grad_guard: ``"reverse"``, ``"forward"`` or ``"none"`` (static).
         bound: ``B``, the largest max-abs adjoint/tangent left as it is (static).
     """
@@ -112,7 +114,6 @@ def guard(tree, grad_guard: str = "reverse", bound: float = GUARD_BOUND):
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     pos = [i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
     fn = _reverse if grad_guard == "reverse" else _forward
-    out = fn(float(bound), tuple(leaves[i] for i in pos))
-    for i, x in zip(pos, out, strict=True):
-        leaves[i] = x
+    for i in pos:
+        (leaves[i],) = fn(float(bound), (leaves[i],))
     return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -26,9 +26,9 @@ state equations and reservoir limiter have hand-written derivative rules. On CPU
 :func:`pneujax.enable_compiled_cpu_loops`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9
 forward runs at 1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and
 costs ~10.
-A derivative guard on the scan carry (``grad_guard``, :mod:`pneujax._guard`) keeps the carry's
-adjoint at most 1e50 in max-abs, so that a finite RMSE always has a finite gradient: it is the true
-gradient bit for bit below that bound and a discounted (truncated) one on chattering, locally
+A derivative guard on the scan carry (``grad_guard``, :mod:`pneujax._guard`) keeps each carry
+leaf's adjoint at most 1e50 in max-abs, so that a finite RMSE always has a finite gradient: it
+is the true gradient bit for bit below that bound and a truncated one on chattering, locally
 unstable loops whose true derivative overflows. ``jax.grad`` needs the default ``"reverse"``;
 ``jax.jvp``/``jacfwd`` need ``grad_guard="forward"`` (or ``"none"``).
 Value checks (``smoothing ≥ 0``, ``dt > 0``) need concrete numbers and are done by
@@ -212,8 +212,6 @@ def _loop(
     zero = jnp.zeros((), dtype)
 
     def body(carry, inp):
-        # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound.
-        carry = guard(carry, options.grad_guard, options.guard_bound)
         x, cs, sq, sq_du, u_prev, bad, hit = carry
         started = u_prev[1]
         u_prev = u_prev[0]
@@ -244,6 +242,14 @@ def _loop(
         # recomputing them: -10 % on the PID gradient.
         policy = jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
         body = jax.checkpoint(body, prevent_cse=False, policy=policy)
+    if options.grad_guard != "none":
+        # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound
+        # (pneujax._guard), leaf by leaf, outside the rematerialised body.
+        inner = body
+
+        def body(carry, inp):
+            return inner(guard(carry, options.grad_guard, options.guard_bound), inp)
+
     (_, _, sq, sq_du, _, bad, hit), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
     rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))
     du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / max(n - 1, 1)))

@@ -30,6 +30,10 @@ trajectory); the forward reference is that loss alone, and the methods are
 ``simulate-grad`` (``jax.value_and_grad`` of it), ``simulate-grad-unguarded`` (the same with
 ``grad_guard="none"``) and ``tracking_rmse-grad`` (value and gradient of the same loss through the
 traceless :func:`pneujax.tracking_rmse`, for comparison; its ratio is also to simulate's forward).
+Measured (2-core CPU shared with other jobs, best of 3, ``--public-api --repeats 3``): simulate-grad
+5.9x / 3.7x / 3.9x its forward (PID / SMC / NPID; forward 28 / 30 / 37 ms), unguarded 5.8 / 3.5 /
+3.4x, through tracking_rmse 5.3 / 3.4 / 3.6x: simulate's stored traces cost nothing in reverse
+(the unused outputs are dead code), the guard 2–13 % (noise of the same order).
 
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api]``

@@ -20,8 +20,8 @@ Measured (seed 0, 1 substep, 2-core CPU shared with other jobs, ~30 s per contro
   0 / 8 / 3;
 * with the derivative guard on the scan carry (:mod:`pneujax._guard`, ``grad_guard="reverse"``,
   the default), 20 s: NaN RMSE 0 / 0 / 0, finite RMSE with a NaN gradient **0 / 0 / 0** (384
-  sets, ~100 s per controller on the shared 2-core CPU). ``--grad-guard none`` gives the
-  unguarded counts again.
+  sets, 30–50 s per controller on the shared 2-core CPU; guard applied leaf by leaf).
+  ``--grad-guard none`` gives the unguarded counts again.
 
 The NaN gradients without the guard are not a NaN in the model: they are an overflow of the true
 derivative. These gain sets chatter (the command is saturated on 90–99 % of the samples, the
@@ -29,8 +29,8 @@ boundary layer φ is 0.01–0.9× the thesis'), and inside the boundary layer th
 loop is unstable: on one set the gradient of the RMSE is 1e13 after 0.3 s, 1e33 after 2 s,
 1e180 after 7.5 s and overflows (inf − inf = NaN) before 20 s; NPID set 34 of seed 0 (y_d5) is at
 1e190 after 1.5 s and NaN by 2.5 s (tests/test_reliability.py). No bound on a controller's state
-changes that (the SMC has no integrator). The guard rescales the carry's adjoint to max-abs 1e50
-when it grows past that, so these sets now get a finite gradient of ~1e40–1e50: the true
+changes that (the SMC has no integrator). The guard rescales each carry leaf's adjoint to max-abs
+1e50 when it grows past that, so these sets now get a finite gradient of ~1e40–1e50: the true
 per-sample contributions with those before the blow-up discounted. Below the bound it is the true
 gradient (on the thesis' gains equal to the unguarded one within 1.2e-12 relative, rounding of
 the differently fused reverse pass; the forward RMSE is bitwise the same). Where the two differ

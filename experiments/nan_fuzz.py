@@ -32,8 +32,8 @@ loop is unstable: on one set the gradient of the RMSE is 1e13 after 0.3 s, 1e33 
 changes that (the SMC has no integrator). The guard rescales each carry leaf's adjoint to max-abs
 1e50 when it grows past that, so these sets now get a finite gradient of ~1e40–1e50: the true
 per-sample contributions with those before the blow-up discounted. Below the bound it is the true
-gradient (on the thesis' gains equal to the unguarded one within 1.2e-12 relative, rounding of
-the differently fused reverse pass; the forward RMSE is bitwise the same). Where the two differ
+gradient (on the thesis' gains, 18 runs of 1 s, bitwise equal to the unguarded one, and the
+forward RMSE bitwise the same). Where the two differ
 the true derivative was > 1e50 anyway; the tuner still treats a step that makes the loss
 non-finite as a rollback (:mod:`tuning.rollback`).
 """

@@ -10,23 +10,32 @@ log-gains (``jax.value_and_grad``), all sets of a controller in one vmapped call
 
 Run from the repository root: ``PYTHONPATH=. python experiments/nan_fuzz.py [--n 128]
 [--duration 20] [--seed 0]`` (the issue's setting: 128 sets per controller, 384 in all, 20 s).
-tests/test_reliability.py runs the same fuzz on a 0.6 s horizon.
+tests/test_reliability.py runs the same fuzz on a 2.5 s horizon.
 
 Measured (seed 0, 1 substep, 2-core CPU shared with other jobs, ~30 s per controller at 20 s):
 
 * before the bounded states (main): NPID 90 of 128 sets with a NaN RMSE on 2 s runs (the issue
   counted 91 at 20 s); SMC 8 sets with a finite RMSE and a NaN gradient at 20 s; PID none;
 * with them, 20 s: NaN RMSE 0 / 0 / 0 (PID / SMC / NPID); finite RMSE with a NaN gradient
-  0 / 8 / 3.
+  0 / 8 / 3;
+* with the derivative guard on the scan carry (:mod:`pneujax._guard`, ``grad_guard="reverse"``,
+  the default), 20 s: NaN RMSE 0 / 0 / 0, finite RMSE with a NaN gradient **0 / 0 / 0** (384
+  sets, 30–50 s per controller on the shared 2-core CPU; guard applied leaf by leaf).
+  ``--grad-guard none`` gives the unguarded counts again.
 
-The remaining NaN gradients are not a NaN in the model: they are an overflow of the true
+The NaN gradients without the guard are not a NaN in the model: they are an overflow of the true
 derivative. These gain sets chatter (the command is saturated on 90–99 % of the samples, the
 boundary layer φ is 0.01–0.9× the thesis'), and inside the boundary layer the linearised closed
 loop is unstable: on one set the gradient of the RMSE is 1e13 after 0.3 s, 1e33 after 2 s,
-1e180 after 7.5 s and overflows (inf − inf = NaN) before 20 s. No bound on a controller's state
-changes that (the SMC has no integrator); it needs a cotangent guard on the scan carry of the
-simulation loop (see the tuning branch's report). The tuner already treats such a step as a
-rollback (:mod:`tuning.rollback`).
+1e180 after 7.5 s and overflows (inf − inf = NaN) before 20 s; NPID set 34 of seed 0 (y_d5) is at
+1e190 after 1.5 s and NaN by 2.5 s (tests/test_reliability.py). No bound on a controller's state
+changes that (the SMC has no integrator). The guard rescales each carry leaf's adjoint to max-abs
+1e50 when it grows past that, so these sets now get a finite gradient of ~1e40–1e50: the true
+per-sample contributions with those before the blow-up discounted. Below the bound it is the true
+gradient (on the thesis' gains, 18 runs of 1 s, bitwise equal to the unguarded one, and the
+forward RMSE bitwise the same). Where the two differ
+the true derivative was > 1e50 anyway; the tuner still treats a step that makes the loss
+non-finite as a rollback (:mod:`tuning.rollback`).
 """
 
 from __future__ import annotations
@@ -61,8 +70,16 @@ def draw_gains(controller: str, n: int, seed: int, lo: float = 0.01, hi: float =
     return thesis + factor, traj, batched
 
 
-def fuzz(controller: str, n: int = 128, duration: float = 20.0, seed: int = 0, substeps: int = 1):
-    """Counts ``{"nan_rmse", "nan_grad", "n"}`` and the per-set ``(rmse, grad)`` arrays."""
+def fuzz(
+    controller: str,
+    n: int = 128,
+    duration: float = 20.0,
+    seed: int = 0,
+    substeps: int = 1,
+    grad_guard: str = "reverse",
+):
+    """Counts ``{"nan_rmse", "nan_grad", "n"}`` and the per-set ``(rmse, grad)`` arrays
+    (``grad_guard``: the loop's derivative guard, ``"none"`` for the true derivative)."""
     ctrl = get_controller(controller)
     log_g, traj, base = draw_gains(controller, n, seed)
     refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
@@ -75,7 +92,9 @@ def fuzz(controller: str, n: int = 128, duration: float = 20.0, seed: int = 0, s
             for k, i in enumerate(idx):
                 leaves[i] = jnp.exp(lg[k])
             g = ctrl.gains_type(*leaves)
-            return tracking_rmse(ctrl.name, g, refs[j], y0[j], params, substeps=substeps)
+            return tracking_rmse(
+                ctrl.name, g, refs[j], y0[j], params, substeps=substeps, grad_guard=grad_guard
+            )
 
         return jax.value_and_grad(rmse)(lg)
 
@@ -97,11 +116,12 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="run length, s (20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--controllers", default="pid,smc,npid")
+    ap.add_argument("--grad-guard", default="reverse", help="reverse (default) or none")
     args = ap.parse_args(argv)
     total = {"n": 0, "nan_rmse": 0, "nan_grad": 0}
     for c in args.controllers.split(","):
         t0 = time.perf_counter()
-        counts, _, _ = fuzz(c, args.n, args.duration, args.seed)
+        counts, _, _ = fuzz(c, args.n, args.duration, args.seed, grad_guard=args.grad_guard)
         for k in total:
             total[k] += counts[k]
         print(

@@ -30,11 +30,12 @@ def tracking_metrics(
     dt=TS,
     substeps: int = 2,
     smoothing=0.0,
+    grad_guard: str = "reverse",
 ):
     """``(RMSE m, Δu_RMS V)`` of one closed-loop run (arguments as
     :func:`pneujax.tracking_rmse`), both NaN if the run became non-finite."""
     m = pneujax.tracking_metrics(
-        controller, gains, ref_samples, y0, params, dt, substeps, smoothing
+        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, grad_guard=grad_guard
     )
     return m.rmse, m.du_rms
 

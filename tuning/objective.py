@@ -355,19 +355,32 @@ class Problem:
         return self.gains_at(theta[self._sim_member], self._sim_traj)
 
     # -- evaluations ---------------------------------------------------------------------
-    def _one(self, plants, gains, ref, y0, smoothing, substeps=None, chatter=None):
+    def _one(
+        self, plants, gains, ref, y0, smoothing, substeps=None, chatter=None, grad_guard="reverse"
+    ):
         """``(RMSE m, Δu_RMS V)`` of one simulation (chatter 0 when it is neither penalised nor
         asked for); on an ensemble (``plants``, batched), the risk of the RMSEs and the mean
-        chatter."""
+        chatter. ``grad_guard``: the loop's derivative guard (:mod:`pneujax._guard`),
+        ``"forward"`` under ``jax.jacfwd``."""
         sub = self.substeps if substeps is None else substeps
         with_du = self.chatter_weight > 0 if chatter is None else chatter
 
         def run(params):
             if with_du:
                 return tracking_metrics(
-                    self.ctrl.name, gains, ref, y0, params, self.dt, sub, smoothing
+                    self.ctrl.name, gains, ref, y0, params, self.dt, sub, smoothing, grad_guard
                 )
-            r = tracking_rmse(self.ctrl.name, gains, ref, y0, params, self.dt, sub, smoothing)
+            r = tracking_rmse(
+                self.ctrl.name,
+                gains,
+                ref,
+                y0,
+                params,
+                self.dt,
+                sub,
+                smoothing,
+                grad_guard=grad_guard,
+            )
             return r, jnp.zeros_like(r)
 
         if self.ensemble is None:
@@ -416,7 +429,9 @@ class Problem:
         # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
         def sim_fn(th_s, s_idx):
             j = self._sim_traj[s_idx]
-            r, du = self._one(plants, self.gains_at(th_s, j), refs[j], y0[j], smoothing)
+            r, du = self._one(
+                plants, self.gains_at(th_s, j), refs[j], y0[j], smoothing, grad_guard="forward"
+            )
             loss = r / self._thesis[j]
             if self.chatter_weight > 0:
                 loss = loss + self.chatter_weight * du / self._thesis_du[j]

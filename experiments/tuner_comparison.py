@@ -129,6 +129,8 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
     kw = dict(mode="per_trajectory", config=cfg, seed=seed, time_budget=budget, duration=duration)
     if method != "default":
         kw["method"] = method
+    if method == "cmaes":  # plain CMA-ES from the thesis' gains, without the random starts
+        kw["explore_samples"] = 0
     # The budget decides when each phase stops (steps and generations are only maximums; with
     # a budget the gradient's smoothing schedule follows the clock).
     kw["cma_generations"] = kw["steps"] = 100_000

@@ -95,6 +95,10 @@ class TuneConfig:
             In a ``jax.distributed`` run process 0's clock decides for all processes
             (:func:`tuning.collective.stop_together`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
+        explore_samples: Random log-uniform points per member evaluated before CMA-ES
+            (``"cmaes"``, ``"hybrid"``; :func:`tuning.cmaes.random_starts`), in batches of the
+            population size; CMA-ES starts from the best of them and the thesis' gains (0: from
+            the thesis' gains).
         cma_sigma: CMA-ES initial step size, log-gain units (0.5: a factor e^0.5 ≈ 1.6).
         hybrid_fraction: Share of ``time_budget`` given to the CMA-ES phase of ``"hybrid"``.
         ensemble: Robust tuning (:mod:`tuning.robust`): number of plants drawn around the
@@ -126,6 +130,7 @@ class TuneConfig:
     method: str = "gradient"
     time_budget: float | None = None
     cma_generations: int = 30
+    explore_samples: int = 0
     cma_sigma: float = 0.5
     hybrid_fraction: float = 0.5
     ensemble: int = 0
@@ -163,6 +168,8 @@ class TuneConfig:
             np.isfinite(self.time_budget) and self.time_budget > 0
         ):
             bad("time_budget", self.time_budget, "a positive number of seconds or None")
+        if not isinstance(self.explore_samples, int) or self.explore_samples < 0:
+            bad("explore_samples", self.explore_samples, "an integer >= 0")
         if not isinstance(self.cma_generations, int) or self.cma_generations < 1:
             bad("cma_generations", self.cma_generations, "a positive integer")
         if not (np.isfinite(self.cma_sigma) and self.cma_sigma > 0):
@@ -639,28 +646,40 @@ def _cma_phase(one: Problem, make_problem, config: TuneConfig, deadline, callbac
 
     Returns ``(best_theta (M, P), best_loss (M,), generations, history)``.
     """
-    from .cmaes import popsize_for, run_cmaes
+    from .cmaes import popsize_for, random_starts, run_cmaes
 
     popsize = popsize_for(len(one.space.fields))
     pop = make_problem(popsize)
     center = initial_theta(one, config.seed, config.start_spread)
     history = []
 
-    def record(gen, best):
+    def record(gen, best, phase="cmaes"):
         rec = {
-            "step": gen,
+            "step": len(history) + 1,
             "smoothing": 0.0,
             "loss": best.tolist(),
             "nan_events": 0,
             "best": best.tolist(),
             "restarts": [],
-            "phase": "cmaes",
+            "phase": phase,
             "seconds": time.perf_counter() - t_call,
         }
         history.append(rec)
         if callback is not None:
             callback(rec)
 
+    explored = None
+    if config.explore_samples:
+        explored = random_starts(
+            pop,
+            center,
+            popsize,
+            config.explore_samples,
+            config.seed + 7919,
+            deadline,
+            lambda b, best: record(b, best, "explore"),
+        )
+        center = explored[0]  # CMA-ES starts from the best of the thesis' gains and the points
     best_theta, best_loss, gens, _ = run_cmaes(
         pop,
         center,
@@ -671,6 +690,11 @@ def _cma_phase(one: Problem, make_problem, config: TuneConfig, deadline, callbac
         deadline,
         record,
     )
+    if explored is not None:  # a random point CMA-ES did not improve on stays a candidate
+        better = explored[1] < best_loss
+        best_theta = np.where(better[:, None], explored[0], best_theta)
+        best_loss = np.where(better, explored[1], best_loss)
+        gens += explored[2]
     # The thesis' gains (the centre) stay candidates: :func:`_result` compares with them.
     return best_theta, best_loss, gens, history
 

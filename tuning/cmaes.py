@@ -65,11 +65,7 @@ def run_cmaes(
     n_m = center.shape[0]
     # Member m of the result layout (one start per mode: per-trajectory members 0..T-1, then
     # one shared member) -> its candidate rows in the population layout.
-    rows = [lay.per_trajectory_members(j) for j in range(lay.n_traj if lay.n_per else 0)]
-    if lay.n_shared:
-        rows.append(lay.shared_members())
-    if len(rows) != n_m:
-        raise ValueError(f"{n_m} members to search, but the population layout has {len(rows)}")
+    rows = _member_rows(lay, n_m)
     opts = {"bounds": [list(lo), list(hi)], "popsize": popsize, "verbose": -9}
     es = [
         cma.CMAEvolutionStrategy(np.clip(center[m], lo, hi), sigma0, {**opts, "seed": seed + m + 1})
@@ -101,3 +97,61 @@ def run_cmaes(
         if callback is not None:
             callback(gen + 1, best_loss)
     return best_theta, best_loss, done, evals
+
+
+def _member_rows(lay, n_m: int) -> list:
+    """Candidate rows of each result member (per-trajectory members, then the shared one) in
+    a population layout ``lay``."""
+    rows = [lay.per_trajectory_members(j) for j in range(lay.n_traj if lay.n_per else 0)]
+    if lay.n_shared:
+        rows.append(lay.shared_members())
+    if len(rows) != n_m:
+        raise ValueError(f"{n_m} members to search, but the population layout has {len(rows)}")
+    return rows
+
+
+def random_starts(
+    pop_problem: Problem,
+    center: np.ndarray,
+    popsize: int,
+    n_samples: int,
+    seed: int,
+    deadline: float | None = None,
+    callback=None,
+):
+    """Random exploration before CMA-ES: ``n_samples`` log-uniform points per member in its
+    box, evaluated exactly in batches of ``popsize`` (one vmapped call per batch, the cost of
+    one CMA-ES generation); the first batch holds ``center`` itself. A multi-start design: on
+    the SMC the box holds optima 30-100x below what CMA-ES reaches from the thesis' gains
+    (y_d3, y_d4), which 100 random points find and a local search from the thesis' gains
+    does not.
+
+    Returns ``(best_theta (M, P), best_loss (M,), batches_done)``: the best of the points and
+    ``center`` per member (``center`` where every loss was non-finite).
+    """
+    lay = pop_problem.layout
+    lo, hi = pop_problem.space.log_lo, pop_problem.space.log_hi
+    n_m, n_p = center.shape
+    rows = _member_rows(lay, n_m)
+    rng = np.random.default_rng(seed)
+    best_theta, best_loss = center.copy(), np.full(n_m, np.inf)
+    batches = max(1, -(-n_samples // popsize))
+    t_batch, done = 0.0, 0
+    for b in range(batches):
+        if deadline is not None and stop_together(time.perf_counter() + t_batch >= deadline):
+            break
+        t_start = time.perf_counter()
+        theta = rng.uniform(lo, hi, (lay.n_members, n_p))
+        if b == 0:
+            theta[lay.member_start == 0] = center
+        loss = np.asarray(pop_problem.exact_loss(theta))
+        for m in range(n_m):
+            lm = np.where(np.isfinite(loss[rows[m]]), loss[rows[m]], np.inf)
+            i = int(np.argmin(lm))
+            if lm[i] < best_loss[m]:
+                best_loss[m], best_theta[m] = lm[i], theta[rows[m]][i]
+        done = b + 1
+        t_batch = time.perf_counter() - t_start
+        if callback is not None:
+            callback(done, best_loss)
+    return best_theta, best_loss, done

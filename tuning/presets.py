@@ -7,27 +7,35 @@ import dataclasses
 from .autotune import TuneConfig
 from .robust import DEFAULT_ENSEMBLE
 
-# Chosen so that `pneujax autotune` tunes all three controllers on the six 20 s trajectories in
-# both modes in about three minutes on a 2-core CPU (benchmarks/autotune_time.py measures it):
-# 2 starts, 40 Adam steps of 0.2 in log-gain, 1 integrator substep while tuning (2 for every
-# reported number), a box of 100x around the thesis' gains (the box of the NOTES.md probe; with
-# 30x the PID's kd sat at the box edge and y_d2 stopped at 0.52x the thesis RMSE, with 100x it
-# reaches 0.18x; kd still ends at the edge: the ideal plant rewards near bang-bang control).
+# What `pneujax autotune` runs (all three controllers, six 20 s trajectories, both modes):
 #
-# Chatter penalty (TuneConfig.chatter_weight), chosen by benchmarks/chatter_weight.py (4 s runs,
-# 20 steps, per-trajectory, six trajectories; max over trajectories of tuned/thesis RMS of Δu):
-#   SMC:  w=0: 8.0   w=0.1: 0.72  w=0.3: 0.72  w=1: 0.80
-#   NPID: w=0: 14.5  w=0.1: 2.43  w=0.3: 1.27  w=1: 0.65
-# The default is the smallest measured weight at which no tuned set chatters more than the
-# thesis' gains: 0.1 for the SMC, 1 for the NPID (its tuned RMSE is then 0.68-0.97x the
-# thesis', against 0.19-0.90x unpenalised). The PID does not chatter: no penalty, and the
-# cheaper RMSE-only scan.
+# * Robust: an ensemble of DEFAULT_ENSEMBLE (8) plants drawn around PlantParams.test_bed()
+#   (tuning.robust), CVaR_0.75 of their RMSEs (the worst two). Measured on 32 held-out plants
+#   with these settings (the robust_heldout.md of a default run): tuned per-trajectory p90
+#   RMSE 0.03-0.62x the thesis' gains' on the sines, 0.17-0.99x on the square waves.
+# * method "hybrid": 10 CMA-ES generations, then 15 Adam steps of 0.2 in log-gain from CMA-ES's
+#   best and from the thesis' gains (n_starts=2; start 0 anneals a smoothing of sign/saturation,
+#   which found SMC optima on y_d3/y_d4 100x below CMA-ES's). With a time budget CMA-ES gets
+#   hybrid_fraction of it (NPID 3/4: CMA-ES needs ~10 s of 20 s to converge there, PID and SMC
+#   ~5 s), and experiments/tuner_comparison.py compares it with CMA-ES alone at equal time.
+# * tune_duration 10 s (one period of the slowest sine, two of the square waves): half the cost
+#   of an evaluation; every reported number is over the whole 20 s run.
+# * 1 integrator substep while tuning (2 for every reported number); a box of 100x around the
+#   thesis' gains (with 30x the PID's kd sat at the box edge on the ideal plant).
+#
+# Chatter penalty (TuneConfig.chatter_weight; PID: none, and the cheaper RMSE-only scan). First
+# chosen by benchmarks/chatter_weight.py on the ideal plant (4 s runs, 20 steps; max over
+# trajectories of tuned/thesis RMS of Δu): SMC w=0: 8.0, 0.1: 0.72; NPID w=0: 14.5, 0.1: 2.43,
+# 1: 0.65, with the SMC reading "notes". On the robust default (test-bed ensemble, SMC reading
+# "swapped") the tuned per-trajectory gains chatter less than the thesis' ones on every
+# trajectory: SMC 0.46-0.92x (w = 0.1), NPID 0.05-0.14x (w = 1).
 _COMMON = dict(
     learning_rate=0.2,
     n_starts=2,
     band=100.0,
     substeps=1,
     method="hybrid",
+    explore_samples=60,
     cma_generations=10,
     steps=15,
     ensemble=DEFAULT_ENSEMBLE,

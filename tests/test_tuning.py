@@ -297,3 +297,20 @@ def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
         prefix = float(simulate("pid", gains, "yd3", duration=0.3).rmse)
         assert reported == pytest.approx(whole, rel=1e-9)
         assert abs(whole - prefix) > 1e-3 * whole  # the two horizons are distinguishable
+
+
+def test_random_starts_keep_the_best_point_of_each_member_and_its_true_loss():
+    from tuning.cmaes import random_starts
+
+    space = make_space("pid", TRAJS, band=10.0)
+    pop = Problem(space, TRAJS, make_layout(2, 3, 3), duration=DUR, substeps=1)
+    one = Problem(space, TRAJS, make_layout(2, 1, 1), duration=DUR, substeps=1)
+    center = np.vstack([one.thesis_theta(), one.thesis_theta().mean(0)])
+    theta, loss, batches = random_starts(pop, center, 3, 7, seed=4)
+    assert batches == 3  # ceil(7 / 3) batches of the population size
+    assert np.all((theta >= space.log_lo) & (theta <= space.log_hi))
+    start = np.asarray(one.exact_loss(center))
+    assert np.all(loss <= start)  # the centre is one of the points
+    # The kept loss is the true loss of the kept point, evaluated independently.
+    np.testing.assert_allclose(np.asarray(one.exact_loss(theta)), loss, rtol=1e-9)
+    assert np.any(loss < start)  # 3-7 random points in a 10x box beat the thesis somewhere

@@ -18,6 +18,12 @@ from .robust import DEFAULT_ENSEMBLE
 #   which found SMC optima on y_d3/y_d4 100x below CMA-ES's). With a time budget CMA-ES gets
 #   hybrid_fraction of it (NPID 3/4: CMA-ES needs ~10 s of 20 s to converge there, PID and SMC
 #   ~5 s), and experiments/tuner_comparison.py compares it with CMA-ES alone at equal time.
+# * SMC only: 60 random points per member before CMA-ES (explore_samples). Measured at 20 s
+#   (experiments/tuner_comparison.py, nominal plant, 5 seeds, loss / CMA-ES's per cell): SMC
+#   y_d3 0.97 -> 0.008 and y_d4 0.99 -> 0.023 with them; on the NPID they cost CMA-ES time
+#   (y_d3 1.004 -> 1.167) and on the PID they change nothing (geomean 1.000 -> 1.001): random
+#   points in the box are mostly unstable for the cascade NPID (none of 100 below half the
+#   thesis' loss on the sines) and no better than CMA-ES for the PID.
 # * tune_duration 10 s (one period of the slowest sine, two of the square waves): half the cost
 #   of an evaluation; every reported number is over the whole 20 s run.
 # * 1 integrator substep while tuning (2 for every reported number); a box of 100x around the
@@ -35,7 +41,6 @@ _COMMON = dict(
     band=100.0,
     substeps=1,
     method="hybrid",
-    explore_samples=60,
     cma_generations=10,
     steps=15,
     ensemble=DEFAULT_ENSEMBLE,
@@ -43,7 +48,7 @@ _COMMON = dict(
 )
 _PRESETS = {
     "pid": TuneConfig(**_COMMON),
-    "smc": TuneConfig(**_COMMON, chatter_weight=0.1),
+    "smc": TuneConfig(**_COMMON, chatter_weight=0.1, explore_samples=60),
     "npid": TuneConfig(**_COMMON, chatter_weight=1.0, hybrid_fraction=0.75),
 }
 

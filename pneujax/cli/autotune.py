@@ -76,6 +76,11 @@ from .distributed import (
 from .inputs import add_plant_arg, add_trajectory_file_arg, load_plant_arg, load_trajectory_file_arg
 
 CHECKPOINT_SUFFIX = ".npz"
+DEFAULT_ROBUST_BUDGET_S = 120.0
+"""Default ``--time-budget`` of a robust run, s: tuning time of the whole command, so that with
+the held-out report and the plots the default ``pneujax autotune`` stays within about 3 min on a
+2-core CPU (measured: 231 s of tuning without a budget). A faster machine reaches the presets'
+step and generation counts first; a slower one returns the best found in the budget."""
 
 
 NO_CACHE_ENV = "PNEUJAX_NO_COMPILE_CACHE"
@@ -216,7 +221,9 @@ def add_parser(sub) -> None:
         type=positive_float,
         default=None,
         help="wall seconds for the whole command's tuning, shared equally by the controllers "
-        "still to tune; each returns its best within its share (default: no limit)",
+        "still to tune; each returns its best within its share (default: "
+        f"{DEFAULT_ROBUST_BUDGET_S:g} s for a robust run, which keeps the whole command within "
+        "about 3 min on a 2-core CPU; no limit for --nominal)",
     )
     p.add_argument(
         "--no-compile-cache",
@@ -285,6 +292,17 @@ def add_parser(sub) -> None:
         "system).",
     )
     p.set_defaults(run=run)
+
+
+def _stage(rec: dict, cfg) -> str:
+    """Progress label of a history record: a random-start batch, a CMA-ES generation or a
+    gradient step (a hybrid numbers its steps after its generations)."""
+    phase = rec.get("phase")
+    if phase == "explore":
+        return f"random starts, batch {rec['step']}"
+    if phase == "cmaes":
+        return f"CMA-ES record {rec['step']}"
+    return f"step {rec['step']}/{cfg.steps}"
 
 
 def _robust_changes(args) -> dict:
@@ -423,8 +441,11 @@ def run(args) -> int:
         for i, c in enumerate(controllers):
             cfg = configs[c]
             t0 = time.perf_counter()
-            if args.time_budget is not None:
-                left = args.time_budget - (t0 - t_all)
+            budget = args.time_budget
+            if budget is None and robust:
+                budget = DEFAULT_ROBUST_BUDGET_S
+            if budget is not None:
+                left = budget - (t0 - t_all)
                 share = max(left, 1e-3) / (len(controllers) - i)
                 cfg = dataclasses.replace(cfg, time_budget=share)
 
@@ -435,7 +456,7 @@ def run(args) -> int:
                     return
                 per, shared = best_summary(rec["best"], len(trajectories), n_per, n_shared)
                 progress(
-                    f"[{c}] step {rec['step']}/{cfg.steps}  smoothing {rec['smoothing']:.3g}"
+                    f"[{c}] {_stage(rec, cfg)}  smoothing {rec['smoothing']:.3g}"
                     f"  best loss: per-trajectory {per:.4f}  shared {shared:.4f}"
                     f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
                 )

@@ -134,6 +134,7 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
     # The budget decides when each phase stops (steps and generations are only maximums; with
     # a budget the gradient's smoothing schedule follows the clock).
     kw["cma_generations"] = kw["steps"] = 100_000
+    kw["schedule"] = "time"  # the gradient phase anneals over its share of the budget
     res = autotune(controller, trajectories, **kw)
     return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory
 

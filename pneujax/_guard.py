@@ -1,4 +1,4 @@
-"""A derivative guard on the scan carry: the forward value is untouched, the carry's adjoint (or
+r"""A derivative guard on the scan carry: the forward value is untouched, the carry's adjoint (or
 tangent) is kept finite.
 
 Why (issue 11, experiments/nan_fuzz.py): some gain sets at 0.01–100× the thesis' chatter inside

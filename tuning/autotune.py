@@ -90,11 +90,16 @@ class TuneConfig:
         time_budget: Wall seconds from the call of :func:`autotune` to its return (None: no
             limit). The tuner stops starting steps/generations when the time left is what its
             final exact evaluation is estimated to need, and returns its best so far.
-            ``steps`` and ``cma_generations`` stay maximums; within the budget, the gradient
-            phase's smoothing and reseeding follow the share of its time that has passed.
+            ``steps`` and ``cma_generations`` stay maximums (``schedule="time"`` anneals the
+            gradient phase over the budget instead of the steps).
             In a ``jax.distributed`` run process 0's clock decides for all processes
             (:func:`tuning.collective.stop_together`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
+        schedule: What the gradient phase's smoothing and reseeding follow: ``"steps"`` (the
+            share of ``steps`` done; deterministic, the default) or ``"time"`` (with a
+            ``time_budget``, the share of the phase's time if that is further along, so that
+            a budgeted run with a high ``steps`` cap still anneals; the result then depends on
+            the machine's speed).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :func:`tuning.cmaes.random_starts`), in batches of the
             population size; CMA-ES starts from the best of them and the thesis' gains (0: from
@@ -131,6 +136,7 @@ class TuneConfig:
     time_budget: float | None = None
     cma_generations: int = 30
     explore_samples: int = 0
+    schedule: str = "steps"
     cma_sigma: float = 0.5
     hybrid_fraction: float = 0.5
     ensemble: int = 0
@@ -168,6 +174,8 @@ class TuneConfig:
             np.isfinite(self.time_budget) and self.time_budget > 0
         ):
             bad("time_budget", self.time_budget, "a positive number of seconds or None")
+        if self.schedule not in ("steps", "time"):
+            bad("schedule", self.schedule, "'steps' or 'time'")
         if not isinstance(self.explore_samples, int) or self.explore_samples < 0:
             bad("explore_samples", self.explore_samples, "an integer >= 0")
         if not isinstance(self.cma_generations, int) or self.cma_generations < 1:
@@ -578,7 +586,7 @@ def autotune(
             if phase_end is not None and stop_together(time.perf_counter() + t_step >= phase_end):
                 break
             t_start = time.perf_counter()
-            if phase_end is None:
+            if phase_end is None or config.schedule == "steps":
                 eps = config.smoothing_at(step)
                 due = step == reseed_step
             else:

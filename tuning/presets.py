@@ -12,7 +12,7 @@ from .robust import DEFAULT_ENSEMBLE
 # * Robust: an ensemble of DEFAULT_ENSEMBLE (8) plants drawn around PlantParams.test_bed()
 #   (tuning.robust), CVaR_0.75 of their RMSEs (the worst two). Measured on 32 held-out plants
 #   with these settings (the robust_heldout.md of a default run, 120 s budget): tuned
-#   per-trajectory p90 RMSE 0.013-0.63x the thesis' gains' on the sines (above 0.5 only for
+#   per-trajectory p90 RMSE 0.014-0.64x the thesis' gains' on the sines (above 0.5 only for
 #   the PID on y_d2), 0.17-0.99x on the square waves.
 # * method "hybrid": 10 CMA-ES generations, then 15 Adam steps of 0.2 in log-gain from CMA-ES's
 #   best and from the thesis' gains (n_starts=2; start 0 anneals a smoothing of sign/saturation,

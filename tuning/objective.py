@@ -310,11 +310,10 @@ class Problem:
 
             def report(theta, data):
                 refs, y0, plants = data
-                one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
-                tuned = jax.vmap(one)(
-                    self.gains_for_sims(theta), refs[self._sim_traj], y0[self._sim_traj]
-                )
-                thesis = jax.vmap(one)(self.base, refs, y0)
+                sims = self._sim_traj
+                gains = self.gains_for_sims(theta)
+                tuned = self._exact_batch(plants, gains, refs[sims], y0[sims], substeps)
+                thesis = self._exact_batch(plants, self.base, refs, y0, substeps)
                 return (*tuned, *thesis)
 
             self._report_fns[substeps] = self.jit(report)
@@ -326,11 +325,15 @@ class Problem:
         if fn is None:  # one jitted function per substeps: same shapes, one compilation
 
             def batch(gains, refs, y0, plants):
-                one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
-                return jax.vmap(one)(gains, refs, y0)
+                return self._exact_batch(plants, gains, refs, y0, substeps)
 
             fn = self._batch_fns[substeps] = self.jit(batch)
         return fn(gains, refs, y0, self.plants)
+
+    def _exact_batch(self, plants, gains, refs, y0, substeps: int):
+        """Traceable exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)``."""
+        one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
+        return jax.vmap(one)(gains, refs, y0)
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:

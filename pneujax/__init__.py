@@ -71,6 +71,7 @@ from .references import (
     rmse,
 )
 from .signals import APPENDIX_A_SIGNALS, appendix_a_signal
+from .status import RESULTS
 from .valve import flow_function, mass_flows, orifice_flow
 
 __all__ = [
@@ -97,6 +98,7 @@ __all__ = [
     "PlantParams",
     "PlantState",
     "REFERENCES",
+    "RESULTS",
     "STATUS_BOUNDED",
     "STATUS_NONFINITE",
     "STATUS_OK",

@@ -79,12 +79,13 @@ from .plant import (
     spool_discretisation,
 )
 from .references import Reference, get_reference
+from .status import RESULTS
 
-STATUS_OK = 0
-"""Status of a run that stayed finite."""
-STATUS_NONFINITE = 1
+STATUS_OK = int(RESULTS.successful)
+"""Status of a run that stayed finite (:data:`pneujax.status.RESULTS.successful`)."""
+STATUS_NONFINITE = int(RESULTS.nonfinite)
 """Status of a run whose state or command became NaN/inf (RMSE is NaN)."""
-STATUS_BOUNDED = 2
+STATUS_BOUNDED = int(RESULTS.bounded)
 """Status of a finite run in which a controller state reached the bound that keeps it finite
 (``Controller.at_bound``, :data:`pneujax.controllers.STATE_BOUNDS`): the controller diverged
 and was held; its RMSE is that of the bounded run."""

@@ -35,7 +35,7 @@ BASELINE = "b5bb81b"
 
 
 def effects_on(PlantParams):
-    """Every effect on, at plausible sizes (NOTES.md ranges)."""
+    """Every effect on, at plausible sizes (docs/thesis_reading.md "Unmodelled effects")."""
     return PlantParams(
         Fc=15.0,
         Fs=20.0,
@@ -71,7 +71,7 @@ def measure(variant: str, repeats: int, substeps: int, duration: float) -> list:
     rows = []
     for name in ("pid", "smc", "npid"):
         ctrl = pj.get_controller(name)
-        # The same gains in every variant: the "before" code reads Table 5.2 the NOTES.md way.
+        # The same gains in every variant: the "before" code reads Table 5.2 the "notes" way.
         base = [pj.thesis_gains(name, t, smc_reading="notes") for t in THESIS_TRAJECTORIES]
         base = jax.tree_util.tree_map(lambda *xs: jnp.asarray(xs), *base)
         idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]

@@ -8,8 +8,8 @@ random amplitude and frequency), after a warm-up call (compile), best of ``--rep
 
 Settings compared: the default ROS2 with 2 substeps, ROS2 with 1 substep, and classic RK4 with
 4 and 16 substeps (RK4 with 1 substep is unstable in the stiff corner of this plant; it needs
-≈ 14+ substeps per sample there, NOTES.md). The convergence order and the accuracy against a
-Radau solution are measured by ``tests/test_integrator.py``, not here.
+≈ 14+ substeps per sample there, docs/thesis_reading.md "Measured facts"). The convergence order
+and the accuracy against a Radau solution are measured by ``tests/test_integrator.py``, not here.
 
 Run: ``python benchmarks/open_loop_throughput.py [--samples 1000] [--batch 1024] [--repeats 3]``
 """

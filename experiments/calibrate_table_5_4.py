@@ -11,8 +11,8 @@ are held out (evaluated with both readings of Table 5.2, never fitted). The fit 
 exact controller over the full 20 s at 2 substeps.
 
 Parameters and their bounds (each mapped from an unbounded θ by a sigmoid box, log-scaled where
-the range spans a decade or more). Ranges are NOTES.md "Unmodelled effects" and the sources it
-cites, unless marked as chosen here:
+the range spans a decade or more). Ranges are docs/thesis_reading.md "Unmodelled effects" ("docs"
+below) and the sources it cites, unless marked as chosen here:
 
 ================  =====================  ==========================================================
 field             range                  source
@@ -21,16 +21,16 @@ Fc                5–30 N                 "Coulomb friction a modest fraction o
                                          force at 2 bar" (10–20 % of it, Tran & Yanada 2013),
                                          widened to 5–30 N
 Fs                1.25–1.5 × Fc          breakaway 25–50 % above running friction
-vs                5–20 mm/s (log)        Stribeck velocity, NOTES.md
-sigma0            1e4–1e6 N/m (log)      bristle stiffness, NOTES.md
-sigma1            2·0.7·sqrt(σ0 M) − Fv  NOTES.md's usual damping rule (ζ = 0.7), floored at 0; not
+vs                5–20 mm/s (log)        Stribeck velocity, docs
+sigma0            1e4–1e6 N/m (log)      bristle stiffness, docs
+sigma1            2·0.7·sqrt(σ0 M) − Fv  the usual damping rule (ζ = 0.7, docs), floored at 0; not
                                          free
 Fv                60–400 N·s/m (log)     re-fit around App. A's 240 within a plausible range
 valve_wn          2π·80–2π·150 rad/s     spool bandwidth 80–150 Hz (proportional valves of this
                                          class; open libraries default to 80 Hz)
-valve_zeta        0.7–0.9                spool damping, NOTES.md
+valve_zeta        0.7–0.9                spool damping, docs
 u_deadband        0–0.5 V                chosen here: an overlap of ≤ 10 % of the ±5 V command
-                                         (NOTES.md names a dead band, no number; a first fit
+                                         (docs names a dead band, no number; a first fit
                                          with ≤ 0.25 V ended at 0.23 V, at its bound)
 delay             1, 2, 3 samples        1–3 samples of transport delay (outer loop, integer)
 c_supply          1e-8–1e-7 m³/(s·Pa)    chosen here: a 1/4" line + regulator has a sonic
@@ -40,7 +40,7 @@ c_leak            0–3e-11 m³/(s·Pa)      chosen here: ≤ 0.2 l/min (ANR) ac
                                          difference, a worn piston seal
 c_leak_valve      0–3e-11 m³/(s·Pa)      chosen here: internal leakage of a spool valve in its
                                          centre position, same order as the seal's
-y_quantum         1–20 µm (log)          encoder quantum of µm order (NOTES.md: not found). The
+y_quantum         1–20 µm (log)          encoder quantum of µm order (docs: not found). The
                                          straight-through rule gives a zero derivative with
                                          respect to the quantum itself, so it stays at its
                                          start, 5 µm: fixed in effect
@@ -80,7 +80,7 @@ FIT_CONTROLLERS = ("pid", "npid")
 HELD_OUT = "smc"
 FACTOR = 2.0
 P_QUANTUM = 1e6 / 4096  # Pa: 12-bit over 10 bar
-ZETA_BRISTLE = 0.7  # σ1 = 2 ζ sqrt(σ0 M) − Fv (NOTES.md)
+ZETA_BRISTLE = 0.7  # σ1 = 2 ζ sqrt(σ0 M) − Fv (docs/thesis_reading.md "Unmodelled effects")
 
 # name: (low, high, log-scaled?)
 BOUNDS = {

@@ -1,8 +1,8 @@
 """Thesis ch. 5 in simulation: the three controllers with the thesis' gains on y_d1..y_d6.
 
-For each trajectory (reconstructed, NOTES.md) and controller with the gains of Tables 5.1–5.3,
-a 20 s closed-loop run from rest (one vmapped scan per controller). Writes into ``--out``
-(default ``results/chapter5``):
+For each trajectory (reconstructed, docs/thesis_reading.md "Trajectories") and controller with the
+gains of Tables 5.1–5.3, a 20 s closed-loop run from rest (one vmapped scan per controller). Writes
+into ``--out`` (default ``results/chapter5``):
 
 * ``fig5_NN_<traj>_<kind>.png``: the analogues of Figs. 5.1–5.30, five per trajectory in the
   thesis' order: tracking, tracking error Δy, input voltage u (a PID, b SMC, c NPID), chamber
@@ -242,7 +242,7 @@ def comparison_markdown(ours, smc_noise, smc_no_ueq, smc_notes, npid_noise, pid_
         "ones and here it is the other way round."
     )
     lines.append(
-        "* **The sliding-mode controller with the NOTES.md reading of Table 5.2 does not "
+        '* **The sliding-mode controller with the "notes" reading of Table 5.2 does not '
         "track in this model.** RMSE "
         + ", ".join(f"{t} {f(smc_notes[t]['rmse_mm'])}" for t in T)
         + " mm against the thesis' "
@@ -285,15 +285,16 @@ def comparison_markdown(ours, smc_noise, smc_no_ueq, smc_notes, npid_noise, pid_
         + ", ".join(f"{t} {f(ours['smc'][t]['rmse_mm'])}" for t in T)
         + " mm (ratio to the thesis "
         + ", ".join(f"{ours['smc'][t]['rmse_mm'] / th['smc'][t]:.2f}" for t in T)
-        + "), far nearer to the thesis than the NOTES.md reading (ratios "
+        + '), far nearer to the thesis than the "notes" reading (ratios '
         + ", ".join(f"{smc_notes[t]['rmse_mm'] / th['smc'][t]:.1f}" for t in T)
         + "); and k_s = 4 V is a natural switching gain for a ±5 V valve, 120 V is not. "
         f"The library's default reading is now {SMC_TABLE_COLUMNS} (the swapped one), which the "
         "held-out SMC cells of the Table 5.4 calibration support (pneujax/controllers/thesis.py); "
-        "the table above uses it, and this paragraph's limit cycle is the NOTES.md reading's."
+        "the table above uses it, and this paragraph's limit cycle is the \"notes\" reading's "
+        '(docs/thesis_reading.md "SMC table reading").'
     )
     lines.append(
-        "* **Chattering.** With exact measurements no controller chatters here (SMC, NOTES.md "
+        '* **Chattering.** With exact measurements no controller chatters here (SMC, "notes" '
         "reading, Δu rms per sample " + f"{smc_notes['yd1']['du_rms']:.3f}" + " V on yd1). With a "
         f"position noise of σ_y = {NOISE_STD[0] * 1e6:g} µm and σ_p = {NOISE_STD[1]:g} Pa the "
         "SMC's Δu rms becomes "
@@ -349,8 +350,9 @@ def comparison_markdown(ours, smc_noise, smc_no_ueq, smc_notes, npid_noise, pid_
     lines.append("")
     lines.append("## Readings used (see the docstrings)")
     lines.append(
-        "* Trajectories: NOTES.md reconstruction (lost from the OCR). Plant: PlantParams "
-        "defaults (p_s = 2 bar gauge, C(u) = 0.8·10⁻⁸ m³/(s·Pa) per V, b = 0.528)."
+        "* Trajectories: the reconstruction of docs/thesis_reading.md (lost from the OCR). "
+        "Plant: PlantParams defaults (p_s = 2 bar gauge, C(u) = 0.8·10⁻⁸ m³/(s·Pa) per V, "
+        "b = 0.528)."
     )
     lines.append(
         "* NPID: x_f in N, k_pf in V/N, k_py in N·s/m; κ = 1; s_d(0) = s_y(0) with ŷ(0) = y(0) "

@@ -58,9 +58,9 @@ class OpenLoopResult(NamedTuple):
 def rest_state(y0, params: PlantParams, p2=None):
     """State at rest at position ``y0`` (m) with the chamber pressures in force balance.
 
-    ``A1 (p1 − patm) = A2 (p2 − patm)`` (NOTES.md). The balance leaves one pressure free:
-    ``p2`` defaults to the mid pressure ``(patm + ps)/2`` (a closed, critically centred valve);
-    pass another value (Pa absolute) to change it.
+    ``A1 (p1 − patm) = A2 (p2 − patm)`` (docs/thesis_reading.md "Plant model"). The balance leaves
+    one pressure free: ``p2`` defaults to the mid pressure ``(patm + ps)/2`` (a closed, critically
+    centred valve); pass another value (Pa absolute) to change it.
     """
     if p2 is None:
         p2 = 0.5 * (params.patm + params.ps)

@@ -5,7 +5,7 @@ pressures Pa absolute. Input ``u``: valve command in V, ±5 about the 5 V offset
 
 Chamber 2 uses the **physical** sign ``+ p2 A2 ẏ`` (it is compressed when ``y`` grows); the thesis
 prints ``− p2 ẏ A2`` in (2.25), (2.37) and (2.50), a sign slip that would make the pneumatic
-stiffness of chamber 2 negative (NOTES.md).
+stiffness of chamber 2 negative (docs/thesis_reading.md "Chamber 2 sign").
 """
 
 from __future__ import annotations

@@ -11,8 +11,9 @@ Why this method:
 
 * The stiffness of this plant sits in two scalar modes: each chamber pressure against its own
   valve flow (∂ṗ_i/∂p_i reaches −2.5e4 1/s with chamber 1 at its dead volume, valve open and the
-  pressure near supply; NOTES.md). The mechanical modes are slow (|λ| ≲ 50 1/s). RK4 is stable
-  only for ``h·|λ| < 2.8``, i.e. ≥ 14 substeps per 1.5 ms sample in that corner.
+  pressure near supply; docs/thesis_reading.md "Measured facts"). The mechanical modes are slow
+  (|λ| ≲ 50 1/s). RK4 is stable only for ``h·|λ| < 2.8``, i.e. ≥ 14 substeps per 1.5 ms sample
+  in that corner.
 * ROS2 is second order for *any* matrix W (that is what makes it a W-method), so W can be
   diagonal in the two pressure rows, ``W = diag(0, 0, w1, w2)``, clipped to ≤ 0. The "linear
   solve" is then an elementwise division: no matrix factorisation, nothing that slows ``vmap``.

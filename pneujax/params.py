@@ -1,4 +1,4 @@
-"""Plant parameters of the test bed of thesis App. A (and NOTES.md readings).
+"""Plant parameters of the test bed of thesis App. A, as docs/thesis_reading.md reads it.
 
 Every field is a pytree leaf, so plant parameters can be vmapped (parameter studies, robustness)
 and differentiated (identification). Decisions taken where the thesis is ambiguous are fields with
@@ -40,17 +40,17 @@ class PlantParams:
         rho0: Air density at normal conditions, kg/m³ (1.204), the ρ of (2.26) with
             sqrt(T0/T) = 1 as the thesis assumes.
         patm: Atmospheric pressure, Pa absolute (101325).
-        ps: Supply pressure, Pa **absolute**. The thesis says "p_s = 2·10⁵ Pa"; NOTES.md reads it as
-            2 bar gauge, i.e. 3.01325e5 Pa absolute (default). Pass ``ps=2e5`` for the literal
-            absolute reading.
+        ps: Supply pressure, Pa **absolute**. The thesis says "p_s = 2·10⁵ Pa"; it is read as 2 bar
+            gauge (docs/thesis_reading.md "Supply pressure"), i.e. 3.01325e5 Pa absolute
+            (default). Pass ``ps=2e5`` for the literal absolute reading.
         b: Critical pressure ratio of the ISO 6358 flow function, dimensionless. Default 0.528
             from (2.29); App. A prints 0.582 (most likely a transposition).
         b_lam: Pressure ratio above which the flow function is replaced by a C¹ laminar
             (polynomial) branch that reaches zero at ratio 1 with finite slope (0.999). Must lie
             in (b, 1).
         c_valve: Sonic conductance per volt of valve command, m³/(s·Pa·V). App. A's
-            ``C(u) = 0.8 u`` read as 0.8 dm³/(s·bar) per volt = 0.8e-8 (NOTES.md), i.e.
-            4e-8 m³/(s·Pa) at full opening.
+            ``C(u) = 0.8 u`` read as 0.8 dm³/(s·bar) per volt = 0.8e-8 (docs/thesis_reading.md
+            "Valve unit"), i.e. 4e-8 m³/(s·Pa) at full opening.
         u_max: Valve command saturation, V (5: the 0–10 V command minus the 5 V offset of
             Remark 1).
 
@@ -68,7 +68,7 @@ class PlantParams:
         sigma0: Bristle stiffness σ0, N/m (> 0; 1e5). Sets the presliding displacement
             ``F/σ0`` of a stuck piston.
         sigma1: Bristle damping σ1, N·s/m (>= 0; 0). The usual choice is
-            ``2 ζ sqrt(σ0 M) − Fv`` with ζ ≈ 0.7 (NOTES.md).
+            ``2 ζ sqrt(σ0 M) − Fv`` with ζ ≈ 0.7 (docs/thesis_reading.md "Unmodelled effects").
         valve_wn: Natural frequency of the spool, rad/s; 0 (default) is an ideal valve whose
             opening follows the command at once. Spool: ``s̈ = wn² (u − s) − 2 ζ wn ṡ``, in volts
             of equivalent command, integrated exactly over each substep (zero-order hold).
@@ -215,11 +215,11 @@ class PlantParams:
     def test_bed(cls, **changes: Any) -> PlantParams:
         """The plant with every unmodelled effect on, calibrated to Table 5.4.
 
-        Provenance: ``experiments/calibrate_table_5_4.py`` (issue 9). Adam through the simulator
-        on the mean squared log ratio of simulated to experimental RMSE (Table 5.4) with the
-        thesis' gains, on the 12 PID and NPID cells (the 6 SMC cells held out); 150 steps, 10 s
-        runs at 1 substep, every parameter boxed to a published range (see the script's
-        docstring; NOTES.md "Unmodelled effects"); the delay (whole samples) by an outer search
+        Provenance: ``experiments/calibrate_table_5_4.py`` (issue 9). Adam through the simulator on
+        the mean squared log ratio of simulated to experimental RMSE (Table 5.4) with the thesis'
+        gains, on the 12 PID and NPID cells (the 6 SMC cells held out); 150 steps, 10 s runs at 1
+        substep, every parameter boxed to a published range (see the script's docstring;
+        docs/thesis_reading.md "Unmodelled effects"); the delay (whole samples) by an outer search
         over 1–3 samples (1 won). ``sigma1`` is not fitted but set by ``2·0.7·sqrt(σ0 M) − Fv``;
         ``y_quantum`` (5 µm) stays at its start value (its straight-through derivative is 0) and
         ``p_quantum`` is a 12-bit converter over 10 bar. Values rounded to 4 significant digits.

@@ -1,10 +1,11 @@
 """Desired trajectories y_d1..y_d6 of thesis ch. 5 and the RMSE of (5.7).
 
 The equations (5.1)–(5.6) were lost from the OCR of the thesis. The six trajectories here are the
-**reconstruction** of NOTES.md from the text (two sine frequencies, wide and fine amplitudes, two
-square waves switching every 2.5 s), centred at L/2 = 0.38 m, 20 s each. Every built-in reference
-carries ``reconstructed=True``. The registry is plain data: :func:`register_reference` adds or
-replaces entries, and :meth:`Reference.from_samples` builds one from measured samples.
+**reconstruction** of docs/thesis_reading.md "Trajectories" from the text (two sine frequencies,
+wide and fine amplitudes, two square waves switching every 2.5 s), centred at L/2 = 0.38 m, 20 s
+each. Every built-in reference carries ``reconstructed=True``. The registry is plain data:
+:func:`register_reference` adds or replaces entries, and :meth:`Reference.from_samples` builds one
+from measured samples.
 
 Each reference gives ``y_d`` and its first three derivatives, which the controllers of ch. 3 use
 (SMC: ÿ_d and y⃛_d in (3.8); the cascade NPID: ẏ_d). Square waves have zero derivatives
@@ -31,7 +32,7 @@ class Reference:
         y0: Piston start position, m (the run starts at rest there).
         description: Human-readable formula.
         reconstructed: True when the trajectory is a reconstruction of a formula lost from the
-            thesis (NOTES.md), not the thesis' own equation.
+            thesis (docs/thesis_reading.md "Trajectories"), not the thesis' own equation.
     """
 
     name: str

@@ -1,6 +1,7 @@
 """ISO 6358 orifice flow of the proportional valve, thesis (2.26)–(2.32), (2.42)–(2.43).
 
-Differences from the thesis, on purpose (NOTES.md):
+Differences from the thesis, on purpose (docs/thesis_reading.md "Exhaust choking",
+"Plant model"):
 
 * The flow function ψ is evaluated at the **real** pressure ratio in both directions (filling and
   exhaust); the thesis' "exhaust always choked" (Table 2.1, cases 1 and 5) is false for a 2 bar
@@ -183,7 +184,7 @@ def mass_flows(p1, p2, u, params: PlantParams):
 
     ``u > 0``: supply → chamber 1 and chamber 2 → atmosphere; ``u < 0``: supply → chamber 2 and
     chamber 1 → atmosphere; ``u = 0``: closed. The conductance is ``C(u) = c_valve·|u|`` (App. A's
-    ``C(u) = 0.8 u``, unit per NOTES.md). ``u`` is saturated to ±``u_max``.
+    ``C(u) = 0.8 u``, unit: docs/thesis_reading.md "Valve unit"). ``u`` is saturated to ±``u_max``.
 
     Returns:
         ``(mdot1, mdot2)``: flows *into* the chambers (negative when they exhaust).

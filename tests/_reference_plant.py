@@ -1,6 +1,7 @@
-"""Independent plain numpy + scipy reference of the extended plant (issue 9, PLANT_SPEC.md).
+"""Independent plain numpy + scipy reference of the extended plant (issue 9).
 
-Shares no code with ``pneujax``: every equation is written out again here from the spec, and
+Shares no code with ``pneujax``: every equation is written out again here from
+docs/thesis_reading.md ("Plant model", "Unmodelled effects"), and
 the continuous-time system is integrated with ``scipy.integrate.solve_ivp(method="Radau")``,
 sample by sample with the (delayed, saturated) command held over each sample (ZOH), as the
 reference of tests/test_integrator.py does for the chapter-2 model.
@@ -8,7 +9,7 @@ reference of tests/test_integrator.py does for the chapter-2 model.
 State (SI units): ``y`` (m), ``v`` (m/s), ``p1``, ``p2`` (Pa absolute), ``z`` (m, LuGre bristle
 deflection), ``s`` (V, spool position), ``s_dot`` (V/s).
 
-Equations (PLANT_SPEC.md):
+Equations (docs/thesis_reading.md "Plant model", "Chamber 2 sign", "Unmodelled effects"):
 
 * LuGre friction, on iff ``max(Fc, Fs) > 0``: ``g(v) = Fc + (Fs' − Fc) exp(−(v/vs)²)`` with
   ``Fs' = Fs`` if ``Fs > 0`` else ``Fc``; ``ż = v − σ0 |v| z / g(v)``;

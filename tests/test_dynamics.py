@@ -47,7 +47,7 @@ def hand_dynamics(y, v, p1, p2, u):
     v1, v2 = V10 + A1 * y, V20 + A2 * (L - y)
     acc = (A1 * (p1 - PATM) - A2 * (p2 - PATM) - FV * v) / M  # (2.5)
     dp1 = GAMMA / v1 * (m1 * R * T - p1 * A1 * v)  # (2.24)
-    dp2 = GAMMA / v2 * (m2 * R * T + p2 * A2 * v)  # physical sign (NOTES.md)
+    dp2 = GAMMA / v2 * (m2 * R * T + p2 * A2 * v)  # physical sign (docs/thesis_reading.md)
     return np.array([v, acc, dp1, dp2])
 
 

@@ -44,7 +44,8 @@ def test_supply_not_above_atmosphere_rejected(ps):
 
 
 def test_literal_absolute_supply_reading_is_accepted():
-    # NOTES.md: ps=2e5 Pa absolute is the alternative reading; it is above patm, so valid.
+    # docs/thesis_reading.md "Supply pressure": ps=2e5 Pa absolute is the other reading; it is
+    # above patm, so valid.
     assert PlantParams(ps=2.0e5).ps == 2.0e5
 
 
@@ -106,7 +107,7 @@ def test_defaults_are_the_app_a_and_notes_values():
         240.0,
     )
     assert (p.gamma, p.R, p.T, p.rho0, p.patm) == (1.4, 287.05, 293.15, 1.204, 101325.0)
-    assert p.ps == pytest.approx(101325.0 + 2.0e5)  # 2 bar gauge (NOTES.md)
+    assert p.ps == pytest.approx(101325.0 + 2.0e5)  # 2 bar gauge (docs/thesis_reading.md)
     assert p.b == 0.528
     assert p.c_valve * p.u_max == pytest.approx(4.0e-8)
 
@@ -211,7 +212,8 @@ def test_test_bed_preset_turns_every_effect_on_and_takes_overrides():
     for field in EFFECT_FIELDS:
         assert float(getattr(p, field)) > 0.0, field
     assert float(p.Fs) >= float(p.Fc)
-    # published ranges it was calibrated within (NOTES.md): spool 80-150 Hz, 1-3 samples
+    # published ranges it was calibrated within (docs/thesis_reading.md "Unmodelled effects"):
+    # spool 80-150 Hz, 1-3 samples
     assert 2 * np.pi * 80 <= float(p.valve_wn) <= 2 * np.pi * 150
     assert 1 <= float(p.delay) <= 3
     assert float(PlantParams.test_bed(M=7.0).M) == 7.0

@@ -1,9 +1,9 @@
 """The extended plant (issue 9): accuracy against an independent Radau solution, and each effect.
 
-The reference (tests/_reference_plant.py) is plain numpy + scipy written from PLANT_SPEC.md and
-shares no code with ``pneujax``. Horizons are short windows of App. A's signals around a command
-reversal (the Radau reference costs ~10 ms per sample), so that stick, dead band, spool and the
-delay are all crossed.
+The reference (tests/_reference_plant.py) is plain numpy + scipy written from the equations of
+docs/thesis_reading.md "Unmodelled effects" and shares no code with ``pneujax``. Horizons are
+short windows of App. A's signals around a command reversal (the Radau reference costs ~10 ms per
+sample), so that stick, dead band, spool and the delay are all crossed.
 """
 
 import pathlib
@@ -32,7 +32,7 @@ EFFECTS = dict(
     c_leak=1e-11,
     c_leak_valve=5e-12,
 )
-"""Every plant effect on, at plausible values (NOTES.md "Unmodelled effects")."""
+"""Every plant effect on, at plausible values (docs/thesis_reading.md "Unmodelled effects")."""
 
 P_ALL = pj.PlantParams(**EFFECTS)
 REF_ALL = RefParams(**{**EFFECTS, "delay": int(EFFECTS["delay"])})
@@ -131,7 +131,8 @@ def test_each_effect_alone_against_radau(effect):
 # Stiction (issue 9's required test)
 
 STICK = dict(Fc=15.0, Fs=20.0, vs=0.01, sigma0=1e5, sigma1=826.0)
-"""LuGre only; σ1 = 2·0.7·sqrt(σ0 M) − Fv (NOTES.md's usual choice, ζ = 0.7)."""
+"""LuGre only; σ1 = 2·0.7·sqrt(σ0 M) − Fv (the usual choice, ζ = 0.7: docs/thesis_reading.md
+"Unmodelled effects")."""
 N_STICK = N_LONG  # 0.54 s; the bristle mode (≈ 131 rad/s, ζ ≈ 0.7) settles in ≈ 0.05 s
 
 

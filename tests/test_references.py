@@ -8,7 +8,7 @@ import pytest
 from pneujax import REFERENCES, THESIS_TRAJECTORIES, Reference, get_reference, rmse
 from pneujax.references import register_reference
 
-SINES = {  # name: (amplitude m, frequency Hz), NOTES.md
+SINES = {  # name: (amplitude m, frequency Hz), docs/thesis_reading.md "Trajectories"
     "yd1": (0.30, 0.1),
     "yd2": (0.30, 0.2),
     "yd3": (0.03, 0.1),
@@ -41,7 +41,8 @@ def test_square_waves_start_high_and_switch_every_2_5_s(name, low, high):
 
 
 def test_start_positions():
-    assert get_reference("yd5").start_position() == 0.10  # a step at t = 0 (NOTES.md)
+    # a step at t = 0 (docs/thesis_reading.md "Trajectories")
+    assert get_reference("yd5").start_position() == 0.10
     assert get_reference("yd6").start_position() == 0.355
     for name in SINES:
         assert get_reference(name).start_position() == pytest.approx(0.38)

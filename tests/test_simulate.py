@@ -225,9 +225,10 @@ def test_validation_errors():
 
 def test_smc_behaviour_against_thesis_description():
     """The thesis (5.5-5.7): the SMC is slow, does not reach the square waves' final values, and
-    its input chatters through the noisy ÿ in u_eq. In this noise-free model with the NOTES.md
-    reading of Table 5.2, it does not reach the final values either, and chattering appears as
-    soon as the position measurement has noise (the PID and NPID stay smooth with the same noise).
+    its input chatters through the noisy ÿ in u_eq. In this noise-free model with the "notes"
+    reading of Table 5.2 (docs/thesis_reading.md "SMC table reading"), it does not reach the final
+    values either, and chattering appears as soon as the position measurement has noise (the PID
+    and NPID stay smooth with the same noise).
     See experiments/chapter5.py for the full comparison."""
     half = int(2.5 / DT)
     for traj, final_gap in (("yd5", 0.02), ("yd6", 0.01)):

@@ -17,8 +17,8 @@ Reliability: the SMC has no integrator (its state is the last sample and a diffe
 velocity, both bounded by the stroke), so it has no state to bound
 (:mod:`pneujax.controllers._base`).
 
-Table 5.2's header was lost in the OCR; its columns are read (NOTES.md) as ``φ`` (boundary
-layer, m/s²), ``k_s`` (V), ``λ`` (rad/s): see
+Table 5.2's header was lost in the OCR; its columns are read (docs/thesis_reading.md "SMC table
+reading") as ``φ`` (boundary layer, m/s²), ``λ`` (rad/s), ``k_s`` (V) by default: see
 :data:`pneujax.controllers.thesis.SMC_TABLE_COLUMNS`, the only place that mapping lives.
 """
 

@@ -1,7 +1,8 @@
 """The thesis' gains (Tables 5.1–5.3) and experimental RMSE (Table 5.4) as data.
 
 Tables are stored as printed (rows per trajectory, columns in the printed order); the mapping of
-columns to gain fields is one constant per table. Readings of garbled OCR cells (NOTES.md):
+columns to gain fields is one constant per table. Readings of garbled OCR cells
+(docs/thesis_reading.md "OCR readings"):
 
 * Table 5.2's header is lost. Its columns (2500 or 3500 | 120 | 4) are read as
   ``φ`` (boundary layer, m/s²), ``k_s`` (V), ``λ`` (rad/s): :data:`SMC_TABLE_COLUMNS`.
@@ -36,7 +37,8 @@ SMC_TABLE_READINGS = {
 """Readings of Table 5.2's lost header, the only place the column mapping is made.
 
 * ``"swapped"`` (**default**): φ = 2500/3500 (m/s²), λ = 120 (rad/s), k_s = 4 (V).
-* ``"notes"`` (NOTES.md's first reading): φ = 2500/3500, k_s = 120 (V), λ = 4 (rad/s).
+* ``"notes"`` (the project's first reading; docs/thesis_reading.md "SMC table reading"):
+  φ = 2500/3500, k_s = 120 (V), λ = 4 (rad/s).
 
 Why the default is ``"swapped"``: the calibration of ``PlantParams.test_bed()`` to Table 5.4
 held the SMC cells out (``experiments/calibrate_table_5_4.py``), and on the calibrated plant the

@@ -223,7 +223,7 @@ def test_bad_configuration_names_the_value():
 
 
 def test_chatter_metric_matches_the_simulated_command_and_enters_the_loss():
-    from tuning.metrics import tracking_metrics
+    from tuning.metrics import loss_terms
 
     # The NOTES.md reading: the default ("swapped") SMC chatters chaotically, so two XLA programs
     # (traces vs accumulator) part ways at round-off level after a few hundred samples.
@@ -234,7 +234,7 @@ def test_chatter_metric_matches_the_simulated_command_and_enters_the_loss():
     ref, y0 = pneujax.reference_arrays("yd3", duration=DUR)
     from pneujax import PlantParams
 
-    r, du = tracking_metrics("smc", g, ref, y0, PlantParams(), substeps=1)
+    r, du = loss_terms("smc", g, ref, y0, PlantParams(), substeps=1)
     assert float(du) == pytest.approx(want, rel=1e-12) and want > 0
     assert float(r) == pytest.approx(float(res.rmse), rel=1e-12)
     # With weight w, members at the thesis' gains have loss 1 + w; the gradient matches FD.

@@ -35,7 +35,7 @@ from pneujax import TS, stack_references, tracking_rmse
 from pneujax.controllers import get_controller, reference_gains
 from pneujax.params import PlantParams
 
-from .metrics import tracking_metrics
+from .metrics import loss_terms
 from .robust import check_risk, risk
 from .space import GainSpace
 
@@ -370,7 +370,7 @@ class Problem:
 
         def run(params):
             if with_du:
-                return tracking_metrics(
+                return loss_terms(
                     self.ctrl.name, gains, ref, y0, params, self.dt, sub, smoothing, grad_guard
                 )
             r = tracking_rmse(

@@ -1,12 +1,140 @@
-"""Test configuration: float64 and strict dtype promotion, as diffrax's tests do."""
+"""Test configuration: float64 and strict dtype promotion, as diffrax's tests do, plus what keeps
+the suite short (most of its time is XLA compilation, not simulation):
 
-import jax
+* **A persistent compilation cache shared by the whole run.** Every process of a run (pytest, its
+  xdist workers, and the subprocesses tests start, which inherit the environment) reads and
+  writes one JAX cache folder, so a computation compiled by one of them is loaded by the others,
+  and a test that builds a new ``jax.jit`` of an already compiled program loads it instead of
+  compiling it again. Every compilation is cached, however short. The folder is
+  ``.pytest_cache/jax-compilation-cache`` in the repository (a fresh clone starts cold; a second
+  run starts warm), or ``$JAX_COMPILATION_CACHE_DIR`` if you set it;
+  ``PNEUJAX_TEST_COMPILE_CACHE=0`` turns it off. A cache hit gives the executable a cold compile
+  gives (the cache key is the program, the XLA flags and the JAX version), so no result depends
+  on it. The session summary says how many compilations it saved.
+* **The longest files first** (:data:`FIRST`): with ``--dist worksteal`` (the default options in
+  pyproject.toml) each worker starts on one contiguous half of the suite and an idle worker takes
+  tests from the end of the other's queue, so the long multi-process tests start at once and the
+  run does not end with one of them running alone. Whole files move, so their module fixtures
+  are still built once.
+"""
 
-import pneujax
+import json
+import os
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE_ENV = "PNEUJAX_TEST_COMPILE_CACHE"
+CACHE_MAX_BYTES = 2 * 1024**3
+"""A cache folder larger than this is emptied when a run starts (it only grows as code changes)."""
+
+
+def _compile_cache_dir() -> Path | None:
+    """The run's shared JAX cache folder (module doc), created; None when turned off."""
+    if os.environ.get(CACHE_ENV, "1") in ("", "0"):
+        return None
+    default = ROOT / ".pytest_cache" / "jax-compilation-cache"
+    path = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or default)
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # the first process of the run: tidy once
+        size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else 0
+        if size > CACHE_MAX_BYTES:
+            shutil.rmtree(path, ignore_errors=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable folder costs compile time, nothing else
+    return path
+
+
+_CACHE = _compile_cache_dir()
+if _CACHE is not None:
+    # Environment first: xdist workers and test subprocesses inherit it, and JAX reads it when it is
+    # imported (below, and in every subprocess).
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+    # `pneujax autotune` would point JAX at the user's cache folder instead: keep it on this one
+    # (and out of ~/.cache), in this process and in the CLI subprocesses.
+    os.environ.setdefault("PNEUJAX_NO_COMPILE_CACHE", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import pneujax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+if _CACHE is not None:  # in case JAX was imported before this file (a plugin)
+    jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 # What a program using pneujax does first (the library itself never sets it): the XLA option that
 # compiles each simulation loop into one CPU kernel. Without it the suite runs ~5x slower.
 pneujax.enable_compiled_cpu_loops()
+
+FIRST = (
+    "test_cli_distributed.py",  # several CLI processes at once
+    "test_robust.py",  # a 2-device subprocess and ensemble tuning
+    "test_tuning.py",
+    "test_checkpoint.py",
+    "test_cli_autotune.py",
+    "test_fit.py",
+    "test_reliability.py",
+    "test_grid.py",  # a 2-device subprocess
+)
+"""Test files that run first, in this order (module doc); the others follow in their order."""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: files stay whole
+
+
+# Compilation-cache statistics of each process, summed over the xdist workers in the summary.
+_STATS = {"hits": 0, "misses": 0, "saved_s": 0.0}
+
+
+def _on_event(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+        _STATS["hits"] += 1
+    elif event == "/jax/compilation_cache/cache_misses":
+        _STATS["misses"] += 1
+
+
+def _on_duration(event, duration, **kwargs):
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        _STATS["saved_s"] += duration
+
+
+if _CACHE is not None:
+    jax.monitoring.register_event_listener(_on_event)
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+_WORKER_STATS = []
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # an xdist worker: report to the controller
+        workeroutput["pneujax_compile_cache"] = json.dumps(_STATS)
+
+
+@pytest.hookimpl(optionalhook=True)  # an xdist hook
+def pytest_testnodedown(node, error):
+    stats = getattr(node, "workeroutput", {}).get("pneujax_compile_cache")
+    if stats:
+        _WORKER_STATS.append(json.loads(stats))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _CACHE is None:
+        return
+    runs = _WORKER_STATS or [_STATS]
+    hits = sum(s["hits"] for s in runs)
+    misses = sum(s["misses"] for s in runs)
+    saved = sum(s["saved_s"] for s in runs)
+    terminalreporter.write_line(
+        f"JAX compilation cache ({_CACHE}): {hits} hits, {misses} misses in the test processes "
+        f"(subprocesses not counted), {max(saved, 0.0):.0f} s of compilation saved"
+    )

@@ -6,6 +6,9 @@ transposes them); the valve law has closed-form φ′, φ″. Each is checked ag
 ``jax.vjp`` of the undecorated implementation, over random states that visit every branch (both
 valve directions, choked / subsonic / laminar ratios, u = 0 and saturated, both end stops, active
 and inactive bounds), and the closed forms also against central differences in float64.
+
+Each comparison runs inside ``jax.jit``: one compilation per check instead of one per primitive in
+eager mode (most of this file's time was compiling single operations).
 """
 
 import importlib
@@ -92,20 +95,28 @@ def test_phi_closed_form_derivatives_match_autodiff_incl_branch_points():
     def f(x):
         return conductance_function(x, P.b, P.b_lam)
 
-    _, d1, d2 = conductance_derivatives(r, P.b, P.b_lam)
-    assert _rel(d1, jax.vmap(jax.grad(f))(r)) < 1e-13
-    assert _rel(d2, jax.vmap(jax.grad(jax.grad(f)))(r)) < 1e-13
+    @jax.jit
+    def both(r):
+        _, d1, d2 = conductance_derivatives(r, P.b, P.b_lam)
+        return d1, d2, jax.vmap(jax.grad(f))(r), jax.vmap(jax.grad(jax.grad(f)))(r)
+
+    d1, d2, g1, g2 = both(r)
+    assert _rel(d1, g1) < 1e-13
+    assert _rel(d2, g2) < 1e-13
 
 
 def test_mass_flow_partials_match_autodiff():
     (_, _, p1, p2), u, _ = _states()
-    mdot, slope, dm_du, ds_dp, ds_du = mass_flow_partials(p1, p2, u, P)
     flows = jax.vmap(lambda a, b, c: jnp.stack(mass_flows_and_slopes(a, b, c, P)))
     jac = jax.vmap(
         jax.jacfwd(lambda a, b, c: jnp.stack(mass_flows_and_slopes(a, b, c, P)), (0, 1, 2))
     )
-    values = flows(p1, p2, u)
-    d_p1, d_p2, d_u = jac(p1, p2, u)
+
+    @jax.jit
+    def both(p1, p2, u):
+        return mass_flow_partials(p1, p2, u, P), flows(p1, p2, u), jac(p1, p2, u)
+
+    (mdot, slope, dm_du, ds_dp, ds_du), values, (d_p1, d_p2, d_u) = both(p1, p2, u)
     for i in range(2):
         assert _rel(mdot[i], values[:, i]) < 1e-14
         assert _rel(slope[i], values[:, 2 + i]) < 1e-14
@@ -140,37 +151,52 @@ def test_dynamics_rule_matches_autodiff_forward_and_reverse(x_as_array, effects)
     def plain(x, u):
         return dyn._dynamics_and_pressure_slopes(x, u, params)
 
-    out_a, tan_a = jax.jvp(rule, (x, u), (dx, du))
-    out_b, tan_b = jax.jvp(plain, (x, u), (dx, du))
+    @jax.jit
+    def forward(x, u, dx, du):
+        return jax.jvp(rule, (x, u), (dx, du)), jax.jvp(plain, (x, u), (dx, du))
+
+    @jax.jit
+    def reverse(x, u, ct):
+        return jax.vjp(rule, x, u)[1](ct), jax.vjp(plain, x, u)[1](ct)
+
+    (out_a, tan_a), (out_b, tan_b) = forward(x, u, dx, du)
     for a, b in zip(
         jax.tree_util.tree_leaves((out_a, tan_a)), jax.tree_util.tree_leaves((out_b, tan_b))
     ):
         assert _rel(a, b) < 1e-13
-    ya, vjp_a = jax.vjp(rule, x, u)
-    _, vjp_b = jax.vjp(plain, x, u)
+    ya = out_a
     keys = jax.random.split(jax.random.PRNGKey(7), len(jax.tree_util.tree_leaves(ya)))
     ct = jax.tree_util.tree_unflatten(
         jax.tree_util.tree_structure(ya),
         [jax.random.normal(k, a.shape) for k, a in zip(keys, jax.tree_util.tree_leaves(ya))],
     )
-    for a, b in zip(jax.tree_util.tree_leaves(vjp_a(ct)), jax.tree_util.tree_leaves(vjp_b(ct))):
+    rev_a, rev_b = reverse(x, u, ct)
+    for a, b in zip(jax.tree_util.tree_leaves(rev_a), jax.tree_util.tree_leaves(rev_b)):
         assert _rel(a, b) < 1e-13
 
 
 def test_dynamics_rule_plant_parameter_derivative_falls_back_to_autodiff():
     x, u, _ = _states(500)
     dP = jax.tree_util.tree_map(lambda a: 1e-3 * a, P)
-    a = jax.jvp(lambda Q: dyn.dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
-    b = jax.jvp(lambda Q: dyn._dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
+
+    @jax.jit
+    def both(x, u, P, dP):
+        a = jax.jvp(lambda Q: dyn.dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
+        b = jax.jvp(lambda Q: dyn._dynamics_and_pressure_slopes(x, u, Q), (P,), (dP,))[1]
+        return a, b
+
+    a, b = both(x, u, P, dP)
     for c, d in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         assert _rel(c, d) < 1e-13
     # and against a central difference in one parameter (independent of both)
-    g = jax.grad(lambda m: jnp.sum(dyn.dynamics_and_pressure_slopes(x, u, P.replace(M=m))[0][1]))
+    g = jax.jit(
+        jax.grad(lambda m: jnp.sum(dyn.dynamics_and_pressure_slopes(x, u, P.replace(M=m))[0][1]))
+    )
+    plain_v = jax.jit(
+        lambda m: jnp.sum(dyn._dynamics_and_pressure_slopes(x, u, P.replace(M=m))[0][1])
+    )
     h = 1e-6 * P.M
-    fd = (
-        jnp.sum(dyn._dynamics_and_pressure_slopes(x, u, P.replace(M=P.M + h))[0][1])
-        - jnp.sum(dyn._dynamics_and_pressure_slopes(x, u, P.replace(M=P.M - h))[0][1])
-    ) / (2 * h)
+    fd = (plain_v(P.M + h) - plain_v(P.M - h)) / (2 * h)
     assert abs(float(g(P.M)) - float(fd)) <= 1e-6 * abs(float(fd))
 
 
@@ -201,29 +227,40 @@ def test_limiter_rule_matches_autodiff_with_active_bounds():
     def plain(a, b, c):
         return _limit_plain(a, b, c, P, h)
 
-    out_a, tan_a = jax.jvp(rule, (xo, xn, u), (to, tn, tu))
-    out_b, tan_b = jax.jvp(plain, (xo, xn, u), (to, tn, tu))
+    jvp = jax.jit(lambda f, *a: jax.jvp(f, a[:3], a[3:]), static_argnums=0)
+    out_a, tan_a = jvp(rule, xo, xn, u, to, tn, tu)
+    out_b, tan_b = jvp(plain, xo, xn, u, to, tn, tu)
     active = (out_b[2] != xn[2]) | (out_b[3] != xn[3])
     assert 0.1 < float(jnp.mean(active)) < 0.9  # the test visits both pieces
     assert float(jnp.max(jnp.abs(out_a - out_b))) == 0.0
     assert _rel(tan_a, tan_b) < 1e-13
-    ya, vjp_a = jax.vjp(rule, xo, xn, u)
-    _, vjp_b = jax.vjp(plain, xo, xn, u)
-    ct = jax.random.normal(jax.random.PRNGKey(5), ya.shape)
-    for a, b in zip(jax.tree_util.tree_leaves(vjp_a(ct)), jax.tree_util.tree_leaves(vjp_b(ct))):
+    vjp = jax.jit(lambda f, ct, *a: jax.vjp(f, *a)[1](ct), static_argnums=0)
+    ct = jax.random.normal(jax.random.PRNGKey(5), out_a.shape)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(vjp(rule, ct, xo, xn, u)),
+        jax.tree_util.tree_leaves(vjp(plain, ct, xo, xn, u)),
+    ):
         assert float(jnp.max(jnp.abs(a - b))) <= 1e-13 * (float(jnp.max(jnp.abs(b))) + 1e-300)
 
 
 def test_limiter_rule_step_size_and_parameter_derivatives():
     xo, xn, u, _ = _limiter_inputs(2000, seed=3)
     h = 7.5e-4
-    a = jax.jvp(lambda s: _limit_reservoir_crossing(xo, xn, u, P, s), (h,), (1.0,))[1]
-    b = jax.jvp(lambda s: _limit_plain(xo, xn, u, P, s), (h,), (1.0,))[1]
-    assert _rel(a, b) < 1e-13
     dP = jax.tree_util.tree_map(lambda q: 1e-3 * q, P)
-    a = jax.jvp(lambda Q: _limit_reservoir_crossing(xo, xn, u, Q, h), (P,), (dP,))[1]
-    b = jax.jvp(lambda Q: _limit_plain(xo, xn, u, Q, h), (P,), (dP,))[1]
-    assert _rel(a, b) < 1e-13
+
+    @jax.jit
+    def derivatives(xo, xn, u, P, dP, h):
+        def in_h(f):
+            return jax.jvp(lambda s: f(xo, xn, u, P, s), (h,), (jnp.ones_like(h),))[1]
+
+        def in_params(f):
+            return jax.jvp(lambda Q: f(xo, xn, u, Q, h), (P,), (dP,))[1]
+
+        return [g(f) for g in (in_h, in_params) for f in (_limit_reservoir_crossing, _limit_plain)]
+
+    a_h, b_h, a_p, b_p = derivatives(xo, xn, u, P, dP, jnp.asarray(h))
+    assert _rel(a_h, b_h) < 1e-13
+    assert _rel(a_p, b_p) < 1e-13
 
 
 def test_ros2_step_gradient_matches_central_differences():
@@ -238,11 +275,12 @@ def test_ros2_step_gradient_matches_central_differences():
     def out(p1, uu):
         return jnp.stack(ros2_step((x[0], x[1], p1, x[3]), uu, P, h))
 
-    jp = jax.jacfwd(lambda a: out(a, u), 0)
-    ju = jax.jacfwd(lambda b: out(x[2], b), 0)
+    jp = jax.jit(jax.jacfwd(lambda a: out(a, u), 0))
+    ju = jax.jit(jax.jacfwd(lambda b: out(x[2], b), 0))
     dp_ad = jnp.diagonal(jp(x[2]), axis1=1, axis2=2)
     du_ad = jnp.diagonal(ju(u), axis1=1, axis2=2)
     ep, eu = 1.0, 1e-5
+    out = jax.jit(out)
     dp_fd = (out(x[2] + ep, u) - out(x[2] - ep, u)) / (2 * ep)
     du_fd = (out(x[2], u + eu) - out(x[2], u - eu)) / (2 * eu)
     # Error relative to each output row's scale: >= 99 % of the samples agree to 1e-6 (one may
@@ -272,14 +310,15 @@ def test_ros2_step_with_effects_gradient_matches_central_differences():
 
     args = (x[1], x[4], u0, u1)
     steps = (1e-6, 1e-8, 1e-5, 1e-5)
+    out_jit = jax.jit(out)
     for i, eps in enumerate(steps):
-        jac = jax.jacfwd(lambda a, i=i: out(*args[:i], a, *args[i + 1 :]))(args[i])
+        jac = jax.jit(jax.jacfwd(lambda a, i=i: out(*args[:i], a, *args[i + 1 :])))(args[i])
         ad = jnp.diagonal(jac, axis1=1, axis2=2)
         plus = list(args)
         minus = list(args)
         plus[i] = args[i] + eps
         minus[i] = args[i] - eps
-        fd = (out(*plus) - out(*minus)) / (2 * eps)
+        fd = (out_jit(*plus) - out_jit(*minus)) / (2 * eps)
         scale = jnp.max(jnp.abs(fd), axis=1, keepdims=True)
         ok = jnp.abs(ad - fd) <= 1e-5 * scale + 1e-9
         assert float(jnp.min(jnp.mean(ok, axis=1))) >= 0.97, (i, jnp.mean(ok, axis=1))

@@ -200,7 +200,9 @@ SCRIPT = textwrap.dedent(
 
 
 def test_two_cpu_devices_give_the_same_numbers(one_chunk):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    # Merged, not replaced: the compiled-loop option (tests/conftest.py) stays on.
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     code = SCRIPT.format(specs=SPECS, traj=list(TRAJ), dur=DUR)
     out = subprocess.run(

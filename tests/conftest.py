@@ -86,6 +86,17 @@ FIRST = (
 """Test files that run first, in this order (module doc); the others follow in their order."""
 
 
+@pytest.fixture(autouse=True)
+def _reference_registry_restored():
+    """Each test sees the built-in references only: ``main()`` with ``--trajectory-file``
+    registers the file's trajectory in :data:`pneujax.REFERENCES`, which would otherwise leak into
+    later tests (and make their outcome depend on the order the files run in)."""
+    saved = dict(pneujax.REFERENCES)
+    yield
+    pneujax.REFERENCES.clear()
+    pneujax.REFERENCES.update(saved)
+
+
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: files stay whole

@@ -11,7 +11,11 @@ columns to gain fields is one constant per table. Readings of garbled OCR cells 
 
 from __future__ import annotations
 
-from ..references import THESIS_TRAJECTORIES
+import numpy as np
+
+from ..references import THESIS_TRAJECTORIES, get_reference
+from .extend import DEFAULT_DURATION, extend_gains, extension_of
+from .gpi import GPI_DEFAULT, gpi_full_gains
 from .npid import NPID, NPIDGains
 from .pid import PID, PIDGains
 from .smc import SMCGains
@@ -127,12 +131,18 @@ def thesis_gains(controller: str, trajectory: str, smc_reading: str = SMC_DEFAUL
         ValueError: unknown controller or trajectory (the message lists the valid names).
     """
     name = getattr(controller, "name", controller)
+    ext = extension_of(name)
+    if ext is not None:
+        base = thesis_gains(ext.base, trajectory, smc_reading)
+        return extend_gains(name, base, get_reference(trajectory).duration)
+    if name in _DEFAULTS:
+        _check_trajectory(trajectory)
+        return _DEFAULTS[name]()
     if name not in _TABLES:
-        raise ValueError(f"unknown controller {controller!r}; valid: {list(_TABLES)}")
-    if trajectory not in THESIS_TRAJECTORIES:
         raise ValueError(
-            f"no thesis gains for trajectory {trajectory!r}; valid: {list(THESIS_TRAJECTORIES)}"
+            f"unknown controller {controller!r}; valid: {list(_TABLES) + list(_DEFAULTS)}"
         )
+    _check_trajectory(trajectory)
     if smc_reading not in SMC_TABLE_READINGS:
         raise ValueError(
             f"unknown SMC table reading {smc_reading!r}; valid: {list(SMC_TABLE_READINGS)}"
@@ -143,6 +153,23 @@ def thesis_gains(controller: str, trajectory: str, smc_reading: str = SMC_DEFAUL
     return cls(**dict(zip(columns, table[trajectory], strict=True)))
 
 
+def _check_trajectory(trajectory):
+    if trajectory not in THESIS_TRAJECTORIES:
+        raise ValueError(
+            f"no thesis gains for trajectory {trajectory!r}; valid: {list(THESIS_TRAJECTORIES)}"
+        )
+
+
+def _gpi_full_default():
+    full = gpi_full_gains(GPI_DEFAULT)
+    return full._replace(k=np.asarray(full.k), l=np.asarray(full.l))
+
+
+_DEFAULTS = {"gpi": lambda: GPI_DEFAULT, "gpi_full": _gpi_full_default}
+"""Controllers the thesis has no table for (its ch. 6 future work): one documented default for
+every trajectory (:data:`pneujax.controllers.gpi.GPI_DEFAULT`)."""
+
+
 REFERENCE_FALLBACK = "yd1"
 """The thesis trajectory whose gains stand in for a trajectory the thesis has no gains for."""
 
@@ -151,6 +178,17 @@ def reference_gains(controller: str, trajectory: str, fallback: str = REFERENCE_
     """The gains a tuner starts from and normalises by on ``trajectory``: the thesis' gains
     (:func:`thesis_gains`) for ``yd1`` .. ``yd6``, and those of ``fallback`` (default ``yd1``,
     the wide slow sine) for any other trajectory, e.g. one read with ``--trajectory-file``.
+    The GPI has one default for all (:data:`pneujax.controllers.gpi.GPI_DEFAULT`). An extended
+    controller starts from its base's gains with the feedforward at 0 and flat schedules
+    (:func:`pneujax.controllers.extend_gains`); a learned feedforward spans the trajectory's
+    duration if it is registered, else 20 s.
     """
     t = trajectory if trajectory in THESIS_TRAJECTORIES else fallback
-    return thesis_gains(controller, t)
+    ext = extension_of(getattr(controller, "name", controller))
+    if ext is None:
+        return thesis_gains(controller, t)
+    try:
+        duration = get_reference(trajectory).duration
+    except ValueError:
+        duration = DEFAULT_DURATION
+    return extend_gains(ext.name, thesis_gains(ext.base, t), duration)

@@ -9,7 +9,12 @@ Format ``pneujax-gains/1``::
                 "units": {"kp": "V/m", ...}}}}
 
 Every entry holds all fields of the controller's gains (tuned or not), so a file is
-self-contained.
+self-contained. An extended controller (``"npid@y8+pva+spline64"``,
+:mod:`pneujax.controllers.extend`) is stored under its canonical name, its gains by dotted leaf
+path (``"base.table.kp"``, ``"ff.spline"``) with array leaves as (nested) lists::
+
+    "npid+pva+spline8": {"per_trajectory": {"yd1": {"base.k_py": 200.0, ...,
+                                                     "ff.spline": [0.0, ...]}}, ...}
 """
 
 from __future__ import annotations
@@ -18,20 +23,60 @@ import json
 import math
 import os
 
-from .controllers import get_controller
+import numpy as np
+
+from .controllers import extension_of, flatten_gains, get_controller, reference_gains
 
 FORMAT = "pneujax-gains/1"
 GAIN_MODES = ("per_trajectory", "shared")
 
 
 def gains_to_dict(gains) -> dict:
-    """A gains NamedTuple as ``{field: float}``."""
-    return {k: float(v) for k, v in gains._asdict().items()}
+    """A gains pytree as ``{path: float}`` (``{field: float}`` for a flat NamedTuple); an array
+    leaf becomes a (nested) list of floats."""
+    out = {}
+    for k, v in flatten_gains(gains).items():
+        a = np.asarray(v, dtype=float)
+        out[k] = float(a) if a.ndim == 0 else a.tolist()
+    return out
+
+
+def _leaf_value(name: str, path: str, v, shape):
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} gain {path} must be numbers, got {v!r}") from None
+    if isinstance(v, bool) or a.shape != tuple(shape) or not np.all(np.isfinite(a)):
+        raise ValueError(
+            f"{name} gain {path} must be finite numbers of shape {tuple(shape)}, got {v!r}"
+        )
+    return float(a) if a.ndim == 0 else a
+
+
+def _tree_from_dict(ctrl, values: dict):
+    """Gains of a controller whose leaves are not all scalar fields, from ``{path: value}``."""
+    template = reference_gains(ctrl.name, "yd1")
+    flat = flatten_gains(template)
+    unknown = sorted(set(values) - set(flat))
+    missing = sorted(set(flat) - set(values))
+    if unknown or missing:
+        raise ValueError(
+            f"{ctrl.name} gains: unknown {unknown}, missing {missing}; valid: {list(flat)}"
+        )
+    leaves = [_leaf_value(ctrl.name, p, values[p], np.shape(v)) for p, v in flat.items()]
+    import jax
+
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
 
 def gains_from_dict(controller: str, values: dict):
-    """Build a controller's gains from ``{field: float}`` (``ValueError`` on a bad field/value)."""
+    """Build a controller's gains from ``{field: float}`` (``{path: value}`` for an extended
+    controller or one with array leaves); ``ValueError`` on a bad field/value."""
     ctrl = get_controller(controller)
+    if not isinstance(values, dict):
+        raise ValueError(f"{ctrl.name} gains must be a JSON object, got {values!r}")
+    if extension_of(ctrl) is not None or ctrl.name == "gpi_full":
+        return _tree_from_dict(ctrl, values)
     unknown = sorted(set(values) - set(ctrl.gain_names))
     if unknown:
         raise ValueError(f"unknown {ctrl.name} gain(s) {unknown}; valid: {list(ctrl.gain_names)}")
@@ -71,7 +116,7 @@ def load_gains(
 
     Args:
         path: JSON file written by ``pneujax autotune`` (or by hand, same format).
-        controller: ``"pid"``, ``"smc"`` or ``"npid"``.
+        controller: ``"pid"``, ``"smc"``, ``"npid"``, ``"gpi"`` or an extended name.
         trajectory: Needed for ``mode="per_trajectory"``.
         mode: ``"per_trajectory"`` or ``"shared"``.
 

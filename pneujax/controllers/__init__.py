@@ -87,7 +87,10 @@ def get_controller(name: str | Controller) -> Controller:
 
 
 def with_feedforward(
-    base: str | Controller, pva: bool = False, coulomb: bool = False, spline: int = 0,
+    base: str | Controller,
+    pva: bool = False,
+    coulomb: bool = False,
+    spline: int = 0,
     degree: int = 3,
 ) -> Controller:
     """``base`` with feedforward: PVA terms, a Coulomb term and/or a learned B-spline ``u_ff(t)``

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import collections
 import re
-from functools import lru_cache
+from functools import cache
 from typing import Any, NamedTuple
 
 import jax
@@ -152,7 +152,7 @@ class FeedforwardState(NamedTuple):
     k: Any
 
 
-@lru_cache(maxsize=None)
+@cache
 def _ff_type(fields: tuple[str, ...]) -> type:
     """One NamedTuple class per field set, stored in this module (so it pickles)."""
     name = "FF_" + "_".join(fields)
@@ -401,7 +401,7 @@ def parse_extension(name: str, bases) -> Extension:
     return Extension(base, knots, split, terms, spline, degree)
 
 
-@lru_cache(maxsize=None)
+@cache
 def build_extended(ext: Extension, base: Controller) -> Controller:
     """The :class:`Controller` of a parsed name on the plain controller ``base`` (cached: one
     object per name, registered in :data:`_EXTENSIONS`)."""
@@ -478,9 +478,7 @@ def _prefixed(prefix: str, specs) -> tuple:
 
 def _schedule_specs(base: Controller, knots: int, split: bool) -> tuple:
     shape = (2, knots) if split else (knots,)
-    specs = [
-        s._replace(shape=shape) if s.tunable else s for s in _plain_specs(base)
-    ]
+    specs = [s._replace(shape=shape) if s.tunable else s for s in _plain_specs(base)]
     stroke = GainSpec("L", "m", False, (), "linear", (0.0, np.inf), False)
     return (*_prefixed("table", specs), stroke)
 

@@ -8,8 +8,14 @@ log-gains (``jax.value_and_grad``), all sets of a controller in one vmapped call
 * ``nan_rmse``: the RMSE is NaN/inf;
 * ``nan_grad``: the RMSE is finite but its gradient is not (the issue's target: 0).
 
+Extended controllers (issue 18: ``gpi``, ``npid+pva+coulomb+spline64``, ``npid@y8s`` ...) are
+fuzzed the same way on their tunable leaves (:func:`pneujax.controllers.gain_specs`): log-scaled
+leaves (positive gains, schedule knots, element by element) multiplied by ``10**U(−2, 2)``,
+linear ones (feedforward gains, spline coefficients) drawn uniformly in their default box.
+
 Run from the repository root: ``PYTHONPATH=. python experiments/nan_fuzz.py [--n 128]
-[--duration 20] [--seed 0]`` (the issue's setting: 128 sets per controller, 384 in all, 20 s).
+[--duration 20] [--seed 0] [--controllers pid,smc,npid,gpi,npid+pva+coulomb+spline64]``
+(the issue's setting: 128 sets per controller, 384 in all, 20 s).
 tests/test_reliability.py runs the same fuzz on a 2.5 s horizon.
 
 Measured (seed 0, 1 substep, 2-core CPU shared with other jobs, ~30 s per controller at 20 s):
@@ -54,7 +60,14 @@ from pneujax import (  # noqa: E402
     stack_references,
     tracking_rmse,
 )
-from pneujax.controllers import get_controller, thesis_gains  # noqa: E402
+from pneujax.controllers import (  # noqa: E402
+    extension_of,
+    flatten_gains,
+    gain_specs,
+    get_controller,
+    replace_leaves,
+    thesis_gains,
+)
 from pneujax.references import THESIS_TRAJECTORIES  # noqa: E402
 
 
@@ -70,6 +83,52 @@ def draw_gains(controller: str, n: int, seed: int, lo: float = 0.01, hi: float =
     return thesis + factor, traj, batched
 
 
+def fuzz_tree(controller: str, n: int, duration: float, seed: int, substeps: int, grad_guard):
+    """:func:`fuzz` for a controller with array leaves (extended ones, ``gpi_full``): the leaf
+    specs decide how each tunable leaf is drawn (module docstring)."""
+    ctrl = get_controller(controller)
+    rng = np.random.default_rng(seed)
+    traj = np.arange(n) % len(THESIS_TRAJECTORIES)
+    refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
+    params = PlantParams()
+    specs = [s for s in gain_specs(ctrl) if s.tunable]
+    starts = [thesis_gains(ctrl.name, THESIS_TRAJECTORIES[j]) for j in traj]
+    base = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *starts)
+    x = {}
+    for s in specs:
+        start = np.stack([np.asarray(flatten_gains(g)[s.path], float) for g in starts])
+        if s.scale == "log":
+            x[s.path] = np.log(start) + rng.uniform(np.log(0.01), np.log(100.0), start.shape)
+        else:
+            x[s.path] = rng.uniform(s.box[0], s.box[1], start.shape)
+    scale = {s.path: s.scale for s in specs}
+
+    def one(xi, b, j):
+        def rmse(xi):
+            leaves = {p: (jnp.exp(v) if scale[p] == "log" else v) for p, v in xi.items()}
+            g = replace_leaves(b, leaves)
+            return tracking_rmse(
+                ctrl, g, refs[j], y0[j], params, substeps=substeps, grad_guard=grad_guard
+            )
+
+        return jax.value_and_grad(rmse)(xi)
+
+    xs = {p: jnp.asarray(v) for p, v in x.items()}
+    r, g = jax.jit(jax.vmap(one))(xs, base, jnp.asarray(traj))
+    r = np.asarray(r)
+    finite_g = np.all(
+        np.stack([np.all(np.isfinite(np.asarray(v)).reshape(n, -1), axis=1) for v in g.values()]),
+        axis=0,
+    )
+    finite_r = np.isfinite(r)
+    counts = {
+        "n": n,
+        "nan_rmse": int(np.sum(~finite_r)),
+        "nan_grad": int(np.sum(finite_r & ~finite_g)),
+    }
+    return counts, r, g
+
+
 def fuzz(
     controller: str,
     n: int = 128,
@@ -81,6 +140,8 @@ def fuzz(
     """Counts ``{"nan_rmse", "nan_grad", "n"}`` and the per-set ``(rmse, grad)`` arrays
     (``grad_guard``: the loop's derivative guard, ``"none"`` for the true derivative)."""
     ctrl = get_controller(controller)
+    if extension_of(ctrl) is not None or ctrl.name == "gpi_full":
+        return fuzz_tree(controller, n, duration, seed, substeps, grad_guard)
     log_g, traj, base = draw_gains(controller, n, seed)
     refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
     idx = tuple(ctrl.gain_names.index(f) for f in ctrl.tunable)

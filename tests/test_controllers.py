@@ -232,7 +232,7 @@ def test_smoothing_zero_is_exact_and_small_smoothing_is_close(name):
 
 
 def test_registry_and_specs():
-    assert set(CONTROLLERS) == {"pid", "smc", "npid"}
+    assert set(CONTROLLERS) == {"pid", "smc", "npid", "gpi"}
     assert pj.CONTROLLERS is CONTROLLERS
     for name, ctrl in CONTROLLERS.items():
         assert get_controller(name) is ctrl and get_controller(ctrl) is ctrl

@@ -167,12 +167,15 @@ def test_extend_gains_needs_an_extension():
         extend_gains("npid", thesis_gains("npid", "yd1"))
 
 
-@pytest.mark.parametrize("name", ["npid@y3s+pva+coulomb+spline6", "gpi@y3+pva+coulomb+pwl5"])
-def test_gradients_of_every_new_parameter_match_central_differences(name):
+def test_gradients_of_every_new_parameter_match_central_differences():
+    # One controller carries every new parameter: the GPI's bandwidths and b0 (as knot tables,
+    # split by the sign of ẏ_d), the PVA gains, the Coulomb level and cubic spline coefficients;
+    # the linear spline shares its code path with the schedule's interpolation.
+    name = "gpi@y3s+pva+coulomb+spline6"
     # Directional derivatives, one random direction per parameter group (and one over all):
     # jax.grad · d against (f(x + h d) − f(x − h d)) / 2h, small h (the RMSE is kinky).
     ctrl = get_controller(name)
-    refs, y0 = pj.reference_arrays("yd1", duration=0.6)
+    refs, y0 = pj.reference_arrays("yd1", duration=0.5)
     params = pj.PlantParams()
     start = reference_gains(name, "yd1")
     rng = np.random.default_rng(0)

@@ -1,4 +1,4 @@
-"""GPI controller: designed poles on the linearised loop, full gains, gradients in the bandwidths."""
+"""GPI controller: designed poles on the linearised loop, full gains, bad input."""
 
 import jax
 import jax.numpy as jnp
@@ -57,7 +57,7 @@ def test_full_gains_are_the_hurwitz_coefficients_and_drive_the_same_law():
     g = GPIGains(omega_c=37.0, omega_o=190.0, b0=250.0)
     full = gpi_full_gains(g)
     np.testing.assert_allclose(np.asarray(full.k), np.poly([-37.0] * 3)[1:][::-1], rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(full.l), np.poly([-190.0] * 5)[1:][::-1], rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(full.ell), np.poly([-190.0] * 5)[1:][::-1], rtol=1e-13)
     meas, ref = jnp.asarray([0.31, 2.0e5, 2.1e5]), jnp.asarray([0.3, 0.1, -0.2, 0.05])
     s1 = GPI.init(g, meas, ref, DT)
     s2 = GPI_FULL.init(full, meas, ref, DT)
@@ -74,19 +74,5 @@ def test_bad_order_raises():
         make_gpi(0)
 
 
-def test_gradient_in_the_bandwidths_matches_central_differences():
-    refs, y0 = pj.reference_arrays("yd1", duration=0.6)
-    params = pj.PlantParams()
-    base = GPIGains()
-
-    def loss(lg):
-        g = base._replace(omega_c=jnp.exp(lg[0]), omega_o=jnp.exp(lg[1]), b0=jnp.exp(lg[2]))
-        return pj.tracking_rmse("gpi", g, refs, y0, params, substeps=1)
-
-    x = jnp.log(jnp.asarray([40.0, 200.0, 230.0]))
-    g = np.asarray(jax.grad(loss)(x))
-    h = 1e-6
-    for i in range(3):
-        e = jnp.zeros(3).at[i].set(h)
-        fd = (float(loss(x + e)) - float(loss(x - e))) / (2 * h)
-        np.testing.assert_allclose(g[i], fd, rtol=2e-3, atol=1e-9)
+# The gradient in the bandwidths (as knot tables of a schedule) is checked against central
+# differences in tests/test_feedforward.py (test_gradients_of_every_new_parameter_...).

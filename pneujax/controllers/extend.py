@@ -491,7 +491,7 @@ def _ff_specs(base: Controller, ext: Extension) -> tuple:
     return tuple(out)
 
 
-_PLAIN_SHAPES: dict[str, dict] = {"gpi_full": {"k": (3,), "l": (5,)}}
+_PLAIN_SHAPES: dict[str, dict] = {"gpi_full": {"k": (3,), "ell": (5,)}}
 
 
 def _plain_specs(ctrl: Controller) -> tuple:

@@ -125,21 +125,21 @@ class GPIFullGains(NamedTuple):
     Attributes:
         k: ``(k_0, k_1, k_2)``, shape (3,), in 1/s³, 1/s², 1/s: the tracking polynomial
             ``s³ + k_2 s² + k_1 s + k_0``.
-        l: ``(l_0, …, l_{N−1})``, shape (N,), ``l_i`` in 1/s^(N−i): the observer polynomial
+        ell: ``(l_0, …, l_{N−1})``, shape (N,), ``l_i`` in 1/s^(N−i): the observer polynomial
             ``s^N + l_{N−1} s^{N−1} + … + l_0``.
         b0: Nominal input gain, m/(s³·V).
         u_max: Output saturation, V.
     """
 
     k: Any
-    l: Any
+    ell: Any
     b0: Any = 230.0
     u_max: Any = 5.0
 
 
 GPI_FULL_GAIN_FIELDS = (
     GainField("k", "1/s^(3-i)", tunable=True),
-    GainField("l", "1/s^(N-i)", tunable=True),
+    GainField("ell", "1/s^(N-i)", tunable=True),
     GainField("b0", "m/(s³·V)", tunable=True),
     GainField("u_max", "V"),
 )
@@ -166,7 +166,7 @@ def gpi_full_gains(gains: GPIGains, m: int = DEFAULT_DISTURBANCE_ORDER) -> GPIFu
     ``(s + ω_o)^(3 + m)`` (differentiable in the bandwidths)."""
     return GPIFullGains(
         k=hurwitz_coefficients(gains.omega_c, CHAIN_ORDER),
-        l=hurwitz_coefficients(gains.omega_o, CHAIN_ORDER + m),
+        ell=hurwitz_coefficients(gains.omega_o, CHAIN_ORDER + m),
         b0=gains.b0,
         u_max=gains.u_max,
     )
@@ -174,7 +174,7 @@ def gpi_full_gains(gains: GPIGains, m: int = DEFAULT_DISTURBANCE_ORDER) -> GPIFu
 
 def _bounds(full: GPIFullGains, y, dt):
     """Half-widths of the bands of ``z`` (module docstring), shape (N,); ``z_1``'s around ``y``."""
-    n = full.l.shape[0]
+    n = full.ell.shape[0]
     u_lim = STATE_BOUNDS["u_factor"] * full.u_max
     b4 = u_lim * jnp.abs(full.b0)
     b = [
@@ -192,7 +192,7 @@ def _law(full: GPIFullGains, state: GPIState, meas, ref, dt, smoothing):
     z = state.z
     n = z.shape[0]
     y = meas[0]
-    k, l = full.k, full.l
+    k, ell = full.k, full.ell
     nominal = (
         ref[3] - k[2] * (z[2] - ref[2]) - k[1] * (z[1] - ref[1]) - k[0] * (z[0] - ref[0]) - z[3]
     )
@@ -200,7 +200,7 @@ def _law(full: GPIFullGains, state: GPIState, meas, ref, dt, smoothing):
     inv_b0 = jnp.where(nonzero, 1.0 / jnp.where(nonzero, full.b0, 1.0), 0.0)
     u = saturate_u(nominal * inv_b0, full.u_max, smoothing)
     e = y - z[0]
-    zdot = [z[j + 1] + l[n - 1 - j] * e for j in range(n - 1)] + [l[0] * e]
+    zdot = [z[j + 1] + ell[n - 1 - j] * e for j in range(n - 1)] + [ell[0] * e]
     zdot[2] = zdot[2] + full.b0 * u
     z_new = z + dt * jnp.stack(zdot)
     b = _bounds(full, y, dt)
@@ -210,7 +210,7 @@ def _law(full: GPIFullGains, state: GPIState, meas, ref, dt, smoothing):
 
 def gpi_init(gains, meas, ref, dt) -> GPIState:
     """``z(0) = [y(0), 0, …, 0]``: the piston at rest at its measured position, no disturbance."""
-    n = _full(gains).l.shape[0]
+    n = _full(gains).ell.shape[0]
     y0 = meas[0]
     return GPIState(z=jnp.zeros((n,), dtype=jnp.result_type(y0)).at[0].set(y0))
 
@@ -284,4 +284,4 @@ GPI = make_gpi()
 """The registry's ``"gpi"``: bandwidth gains, ``m = 2``."""
 
 GPI_FULL = make_gpi(full=True)
-"""``"gpi_full"``: the same law with its full gains ``(k, l)``, ``m = 2`` (``l`` of length 5)."""
+"""``"gpi_full"``: the same law with its full gains ``(k, ell)``, ``m = 2`` (``ell``: 5 long)."""

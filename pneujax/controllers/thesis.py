@@ -162,7 +162,7 @@ def _check_trajectory(trajectory):
 
 def _gpi_full_default():
     full = gpi_full_gains(GPI_DEFAULT)
-    return full._replace(k=np.asarray(full.k), l=np.asarray(full.l))
+    return full._replace(k=np.asarray(full.k), ell=np.asarray(full.ell))
 
 
 _DEFAULTS = {"gpi": lambda: GPI_DEFAULT, "gpi_full": _gpi_full_default}

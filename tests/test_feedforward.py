@@ -131,7 +131,9 @@ def test_extended_start_steps_exactly_like_the_base(base, name):
             assert np.array_equal(np.asarray(x), np.asarray(y)), k
 
 
-@pytest.mark.parametrize("base, name", [("npid", "npid+pva+coulomb+pwl6"), *START_CASES[1:]])
+@pytest.mark.parametrize(
+    "base, name", [("npid", "npid+pva+coulomb+pwl6"), ("gpi", "gpi@y3s+pva+coulomb+spline6")]
+)
 def test_extended_start_reproduces_the_base_closed_loop(base, name):
     # Jitted closed loop: bit for bit with feedforward only. A scheduled gain is computed inside
     # the loop instead of being a loop invariant, and XLA may then fuse the base's arithmetic

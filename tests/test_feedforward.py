@@ -2,6 +2,7 @@
 and gradients of every new parameter against central differences."""
 
 import json
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,9 @@ from pneujax.controllers.extend import bspline_value, schedule_value
 from pneujax.gains_io import gains_document, load_gains
 
 DURATION = 0.3
+"""Closed-loop start checks, s."""
+GRAD_DURATION = 0.3
+"""Gradient check, s (was 0.5: compilation, not the run, is what costs)."""
 
 
 def test_names_parse_to_one_canonical_controller():
@@ -138,9 +142,17 @@ def test_extended_start_reproduces_the_base_closed_loop(base, name):
     # Jitted closed loop: bit for bit with feedforward only. A scheduled gain is computed inside
     # the loop instead of being a loop invariant, and XLA may then fuse the base's arithmetic
     # differently: measured 1 ulp (8.9e-16 V) on the NPID's command, so 1e-12 there.
+    # Both runs in one jitted program (two separate loops; one compilation instead of two),
+    # 1 substep.
     params = pj.PlantParams()
-    a = pj.simulate(base, thesis_gains(base, "yd2"), "yd2", params, duration=DURATION)
-    b = pj.simulate(name, thesis_gains(name, "yd2"), "yd2", params, duration=DURATION)
+    refs, y0 = pj.reference_arrays("yd2", duration=DURATION)
+
+    @jax.jit
+    def both(ga, gb):
+        run = partial(pj.rollout, ref_samples=refs, y0=y0, params=params, substeps=1)
+        return run(base, ga), run(name, gb)
+
+    a, b = both(thesis_gains(base, "yd2"), thesis_gains(name, "yd2"))
     tol = 1e-12 if "@" in name else 0.0
     for f in ("u", "y", "y_hat"):
         np.testing.assert_allclose(
@@ -175,9 +187,10 @@ def test_gradients_of_every_new_parameter_match_central_differences():
     # the linear spline shares its code path with the schedule's interpolation.
     name = "gpi@y3s+pva+coulomb+spline6"
     # Directional derivatives, one random direction per parameter group (and one over all):
-    # jax.grad · d against (f(x + h d) − f(x − h d)) / 2h, small h (the RMSE is kinky).
+    # jax.grad · d against (f(x + h d) − f(x − h d)) / 2h, small h (the RMSE is kinky). One
+    # jitted program: the gradient at x0 and every ±h evaluation as one batch.
     ctrl = get_controller(name)
-    refs, y0 = pj.reference_arrays("yd1", duration=0.5)
+    refs, y0 = pj.reference_arrays("yd1", duration=GRAD_DURATION)
     params = pj.PlantParams()
     start = reference_gains(name, "yd1")
     rng = np.random.default_rng(0)
@@ -195,22 +208,26 @@ def test_gradients_of_every_new_parameter_match_central_differences():
         leaves = {p: (jnp.exp(v) if scale[p] == "log" else v) for p, v in x.items()}
         return pj.tracking_rmse(ctrl, replace_leaves(start, leaves), refs, y0, params, substeps=1)
 
-    x0 = {p: jnp.asarray(v) for p, v in x0.items()}
-    grad = jax.grad(loss)(x0)
     groups = {"all": list(x0)}
     for p in x0:
         key = "schedule" if p.startswith("base.table") else p
         groups.setdefault(key, []).append(p)
+    dirs = [
+        {p: rng.standard_normal(x0[p].shape) if p in paths else np.zeros(x0[p].shape) for p in x0}
+        for paths in groups.values()
+    ]
+    d = {p: jnp.asarray(np.stack([di[p] for di in dirs])) for p in x0}  # (groups, *shape)
     h = 1e-6
-    for group, paths in groups.items():
-        d = {
-            p: jnp.asarray(
-                rng.standard_normal(x0[p].shape) if p in paths else np.zeros(x0[p].shape)
-            )
-            for p in x0
-        }  # noqa: E501
-        g_dir = sum(float(jnp.sum(grad[p] * d[p])) for p in x0)
-        plus = {p: x0[p] + h * d[p] for p in x0}
-        minus = {p: x0[p] - h * d[p] for p in x0}
-        fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
-        np.testing.assert_allclose(g_dir, fd, rtol=5e-3, atol=1e-10, err_msg=group)
+
+    @jax.jit
+    def check(x0, d):
+        grad = jax.grad(loss)(x0)
+        g_dir = sum(jnp.sum(grad[p] * d[p], axis=tuple(range(1, d[p].ndim))) for p in x0)
+        both = {p: jnp.concatenate([x0[p] + h * d[p], x0[p] - h * d[p]]) for p in x0}
+        f = jax.lax.map(loss, both)  # a batch as a loop: compiles 2x faster than vmap here
+        n = len(groups)
+        return g_dir, (f[:n] - f[n:]) / (2 * h)
+
+    g_dir, fd = check({p: jnp.asarray(v) for p, v in x0.items()}, d)
+    for group, a, b in zip(groups, np.asarray(g_dir), np.asarray(fd), strict=True):
+        np.testing.assert_allclose(a, b, rtol=5e-3, atol=1e-10, err_msg=group)

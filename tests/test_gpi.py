@@ -1,5 +1,7 @@
 """GPI controller: designed poles on the linearised loop, full gains, bad input."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,19 +14,26 @@ from pneujax.controllers.gpi import make_gpi
 DT = 1.5e-3
 
 
-def closed_loop_matrix(ctrl, gains, b0_plant, dt=DT):
-    """Jacobian of one sample of (ideal chain ``y⃛ = b0 u`` by forward Euler) + controller, at
-    rest at the origin, in the state ``(y, ẏ, ÿ, z)``."""
-    n = ctrl.init(gains, jnp.zeros(3), jnp.zeros(4), dt).z.shape[0]
+@partial(jax.jit, static_argnums=0)
+def _closed_loop_matrix(m, gains, b0_plant):
+    ctrl = GPI if m == 2 else make_gpi(m)
+    n = ctrl.init(gains, jnp.zeros(3), jnp.zeros(4), DT).z.shape[0]
 
     def f(s):
         x, z = s[:3], s[3:]
         meas = jnp.stack([x[0], 0.0, 0.0])
-        u, st = ctrl.step(gains, pj.controllers.GPIState(z=z), meas, jnp.zeros(4), dt, 0.0)
-        x_new = x + dt * jnp.stack([x[1], x[2], b0_plant * u])
+        u, st = ctrl.step(gains, pj.controllers.GPIState(z=z), meas, jnp.zeros(4), DT, 0.0)
+        x_new = x + DT * jnp.stack([x[1], x[2], b0_plant * u])
         return jnp.concatenate([x_new, st.z])
 
-    return np.asarray(jax.jacobian(f)(jnp.zeros(3 + n)))
+    return jax.jacobian(f)(jnp.zeros(3 + n))
+
+
+def closed_loop_matrix(m, gains, b0_plant):
+    """Jacobian of one sample of (ideal chain ``y⃛ = b0 u`` by forward Euler) + the GPI of order
+    ``m``, at rest at the origin, in the state ``(y, ẏ, ÿ, z)``. Jitted whole (one program per
+    ``m``; gains and the plant's gain are traced), not op by op."""
+    return np.asarray(_closed_loop_matrix(m, gains, jnp.asarray(b0_plant)))
 
 
 @pytest.mark.parametrize("m", [1, 2])
@@ -33,9 +42,8 @@ def test_closed_loop_poles_sit_where_the_bandwidths_put_them(m):
     # −ω_o (×(3 + m)); forward Euler maps −ω to 1 − ω dt exactly. Compared as characteristic
     # polynomials (repeated roots are ill-conditioned as eigenvalues).
     wc, wo = 40.0, 200.0
-    ctrl = GPI if m == 2 else make_gpi(m)
     gains = GPIGains(omega_c=wc, omega_o=wo, b0=230.0)
-    J = closed_loop_matrix(ctrl, gains, b0_plant=230.0)
+    J = closed_loop_matrix(m, gains, b0_plant=230.0)
     designed = [1 - wc * DT] * 3 + [1 - wo * DT] * (3 + m)
     np.testing.assert_allclose(np.poly(J), np.poly(designed), rtol=0, atol=1e-10)
     # Continuous-time reading: (J − I)/dt has the eigenvalues −ω_c and −ω_o (within the
@@ -48,7 +56,7 @@ def test_closed_loop_poles_sit_where_the_bandwidths_put_them(m):
 def test_a_wrong_plant_gain_moves_the_poles():
     # The test can fail: with the plant's b twice b0 the loop is no longer the designed one.
     gains = GPIGains(omega_c=40.0, omega_o=200.0, b0=230.0)
-    J = closed_loop_matrix(GPI, gains, b0_plant=460.0)
+    J = closed_loop_matrix(2, gains, b0_plant=460.0)
     designed = [1 - 40.0 * DT] * 3 + [1 - 200.0 * DT] * 5
     assert np.max(np.abs(np.poly(J) - np.poly(designed))) > 1e-6
 

@@ -70,6 +70,7 @@ import dataclasses
 import functools
 import math
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +79,7 @@ import numpy as np
 from ._open_loop import open_loop, rest_state
 from .logs import Log, estimate_noise
 from .params import PlantParams
+from .status import RESULTS
 
 DEFAULT_SEGMENT_S = 0.5
 """Default segment length, s: long enough that each segment holds several valve reversals and
@@ -114,8 +116,10 @@ class FitResult:
             (``s²``, ≈ 1 when the model fits to the noise level).
         iterations: Optimiser steps (summed over refits).
         wall_s: Wall time of the whole fit, s (compilation included).
-        converged: Whether the last optimiser run met its tolerance before ``max_steps``.
-        method: ``"lm"`` or ``"lbfgs"``.
+        status: How the fit ended (:class:`pneujax.status.RESULTS`): ``successful`` (the last
+            solve met its tolerance), ``max_steps`` (it used all of ``max_steps``),
+            ``nonfinite`` (a residual became NaN/inf) or ``interrupted`` (Ctrl-C).
+        method: The solver, one of :data:`METHODS`.
         t: Sample instants of the log, s, shape ``(n,)``.
         measured: ``{signal: samples}`` of the log.
         simulated: ``{"y","v","p1","p2": samples}``: the segments' simulations, side by side.
@@ -135,7 +139,7 @@ class FitResult:
     cost: float
     iterations: int
     wall_s: float
-    converged: bool
+    status: RESULTS
     method: str
     t: np.ndarray
     measured: dict
@@ -146,6 +150,11 @@ class FitResult:
     def value(self, field: str) -> float:
         """Fitted value of ``field`` (its unit)."""
         return float(getattr(self.params, field))
+
+    @property
+    def converged(self) -> bool:
+        """Whether the fit ended ``successful`` (the last solve met its tolerance)."""
+        return self.status == RESULTS.successful
 
 
 def default_start() -> PlantParams:
@@ -306,7 +315,10 @@ def _assemble_sparse(blocks, free, wc):
 def _scipy_lm(theta, args, free, problem, rtol, atol, max_steps, method="lm"):
     """MINPACK Levenberg–Marquardt (``method="lm"``, dense) or the trust-region reflective
     method on the sparse Jacobian (``"trf"``, LSMR steps) of scipy, with the JAX residuals and
-    block Jacobian."""
+    block Jacobian.
+
+    Returns ``(theta, Jacobian evaluations, status)``; after a Ctrl-C, the lowest-cost point
+    evaluated so far with status ``interrupted``."""
     from scipy.optimize import least_squares
 
     _, evaluate, block_jacobian = problem
@@ -321,21 +333,33 @@ def _scipy_lm(theta, args, free, problem, rtol, atol, max_steps, method="lm"):
         return (jnp.asarray(phi), jnp.asarray(states))
 
     x0 = np.concatenate([np.asarray(theta[0])[free], np.asarray(theta[1]).ravel()])
-    sol = least_squares(
-        lambda x: np.asarray(evaluate(unpack(x), args)[0]),
-        x0,
-        jac=lambda x: (_assemble if method == "lm" else _assemble_sparse)(
-            block_jacobian(unpack(x), args), free, wc
-        ),
-        method=method,
-        **({"tr_solver": "lsmr"} if method == "trf" else {}),
-        x_scale="jac",
-        ftol=rtol,
-        xtol=rtol,
-        gtol=atol,
-        max_nfev=max_steps,
-    )
-    return unpack(sol.x), int(sol.njev), bool(sol.status > 0)
+    best = [np.inf, x0]  # the lowest cost evaluated so far
+
+    def fun(x):
+        r = np.asarray(evaluate(unpack(x), args)[0])
+        if float(r @ r) < best[0]:
+            best[:] = [float(r @ r), np.array(x)]
+        return r
+
+    try:
+        sol = least_squares(
+            fun,
+            x0,
+            jac=lambda x: (_assemble if method == "lm" else _assemble_sparse)(
+                block_jacobian(unpack(x), args), free, wc
+            ),
+            method=method,
+            **({"tr_solver": "lsmr"} if method == "trf" else {}),
+            x_scale="jac",
+            ftol=rtol,
+            xtol=rtol,
+            gtol=atol,
+            max_nfev=max_steps,
+        )
+    except KeyboardInterrupt:
+        return unpack(best[1]), 0, RESULTS.interrupted
+    status = RESULTS.successful if sol.status > 0 else RESULTS.max_steps
+    return unpack(sol.x), int(sol.njev), status
 
 
 @functools.lru_cache(maxsize=32)
@@ -440,7 +464,7 @@ def _check_fields(fields, start, scales):
         if v <= 0 and not (f in scales and math.isfinite(scales[f]) and scales[f] > 0):
             raise ValueError(
                 f"field {f} starts at {v}: log-space fitting needs a positive start value; give "
-                f"one in params0 or a linear scale scales={{{f!r}: ...}} (its unit)"
+                f"one in params or a linear scale scales={{{f!r}: ...}} (its unit)"
             )
     return fields, scales
 
@@ -448,7 +472,7 @@ def _check_fields(fields, start, scales):
 def fit_plant(
     log: Log,
     fields,
-    params0: PlantParams | None = None,
+    params: PlantParams | None = None,
     *,
     segment_s: float = DEFAULT_SEGMENT_S,
     noise: dict | None = None,
@@ -465,17 +489,23 @@ def fit_plant(
 ) -> FitResult:
     """Estimate PlantParams ``fields`` from a recorded run; see the module docstring.
 
+    The steps: check the settings (:func:`_settings`), cut the log into segments and guess
+    their start states (:func:`_segments`), solve and drop non-identifiable fields
+    (:func:`_solve_with_refits`), and collect the result (:func:`_result`).
+
     Args:
         log: The run (:class:`pneujax.logs.Log`, e.g. from :func:`pneujax.logs.load_log`).
         fields: Names of the PlantParams fields to estimate, e.g. ``("M", "Fv", "c_valve")``.
-        params0: Start values (and the values of every field not fitted); default
-            :func:`default_start` (``PlantParams.test_bed()`` when it exists).
+        params: Start values (and the values of every field not fitted); default
+            :func:`default_start` (``PlantParams.test_bed()``, the plant every ``pneujax``
+            command defaults to).
         segment_s: Multiple-shooting segment length, s (the last segment may be shorter).
         noise: ``{signal: std}`` (m, Pa) to override the estimate of some signals' noise.
         continuity_weight: Weight ``w_c`` of the continuity defects (≥ 0; 0 = independent
             segments).
-        method: ``"lm"`` (MINPACK Levenberg–Marquardt, JAX block Jacobian), ``"optimistix"``
-            (optimistix' Levenberg–Marquardt) or ``"lbfgs"`` (optax); see the module docstring.
+        method: ``"lm"`` (MINPACK Levenberg–Marquardt, JAX block Jacobian), ``"trf"``,
+            ``"optimistix"`` (optimistix' Levenberg–Marquardt) or ``"lbfgs"`` (optax); see the
+            module docstring.
         max_steps: Most optimiser steps per (re)fit (``"lm"``: residual evaluations).
         rtol, atol: Termination tolerances: ``"lm"``: ``ftol = xtol = rtol``, ``gtol = atol``
             of scipy; ``"optimistix"``: its ``rtol``/``atol``; ``"lbfgs"``: stop when the cost
@@ -488,16 +518,33 @@ def fit_plant(
             ``null_component``, ``max_rel_stderr``).
 
     Returns:
-        :class:`FitResult`.
+        :class:`FitResult`, whose ``status`` says how the fit ended: ``successful``,
+        ``max_steps`` (the last solve used all its steps), ``nonfinite`` (a non-finite cost) or
+        ``interrupted`` (Ctrl-C during an ``"lm"``/``"trf"`` solve: the best point evaluated so
+        far, not refitted).
 
     Raises:
         ValueError: unknown or repeated field, a field starting at 0 without a scale, bad
             settings, a log shorter than two segments' worth of samples... (named in the message).
     """
     t_start = time.perf_counter()
+    start, fields, scales, opts, seg, sigma = _settings(
+        log, fields, params, scales, method, identifiability, continuity_weight, segment_s, noise
+    )
+    layout = _segments(log, seg, start, substeps, velocity_window, sigma)
+    args, lin = _problem_args(log, fields, start, scales, layout, sigma, continuity_weight)
+    sol = _solve_with_refits(
+        args, lin, fields, layout, substeps, method, rtol, atol, max_steps, max_refits, opts
+    )
+    return _result(log, fields, start, lin, layout, sigma, args, sol, substeps, method, t_start)
+
+
+def _settings(log, fields, params, scales, method, identifiability, wc, segment_s, noise):
+    """Checked settings: ``(start plant, fields, scales, identifiability options, samples per
+    segment, {signal: noise std})``; ``ValueError`` naming the first bad one."""
     if not isinstance(log, Log):
         raise ValueError(f"log must be a pneujax.logs.Log, got {type(log).__name__}")
-    start = default_start() if params0 is None else params0
+    start = default_start() if params is None else params
     fields, scales = _check_fields(fields, start, scales)
     if method not in METHODS:
         raise ValueError(f"unknown fit method {method!r}; valid: {list(METHODS)}")
@@ -505,34 +552,52 @@ def fit_plant(
     if unknown:
         raise ValueError(f"unknown identifiability option(s) {unknown}")
     opts = {**IDENTIFIABILITY, **identifiability}
-    if not (math.isfinite(continuity_weight) and continuity_weight >= 0):
-        raise ValueError(f"continuity_weight must be >= 0, got {continuity_weight}")
-    dt = log.dt
-    seg = int(round(segment_s / dt))
+    if not (math.isfinite(wc) and wc >= 0):
+        raise ValueError(f"continuity_weight must be >= 0, got {wc}")
+    seg = int(round(segment_s / log.dt))
     if seg < 2 or seg > log.n:
         raise ValueError(
-            f"segment_s={segment_s} s gives {seg} samples per segment at dt={dt:g} s; it must be "
-            f"at least 2 samples and at most the log's {log.n}"
+            f"segment_s={segment_s} s gives {seg} samples per segment at dt={log.dt:g} s; it "
+            f"must be at least 2 samples and at most the log's {log.n}"
         )
-    signals = log.signals
-    sigma = {s: estimate_noise(getattr(log, s)) for s in signals}
+    sigma = {s: estimate_noise(getattr(log, s)) for s in log.signals}
     for s, v in (noise or {}).items():
-        if s not in signals:
-            raise ValueError(f"noise given for {s!r}, which the log does not measure: {signals}")
+        if s not in log.signals:
+            raise ValueError(
+                f"noise given for {s!r}, which the log does not measure: {log.signals}"
+            )
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"noise[{s!r}] must be > 0, got {v}")
         sigma[s] = float(v)
+    return start, fields, scales, opts, seg, sigma
 
-    # Segments (the last one padded with u = 0 and masked out beyond the log's end).
+
+class _Layout(NamedTuple):
+    """The log cut into segments (the last one padded with ``u = 0`` and masked out beyond the
+    log's end), and the start guesses of the segment states."""
+
+    seg: int  # samples per segment
+    n_seg: int
+    starts: np.ndarray  # (S,) first sample of each segment
+    pad: int  # padded samples at the end
+    mask: np.ndarray  # (S, seg) 1 on logged samples
+    guess: np.ndarray  # (S, N_STATES) start-state guesses
+    hist: np.ndarray  # (S, HISTORY) commands before each segment, newest first
+    sx: np.ndarray  # (N_STATES,) state scales
+    signals: tuple  # the measured signals, in the log's order (the residual layout)
+
+    def cut(self, x):
+        """``(n,)`` samples → ``(S, seg)`` (zero padded)."""
+        return np.concatenate([x, np.zeros(self.pad)]).reshape(self.n_seg, self.seg)
+
+
+def _segments(log, seg, start, substeps, velocity_window, sigma) -> _Layout:
+    """Segments of ``seg`` samples and their start guesses (module docstring): ``y`` and the
+    pressures from the log at the segment's first sample (unmeasured pressures from one
+    open-loop run of the whole log on ``start``), ``ẏ`` from a local line fit."""
     n_seg = -(-log.n // seg)
-    pad = n_seg * seg - log.n
     starts = np.arange(n_seg) * seg
-
-    def cut(x):
-        return np.concatenate([x, np.zeros(pad)]).reshape(n_seg, seg)
-
-    mask = cut(np.ones(log.n))
-    # Start guesses of the segment states.
+    signals, dt = log.signals, log.dt
     if "p1" in signals and "p2" in signals:
         p_sim = None
     else:
@@ -550,96 +615,146 @@ def fit_plant(
             guess[j, 4] = z_guess(guess[j, 1])
         past = log.u[max(0, k - HISTORY) : k][::-1]
         hist[j, : past.size] = past
-    sx = np.array(
-        [
-            sigma["y"],
-            sigma["y"] / dt,
-            sigma.get("p1", UNMEASURED_PRESSURE_SCALE),
-            sigma.get("p2", UNMEASURED_PRESSURE_SCALE),
-            z_level,
-        ][:N_STATES]
-    )
+    scales = [
+        sigma["y"],
+        sigma["y"] / dt,
+        sigma.get("p1", UNMEASURED_PRESSURE_SCALE),
+        sigma.get("p2", UNMEASURED_PRESSURE_SCALE),
+        z_level,
+    ]
+    pad = n_seg * seg - log.n
+    mask = np.concatenate([np.ones(log.n), np.zeros(pad)]).reshape(n_seg, seg)
+    sx = np.array(scales[:N_STATES])
+    return _Layout(seg, n_seg, starts, pad, mask, guess, hist, sx, tuple(signals))
+
+
+class _Linear(NamedTuple):
+    """Parametrisation of the fitted fields: ``value = v0·exp(φ)`` where ``is_log``, else
+    ``v0 + scale·φ``."""
+
+    v0: np.ndarray
+    is_log: np.ndarray
+    scale: np.ndarray
+
+    def values(self, phi) -> np.ndarray:
+        return np.where(self.is_log, self.v0 * np.exp(phi), self.v0 + self.scale * phi)
+
+
+def _problem_args(log, fields, start, scales, layout: _Layout, sigma, wc):
+    """The data argument of the jitted problem (:func:`_problem`) and the fields'
+    parametrisation."""
     v0 = np.array([float(getattr(start, f)) for f in fields])
-    is_log = v0 > 0
-    scale = np.array([scales.get(f, 1.0) for f in fields])
+    lin = _Linear(v0, v0 > 0, np.array([scales.get(f, 1.0) for f in fields]))
     names = PlantParams._field_names
     args = {
         "base": jnp.asarray([float(getattr(start, f)) for f in names]),
         "idx": jnp.asarray([names.index(f) for f in fields]),
-        "v0": jnp.asarray(v0),
-        "is_log": jnp.asarray(is_log),
-        "scale": jnp.asarray(scale),
+        "v0": jnp.asarray(lin.v0),
+        "is_log": jnp.asarray(lin.is_log),
+        "scale": jnp.asarray(lin.scale),
         "free": jnp.ones(len(fields)),
-        "guess": jnp.asarray(guess),
-        "sx": jnp.asarray(sx),
-        "wc": jnp.asarray(math.sqrt(continuity_weight)),
-        "dt": jnp.asarray(dt),
-        "U": jnp.asarray(cut(log.u)),
-        "hist": jnp.asarray(hist),
-        "mask": jnp.asarray(mask),
-        "sigma": {s: jnp.asarray(sigma[s]) for s in signals},
-        **{s: jnp.asarray(cut(getattr(log, s))) for s in signals},
+        "guess": jnp.asarray(layout.guess),
+        "sx": jnp.asarray(layout.sx),
+        "wc": jnp.asarray(math.sqrt(wc)),
+        "dt": jnp.asarray(log.dt),
+        "U": jnp.asarray(layout.cut(log.u)),
+        "hist": jnp.asarray(layout.hist),
+        "mask": jnp.asarray(layout.mask),
+        "sigma": {s: jnp.asarray(sigma[s]) for s in log.signals},
+        **{s: jnp.asarray(layout.cut(getattr(log, s))) for s in log.signals},
     }
-    theta = (jnp.zeros(len(fields)), jnp.zeros((n_seg, N_STATES)))
+    return args, lin
+
+
+class _Solution(NamedTuple):
+    theta: tuple  # (φ (k,), δ (S, N_STATES))
+    free: np.ndarray  # (k,) bool: fields still fitted
+    reasons: dict  # {field: why not identifiable}
+    iterations: int
+    status: RESULTS
+    se_theta: np.ndarray  # (k,) stderr of θ (NaN where not free)
+    dof: int
+    residuals: np.ndarray
+
+
+def _solve_with_refits(
+    args, lin, fields, layout, substeps, method, rtol, atol, max_steps, max_refits, opts
+) -> _Solution:
+    """Solve; test identifiability (:func:`_analyse`); drop the fields that fail and solve
+    again, at most ``max_refits`` times. ``args["free"]`` is updated in place."""
+    signals = layout.signals
     problem = _problem(len(fields), signals, substeps)
     _, evaluate, block_jacobian = problem
     if method not in ("lm", "trf"):
         make = _optimistix_solver if method == "optimistix" else _lbfgs_solver
         solve = make(len(fields), signals, substeps, float(rtol), float(atol), int(max_steps))
-
+    theta = (jnp.zeros(len(fields)), jnp.zeros((layout.n_seg, N_STATES)))
     free = np.ones(len(fields), bool)
     reasons: dict[str, str] = {}
     iterations = 0
+    wc = float(args["wc"])
     for _ in range(max_refits + 1):
         args["free"] = jnp.asarray(free.astype(float))
         theta = (theta[0] * args["free"], theta[1])
         if method in ("lm", "trf"):
-            theta, steps, converged = _scipy_lm(
+            theta, steps, status = _scipy_lm(
                 theta, args, free, problem, rtol, atol, max_steps, method
             )
         else:
             theta, steps, converged = solve(theta, args)
+            status = RESULTS.successful if bool(converged) else RESULTS.max_steps
         iterations += int(steps)
         r = np.asarray(evaluate(theta, args)[0])
-        jac = _assemble_sparse(block_jacobian(theta, args), free, math.sqrt(continuity_weight))
-        new, se_theta, dof = _analyse(jac, r, free, fields, is_log, v0, scale, theta, opts)
+        if not np.all(np.isfinite(r)):
+            status = RESULTS.nonfinite
+        jac = _assemble_sparse(block_jacobian(theta, args), free, wc)
+        new, se_theta, dof = _analyse(
+            jac, r, free, fields, lin.is_log, lin.v0, lin.scale, theta, opts
+        )
         reasons.update(new)
-        if not new:
+        if not new or status == RESULTS.interrupted:
             break
         for f in new:
             free[fields.index(f)] = False
-    phi = np.asarray(theta[0]) * free
-    values = np.where(is_log, v0 * np.exp(phi), v0 + scale * phi)
+    return _Solution(theta, free, reasons, iterations, status, se_theta, dof, r)
+
+
+def _result(log, fields, start, lin, layout, sigma, args, sol: _Solution, substeps, method, t0):
+    """The :class:`FitResult` of a solution: fitted values, stderr, simulated signals."""
+    values = lin.values(np.asarray(sol.theta[0]) * sol.free)
     params = start.replace(**{f: float(values[i]) for i, f in enumerate(fields)})
     stderr = {}
     for i, f in enumerate(fields):
-        if f in reasons:
+        if f in sol.reasons:
             stderr[f] = None
         else:
-            stderr[f] = float(values[i] * se_theta[i] if is_log[i] else scale[i] * se_theta[i])
-    _, xs, x0 = evaluate(theta, args)
-    xs = np.asarray(xs).reshape(n_seg * seg, 4)[: log.n]
+            se = sol.se_theta[i]
+            stderr[f] = float(values[i] * se if lin.is_log[i] else lin.scale[i] * se)
+    evaluate = _problem(len(fields), layout.signals, substeps)[1]
+    _, xs, x0 = evaluate(sol.theta, args)
+    xs = np.asarray(xs).reshape(layout.n_seg * layout.seg, 4)[: log.n]
     sim = {"y": xs[:, 0], "v": xs[:, 1], "p1": xs[:, 2], "p2": xs[:, 3]}
-    measured = {s: getattr(log, s) for s in signals}
-    rms = {s: float(np.sqrt(np.mean((sim[s] - measured[s]) ** 2))) for s in signals}
+    measured = {s: getattr(log, s) for s in log.signals}
+    rms = {s: float(np.sqrt(np.mean((sim[s] - measured[s]) ** 2))) for s in log.signals}
+    r = sol.residuals
     return FitResult(
         params=params,
         start=start,
         fields=fields,
         stderr=stderr,
-        identifiable={f: f not in reasons for f in fields},
-        reasons=reasons,
+        identifiable={f: f not in sol.reasons for f in fields},
+        reasons=sol.reasons,
         rms=rms,
         noise=sigma,
-        cost=float(np.sum(r * r) / dof),
-        iterations=iterations,
-        wall_s=time.perf_counter() - t_start,
-        converged=bool(converged),
+        cost=float(np.sum(r * r) / sol.dof),
+        iterations=sol.iterations,
+        wall_s=time.perf_counter() - t0,
+        status=sol.status,
         method=method,
         t=log.t,
         measured=measured,
         simulated=sim,
-        segment_starts=starts,
+        segment_starts=layout.starts,
         x0=np.asarray(x0),
     )
 

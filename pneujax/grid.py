@@ -68,12 +68,12 @@ Failures and interrupts. A gain set whose run becomes non-finite gets a NaN RMSE
 simulation is flagged and frozen, :mod:`pneujax._simulate`); the rest of its chunk is unaffected.
 A ``KeyboardInterrupt`` (Ctrl-C, or raised by ``callback``) stops the loop between chunks:
 :func:`evaluate_grid` returns the results so far with ``done`` marking the evaluated points and
-``interrupted=True`` (the chunk in flight is lost).
+``status`` :attr:`RESULTS.interrupted <pneujax.status.RESULTS.interrupted>` (the chunk in
+flight is lost).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
@@ -84,12 +84,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._numbers import parse_float
 from ._simulate import SimResult, rollout, stack_references, tracking_rmse
 from ._timing import TS
 from ._xla import note_runs
 from .controllers import Controller, get_controller, thesis_gains
 from .params import PlantParams
 from .references import get_reference
+from .status import RESULTS
 
 BYTES_PER_SIMULATION_F64 = 1024
 """Estimated memory of one simulation on the RMSE-only path in float64, bytes (see module doc)."""
@@ -152,16 +154,7 @@ def parse_grid_spec(text: str, controller: str | Controller) -> GridSpec:
     parts = [p.strip() for p in rest.split(":")]
     if len(parts) not in (3, 4):
         raise ValueError(f"grid spec {text!r} must be name=lo:hi:n[:lin|log]")
-    bounds = []
-    for label, p in zip(("lo", "hi"), parts[:2], strict=True):
-        try:
-            v = float(p)
-        except ValueError:
-            raise ValueError(f"{label} {p!r} is not a number {where}") from None
-        if not math.isfinite(v):
-            raise ValueError(f"{label} {p!r} is not finite {where}")
-        bounds.append(v)
-    lo, hi = bounds
+    lo, hi = (parse_float(p, f"{b} {where}") for b, p in zip(("lo", "hi"), parts[:2], strict=True))
     try:
         n = int(parts[2])
     except ValueError:
@@ -211,7 +204,7 @@ class GridProgress(NamedTuple):
         n_chunks: Chunks in all.
         done: Points done so far.
         n_points: Points in all.
-        elapsed_s: Wall time since the start (compilation included), s.
+        wall_s: Wall time since the start (compilation included), s.
         points_per_s: Throughput over the chunks after the first (compilation excluded; the
             first chunk's rate until then).
         steps_per_s: Control steps per second (``points_per_s × n_traj × n_samples``).
@@ -221,7 +214,7 @@ class GridProgress(NamedTuple):
     n_chunks: int
     done: int
     n_points: int
-    elapsed_s: float
+    wall_s: float
     points_per_s: float
     steps_per_s: float
 
@@ -238,12 +231,15 @@ class GridResult(NamedTuple):
         rmse: RMSE (5.7), m, shape ``(n_points, n_traj)``, float64; NaN where the run became
             non-finite or the point was not evaluated (``~done``).
         done: ``(n_points,)`` bool, True for evaluated points.
-        interrupted: True if a ``KeyboardInterrupt`` stopped the evaluation.
+        status: How the evaluation ended (:class:`pneujax.status.RESULTS`): ``successful``
+            (every point done) or ``interrupted`` (a ``KeyboardInterrupt`` stopped it between
+            chunks; ``done`` marks the points evaluated). A point whose run became non-finite
+            is a NaN in ``rmse`` (see :attr:`failed`), not a status of the grid.
         chunk_size: Points per chunk.
         n_devices: Devices the chunks were sharded over.
         n_samples: Samples per simulation.
         dtype: ``"float64"`` or ``"float32"``.
-        elapsed_s: Wall time, s (compilation included).
+        wall_s: Wall time, s (compilation included).
         traces: Traces of the points ``trace_points`` as a :class:`SimResult` with leading axes
             ``(len(trace_points), n_traj)``, or ``None``.
         trace_points: Indices of the traced points, or ``None``.
@@ -255,12 +251,12 @@ class GridResult(NamedTuple):
     base: tuple
     rmse: np.ndarray
     done: np.ndarray
-    interrupted: bool
+    status: RESULTS
     chunk_size: int
     n_devices: int
     n_samples: int
     dtype: str
-    elapsed_s: float
+    wall_s: float
     traces: SimResult | None = None
     trace_points: np.ndarray | None = None
 
@@ -485,7 +481,7 @@ def evaluate_grid(
 
     Returns:
         :class:`GridResult`; after an interrupt, the partial results (``done`` mask,
-        ``interrupted=True``, no traces).
+        ``status == RESULTS.interrupted``, no traces).
 
     Raises:
         ValueError: unknown controller/gain/trajectory, bad shapes, a budget too small, too
@@ -533,12 +529,12 @@ def evaluate_grid(
         base=tuple(rows),
         rmse=rmse,
         done=done,
-        interrupted=interrupted,
+        status=RESULTS.interrupted if interrupted else RESULTS.successful,
         chunk_size=size,
         n_devices=len(devices),
         n_samples=n_samples,
         dtype=str(dtype),
-        elapsed_s=time.perf_counter() - t_start,
+        wall_s=time.perf_counter() - t_start,
         traces=traces,
         trace_points=trace_idx,
     )

@@ -1,10 +1,12 @@
 """Desired trajectories y_d1..y_d6 of thesis ch. 5 and the RMSE of (5.7).
 
-The equations (5.1)–(5.6) were lost from the OCR of the thesis. The six trajectories here are the
-**reconstruction** of NOTES.md from the text (two sine frequencies, wide and fine amplitudes, two
-square waves switching every 2.5 s), centred at L/2 = 0.38 m, 20 s each. Every built-in reference
-carries ``reconstructed=True``. The registry is plain data: :func:`register_reference` adds or
-replaces entries, and :meth:`Reference.from_samples` builds one from measured samples.
+The equations (5.1)–(5.6) were lost from the OCR of the thesis. The six trajectories here are a
+**reconstruction** from the text (``docs/thesis_reading.md``, "Trajectories": two sine
+frequencies, wide and fine amplitudes, two square waves switching every 2.5 s), centred at
+L/2 = 0.38 m, 20 s each. Every built-in reference carries ``reconstructed=True``. The registry is
+plain data: :func:`register_reference` adds or replaces entries, :func:`registered` does so for
+the duration of a ``with`` block only, and :meth:`Reference.from_samples` builds one from
+measured samples.
 
 Each reference gives ``y_d`` and its first three derivatives, which the controllers of ch. 3 use
 (SMC: ÿ_d and y⃛_d in (3.8); the cascade NPID: ẏ_d). Square waves have zero derivatives
@@ -13,6 +15,7 @@ everywhere except at their jumps, where none exists; they are reported as 0.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable
 
@@ -31,7 +34,7 @@ class Reference:
         y0: Piston start position, m (the run starts at rest there).
         description: Human-readable formula.
         reconstructed: True when the trajectory is a reconstruction of a formula lost from the
-            thesis (NOTES.md), not the thesis' own equation.
+            thesis (``docs/thesis_reading.md``, "Trajectories"), not the thesis' own equation.
     """
 
     name: str
@@ -223,6 +226,29 @@ def register_reference(ref: Reference, overwrite: bool = False) -> None:
     if ref.name in REFERENCES and not overwrite:
         raise ValueError(f"reference {ref.name!r} exists; pass overwrite=True to replace it")
     REFERENCES[ref.name] = ref
+
+
+@contextlib.contextmanager
+def registered(*refs: Reference, overwrite: bool = False):
+    """Register ``refs`` for the duration of a ``with`` block; on leaving it (normally or by an
+    exception) the registry is exactly as it was before, including any reference registered
+    inside the block (the ``pneujax`` command wraps each call in ``registered()``, so a
+    ``--trajectory-file`` never leaks into the next call)::
+
+        with registered(Reference.from_csv("mine.csv")):
+            simulate("pid", gains, "mine")
+
+    Raises:
+        ValueError: a name that exists already, unless ``overwrite`` (nothing is registered).
+    """
+    saved = dict(REFERENCES)
+    try:
+        for ref in refs:
+            register_reference(ref, overwrite=overwrite)
+        yield REFERENCES
+    finally:
+        REFERENCES.clear()
+        REFERENCES.update(saved)
 
 
 def get_reference(name: str | Reference) -> Reference:

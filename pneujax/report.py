@@ -21,6 +21,7 @@ import numpy as np
 
 from ._timing import TS
 from .controllers import THESIS_RMSE_MM, get_controller
+from .status import RESULTS
 
 _STATUS_TEXT = {0: "ok", 1: "non-finite", 2: "ok, controller state at its bound"}
 """Text of a run's status (pneujax.STATUS_OK / STATUS_NONFINITE / STATUS_BOUNDED)."""
@@ -29,9 +30,40 @@ THESIS_GAIN_TABLE = {"pid": "5.1", "smc": "5.2", "npid": "5.3"}
 """The thesis table that lists each controller's gains per trajectory."""
 
 RECONSTRUCTION_NOTE = (
-    "Trajectories are the reconstruction of NOTES.md (the thesis' formulas were "
-    "lost); Table 5.4 is measured on the test bed, not simulated."
+    'Trajectories yd1..yd6 are a reconstruction (docs/thesis_reading.md, "Trajectories": the '
+    "thesis' formulas were lost); Table 5.4 is measured on the test bed, not simulated."
 )
+
+
+def tune_rmse_header(plant: str, risk: str | None = None, ensemble: int = 0, alpha=None) -> str:
+    """The header of ``pneujax autotune``'s ``rmse.md``: what its columns are, on which plant.
+
+    Args:
+        plant: The tuning's nominal plant, as the user named it (``"preset test-bed
+            (PlantParams.test_bed())"``, ``"plant file bench.json"``).
+        risk: The robust run's risk measure (``"cvar"``, ``"mean"``, ``"worst"``), or None for
+            a nominal run.
+        ensemble: Plants in the tuning ensemble (robust runs).
+        alpha: CVaR's alpha (``risk == "cvar"``).
+    """
+    if risk is None:
+        sim = f"the nominal plant, {plant}"
+    else:
+        what = {"cvar": f"CVaR_{alpha:g} of the RMSE", "mean": "mean RMSE", "worst": "worst RMSE"}
+        sim = (
+            f"{what.get(risk, risk)} over the {ensemble}-plant tuning ensemble drawn around "
+            f"{plant} (not the nominal plant alone: robust_heldout.md has the nominal-plant "
+            "and held-out numbers)"
+        )
+    return (
+        f"RMSE (5.7) in mm. Simulation columns (thesis gains, tuned per trajectory, tuned "
+        f"shared): {sim}; exact controllers, the reconstructed trajectories "
+        '(docs/thesis_reading.md, "Trajectories"). Experiment: thesis Table 5.4 (test bed). '
+        "Chatter: RMS of the per-sample change of u, mV (valve wear)"
+        + ("" if risk is None else ", mean over the ensemble")
+        + '. A trajectory read from a file has no thesis gains: its "thesis gains" column '
+        "is its start gains (yd1's)."
+    )
 
 
 def gains_text(controller, gains) -> str:
@@ -84,12 +116,14 @@ def rmse_table_csv(controller, results: Mapping, gains: Mapping) -> str:
     return buf.getvalue()
 
 
-def grid_arrays(res, specs: Sequence, base_rmse) -> dict[str, np.ndarray]:
+def grid_arrays(res, specs: Sequence, base_rmse, plant: str = "") -> dict[str, np.ndarray]:
     """The arrays of ``rmse.npz`` for a :class:`~pneujax.GridResult` over ``specs``.
 
     Keys: ``controller``, ``trajectories``, ``gain_names``, ``shape``, ``rmse`` (m), ``done``,
-    ``rmse_base`` (m), ``dtype``, ``duration_s`` (s), ``interrupted``, and per grid gain
-    ``axis_<gain>`` (the axis values) and ``gain_<gain>`` (the value per point).
+    ``rmse_base`` (m), ``dtype``, ``duration_s`` (s), ``status`` (the
+    :class:`~pneujax.status.RESULTS` name, e.g. ``"interrupted"``), ``wall_s`` (s), ``plant``
+    (how the plant was named), and per grid gain ``axis_<gain>`` (the axis values) and
+    ``gain_<gain>`` (the value per point).
     """
     arrays = {
         "controller": np.array(res.controller),
@@ -101,7 +135,9 @@ def grid_arrays(res, specs: Sequence, base_rmse) -> dict[str, np.ndarray]:
         "rmse_base": np.asarray(base_rmse),
         "dtype": np.array(res.dtype),
         "duration_s": np.array(res.n_samples * TS),
-        "interrupted": np.array(res.interrupted),
+        "status": np.array(RESULTS(res.status).name),
+        "wall_s": np.array(res.wall_s),
+        "plant": np.array(plant),
     }
     for s in specs:
         arrays[f"axis_{s.name}"] = s.values()
@@ -132,7 +168,9 @@ def mean_normalised(res, base_rmse) -> np.ndarray:
         return np.mean(res.rmse / np.asarray(base_rmse)[None, :], axis=1)
 
 
-def grid_summary(res, specs: Sequence, base_rmse, label: str, dtype: str, elapsed: float) -> str:
+def grid_summary(
+    res, specs: Sequence, base_rmse, label: str, dtype: str, elapsed: float, plant: str = ""
+) -> str:
     """Markdown: best point per trajectory and of the mean normalised RMSE.
 
     Args:
@@ -142,6 +180,8 @@ def grid_summary(res, specs: Sequence, base_rmse, label: str, dtype: str, elapse
         label: Where the fixed gains come from.
         dtype: ``"float32"`` or ``"float64"``.
         elapsed: Wall time of the grid, s.
+        plant: How the plant simulated is named (e.g. ``"preset test-bed
+            (PlantParams.test_bed())"``).
     """
     names = [s.name for s in specs]
     thesis = THESIS_RMSE_MM[res.controller]
@@ -149,7 +189,9 @@ def grid_summary(res, specs: Sequence, base_rmse, label: str, dtype: str, elapse
     lines = [
         f"{res.controller} grid {' x '.join(str(s) for s in specs)} = {res.n_points} points; "
         f"other gains {label}; {dtype}; {res.n_samples} samples; {n_done}/{res.n_points} done "
-        f"in {elapsed:.1f} s" + (" (interrupted)" if res.interrupted else ""),
+        f"in {elapsed:.1f} s"
+        + (" (interrupted)" if res.status == RESULTS.interrupted else "")
+        + (f"; plant: {plant}" if plant else ""),
         f"failed (non-finite) simulations: {int(res.failed.sum())}",
         "",
         "| trajectory | best RMSE [mm] | at | RMSE at --gains [mm] | thesis Table 5.4, "

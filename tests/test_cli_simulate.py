@@ -175,7 +175,7 @@ def test_interrupted_grid_writes_partial_results(tmp_path, capsys, monkeypatch):
     assert "interrupted: 2/6 points done" in err
     z = np.load(out / "rmse.npz")
     np.testing.assert_array_equal(z["done"], [True, True, False, False, False, False])
-    assert bool(z["interrupted"]) and np.isfinite(z["rmse"][:2]).all()
+    assert str(z["status"]) == "interrupted" and np.isfinite(z["rmse"][:2]).all()
     assert np.isnan(z["rmse"][2:]).all()
     rows = [r.split(",") for r in (out / "rmse.csv").read_text().splitlines()[1:]]
     assert [r[-1] for r in rows] == ["1", "1", "0", "0", "0", "0"]

@@ -60,9 +60,9 @@ def test_spec_values_and_product_order():
         ("kp=1:2:0", "number of points must be >= 1, got 0"),
         ("kp=1:2:-3", "got -3"),
         ("kp=1:2:2.5", "'2.5' is not an integer"),
-        ("kp=a:2:3", "lo 'a' is not a number"),
-        ("kp=1:b:3", "hi 'b' is not a number"),
-        ("kp=1:inf:3", "hi 'inf' is not finite"),
+        ("kp=a:2:3", "lo in grid spec 'kp=a:2:3': 'a' is not a number"),
+        ("kp=1:b:3", "hi in grid spec 'kp=1:b:3': 'b' is not a number"),
+        ("kp=1:inf:3", "hi in grid spec 'kp=1:inf:3': 'inf' is not finite"),
         ("kp=0:2:3:log", "log range needs lo > 0"),
         ("kp=-1:2:3:log", "log range needs lo > 0"),
         ("kp=1:2:3:cubic", "unknown scale 'cubic'"),
@@ -88,7 +88,7 @@ def test_duplicated_gain_raises():
 
 def test_grid_equals_single_simulations(points, one_chunk):
     res = one_chunk
-    assert res.rmse.shape == (6, 2) and res.done.all() and not res.interrupted
+    assert res.rmse.shape == (6, 2) and res.done.all() and res.status == pj.RESULTS.successful
     assert res.dtype == "float64" and res.n_devices == len(jax.devices())
     for i in range(6):
         for j, t in enumerate(TRAJ):
@@ -144,7 +144,7 @@ def test_interrupt_keeps_partial_results(points, one_chunk):
         callback=stop_after_first,
         trace_points=[0],
     )
-    assert res.interrupted and res.traces is None
+    assert res.status == pj.RESULTS.interrupted and res.traces is None
     np.testing.assert_array_equal(res.done, [True] * 4 + [False] * 2)
     np.testing.assert_allclose(res.rmse[:4], one_chunk.rmse[:4], rtol=1e-10)
     assert np.isnan(res.rmse[4:]).all() and not res.failed.any()

@@ -204,7 +204,8 @@ def _parse(argv):
 
 def test_cli_inputs(tmp_path):
     args = _parse([])
-    assert load_plant_arg(args) is None and load_trajectory_file_arg(args) == []
+    assert load_plant_arg(args).Fc == pj.PlantParams.test_bed().Fc  # the default preset
+    assert load_trajectory_file_arg(args) == []
     save_plant(tmp_path / "plant.json", pj.PlantParams(M=9.0))
     t = np.arange(20) * 1.5e-3
     _csv(tmp_path / "mine.csv", "t,y_d", zip(t, 0.3 + 0 * t, strict=True))

@@ -2,7 +2,8 @@
 
 ``main`` turns float64 on and calls :func:`pneujax.enable_compiled_cpu_loops` (the library
 itself never touches JAX's configuration or the environment), dispatches to a subcommand, and
-turns every input error into one line on stderr and exit code 2 (no traceback).
+turns every input error into one line on stderr and exit code 2 (no traceback). A call leaves the
+trajectory registry (:data:`pneujax.references.REFERENCES`) as it found it.
 """
 
 from __future__ import annotations
@@ -62,8 +63,11 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    from ..references import registered
+
     try:
-        return int(args.run(args) or 0)
+        with registered():  # a --trajectory-file is registered for this call only
+            return int(args.run(args) or 0)
     except (CLIError, ValueError) as err:
         print(f"pneujax {args.command}: error: {err}", file=sys.stderr)
         return 2

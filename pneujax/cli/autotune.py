@@ -1,10 +1,10 @@
 """``pneujax autotune``: tune the three controllers on the six trajectories, both modes.
 
 By default the tuning is **robust**: over an ensemble of plants drawn around the nominal one
-(``PlantParams.test_bed()``, or ``--plant FILE``; :mod:`tuning.robust`), by CMA-ES then gradient
-descent (:mod:`tuning.presets`), and the tuned gains are checked on fresh plant draws
-(``robust_heldout.md``). ``--nominal`` tunes the nominal plant alone (``PlantParams()`` unless
-``--plant`` is given), the tool's behaviour before robust tuning.
+(``--preset test-bed``, the default, i.e. ``PlantParams.test_bed()``; ``--preset thesis``; or
+``--plant FILE``; :mod:`tuning.robust`), by CMA-ES then gradient descent (:mod:`tuning.presets`),
+and the tuned gains are checked on fresh plant draws (``robust_heldout.md``). ``--nominal`` tunes
+that nominal plant alone, the tool's behaviour before robust tuning.
 
 Writes into ``--out`` (default ``results/autotune``):
 
@@ -56,9 +56,11 @@ import numpy as np
 from .._pytree import fields_of
 from ..controllers import THESIS_RMSE_MM
 from ..references import register_reference
+from ..report import tune_rmse_header
 from .common import (
     CLIError,
     OutputDir,
+    nonnegative_float,
     parse_controllers,
     parse_trajectories,
     positive_float,
@@ -73,7 +75,13 @@ from .distributed import (
     init_distributed,
     supervise_if_needed,
 )
-from .inputs import add_plant_arg, add_trajectory_file_arg, load_plant_arg, load_trajectory_file_arg
+from .inputs import (
+    add_plant_arg,
+    add_trajectory_file_arg,
+    load_plant_arg,
+    load_trajectory_file_arg,
+    plant_label,
+)
 
 CHECKPOINT_SUFFIX = ".npz"
 DEFAULT_ROBUST_BUDGET_S = 120.0
@@ -115,20 +123,6 @@ def enable_compile_cache(args) -> Path | None:
         return None  # an unwritable cache folder only costs compile time
     jax.config.update("jax_compilation_cache_dir", str(path))
     return path
-
-
-def nonnegative_float(text: str) -> float:
-    """argparse type: a finite float >= 0."""
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
 
 
 """File suffix of the per-controller checkpoints in ``<out>/checkpoint/``."""
@@ -239,7 +233,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--nominal",
         action="store_true",
-        help="tune the nominal plant alone (PlantParams(), or --plant), no ensemble",
+        help="tune the nominal plant alone (--preset or --plant), no ensemble",
     )
     p.add_argument(
         "--ensemble",
@@ -489,7 +483,13 @@ def run(args) -> int:
         seconds = time.perf_counter() - t_all
         if robust:  # a collective computation on a sharded ensemble: in every process
             held_md, held_csv = heldout_tables(
-                results, trajectories, configs, args.heldout, nominal_gains, params
+                results,
+                trajectories,
+                configs,
+                args.heldout,
+                nominal_gains,
+                params,
+                plant_label(args),
             )
         if out is None:  # another process writes
             return 130 if interrupted else 0
@@ -500,14 +500,11 @@ def run(args) -> int:
             }
         )
         out.write_json("gains.json", doc)
-        table_md, table_csv = rmse_tables(results, trajectories)
-        if robust:
-            cfg0 = next(iter(configs.values()))
-            table_md = (
-                f"Robust run: the tuned and thesis RMSE columns are the {cfg0.risk} RMSE over "
-                f"the {cfg0.ensemble}-plant tuning ensemble; robust_heldout.md has the "
-                "nominal-plant and held-out numbers.\n\n" + table_md
-            )
+        cfg0 = next(iter(configs.values()))
+        head = tune_rmse_header(
+            plant_label(args), cfg0.risk if robust else None, cfg0.ensemble, cfg0.cvar_alpha
+        )
+        table_md, table_csv = rmse_tables(results, trajectories, head)
         out.write_text("rmse.md", table_md)
         out.write_text("rmse.csv", table_csv)
         if robust:
@@ -527,11 +524,18 @@ def run(args) -> int:
                 },
             )
         if not args.no_plots:
-            from .plots import loss_curves, tracking_before_after
+            from .plots import loss_curves, tracking_before_after, tuning_ensemble
 
             loss_curves(results, out.file("loss_curves.png"))
             for c, r in results.items():
-                tracking_before_after(r, out.file(f"tracking_{c}.png"), configs[c].duration)
+                tracking_before_after(
+                    r,
+                    out.file(f"tracking_{c}.png"),
+                    params,
+                    tuning_ensemble(configs[c], params),
+                    plant_label(args),
+                    configs[c].duration,
+                )
         path = out.commit()
     except BaseException:
         if out is not None:
@@ -574,7 +578,9 @@ def _load_checkpoint(path: Path, key: dict, template):
         raise CLIError(f"--resume: {err}") from None
 
 
-def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None):
+def heldout_tables(
+    results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None, plant=""
+):
     """Markdown and CSV of the held-out robustness report: per controller, trajectory and gain
     set (thesis, nominally tuned if given, robustly tuned), RMSE (mm) on the nominal plant and
     mean, p90 and worst over ``n_heldout`` fresh plant draws around ``nominal`` (the tuning's
@@ -599,8 +605,9 @@ def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None
             sets["tuned robust shared"] = {t: r.shared for t in trajectories}
         rows += heldout_table(c, sets, trajectories, heldout, nominal, duration=cfg.duration)
     lines = [
-        f"Held-out robustness: RMSE (mm) on the nominal plant and over {n_heldout} fresh plant "
-        "draws (Latin hypercube over the uncertainty set, never used while tuning).",
+        f"Held-out robustness: RMSE (mm) on the nominal plant{f' ({plant})' if plant else ''} "
+        f"and over {n_heldout} fresh plant draws around it (Latin hypercube over the "
+        "uncertainty set, never used while tuning).",
         "",
         "| controller | trajectory | gains | nominal | mean | p90 | worst |",
         "|---|---|---|---:|---:|---:|---:|",
@@ -619,9 +626,10 @@ def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None
     return "\n".join(lines) + "\n", buf.getvalue()
 
 
-def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
+def rmse_tables(results: dict, trajectories, header: str | None = None) -> tuple[str, str]:
     """Markdown and CSV tables of RMSE (mm) and chatter (RMS of Δu, mV) per controller and
-    trajectory, for every gain set."""
+    trajectory, for every gain set; ``header`` (:func:`pneujax.report.tune_rmse_header`) says
+    what the columns are and on which plant."""
     rows = []
     for c, r in results.items():
         for t in trajectories:
@@ -639,9 +647,7 @@ def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
                 }
             )
     lines = [
-        "RMSE (5.7) in mm. Simulation: nominal plant, exact controllers, 20 s runs of the "
-        "reconstructed trajectories (NOTES.md). Experiment: thesis Table 5.4 (test bed). "
-        "Chatter: RMS of the per-sample change of u, mV (valve wear).",
+        header or tune_rmse_header("(unnamed)"),
         "",
         "| controller | trajectory | thesis gains (sim) | tuned per trajectory (sim) | ratio | "
         "tuned shared (sim) | thesis Table 5.4 (experiment) | chatter thesis | "

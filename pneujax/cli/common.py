@@ -58,18 +58,27 @@ def positive_int(text: str) -> int:
     return v
 
 
-def positive_float(text: str) -> float:
-    """argparse type: a finite float > 0."""
+def float_type(minimum: float | None = None, strict: bool = False):
+    """An argparse type: a finite float ``>= minimum`` (``> minimum`` when ``strict``), parsed
+    by :func:`pneujax._numbers.parse_float` (argparse reports a bad one with exit code 2)."""
     import argparse
-    import math
 
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return v
+    from .._numbers import parse_float
+
+    def parse(text: str) -> float:
+        try:
+            return parse_float(text, "value", minimum=minimum, strict=strict)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err).removeprefix("value: ")) from None
+
+    return parse
+
+
+positive_float = float_type(0.0, strict=True)
+"""argparse type: a finite float > 0."""
+
+nonnegative_float = float_type(0.0)
+"""argparse type: a finite float >= 0."""
 
 
 class OutputDir:

@@ -16,11 +16,9 @@ bad option is one line on stderr, exit code 2, and no output folder.
 
 from __future__ import annotations
 
-import math
-
-from .common import CLIError, OutputDir, positive_float, positive_int
-
-PRESETS = ("default", "test_bed")
+from .._numbers import parse_float
+from .common import CLIError, OutputDir, nonnegative_float, positive_float, positive_int
+from .inputs import add_plant_arg, load_plant_arg, plant_label
 
 
 def add_parser(sub) -> None:
@@ -38,15 +36,7 @@ def add_parser(sub) -> None:
         help="comma-separated PlantParams fields to estimate, e.g. M,Fv,c_valve",
     )
     p.add_argument("--out", default="results/fit", help="output folder (default results/fit)")
-    p.add_argument(
-        "--preset",
-        default="default",
-        choices=PRESETS,
-        help="start values: PlantParams() (default) or PlantParams.test_bed()",
-    )
-    p.add_argument(
-        "--plant", default=None, metavar="FILE", help="start from a plant file (overrides --preset)"
-    )
+    add_plant_arg(p, "start values (and the values of the fields not fitted)")
     p.add_argument(
         "--start",
         default="",
@@ -69,7 +59,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--continuity-weight",
-        type=float,
+        type=nonnegative_float,
         default=1.0,
         help="weight of the segment continuity penalty (default 1)",
     )
@@ -89,8 +79,9 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def _pairs(text: str, valid, what: str) -> dict:
-    """``"a=1,b=2"`` → ``{"a": 1.0, "b": 2.0}``, names checked against ``valid``."""
+def _pairs(text: str, valid, what: str, **bounds) -> dict:
+    """``"a=1,b=2"`` → ``{"a": 1.0, "b": 2.0}``, names checked against ``valid``, values by
+    :func:`pneujax._numbers.parse_float` (``bounds``: its ``minimum`` and ``strict``)."""
     out = {}
     for item in [s.strip() for s in text.split(",") if s.strip()]:
         name, sep, value = item.partition("=")
@@ -100,28 +91,17 @@ def _pairs(text: str, valid, what: str) -> dict:
         if name not in valid:
             raise CLIError(f"{what}: unknown name {name!r}; valid: {', '.join(valid)}")
         try:
-            v = float(value)
-        except ValueError:
-            raise CLIError(f"{what}: {name}={value!r} is not a number") from None
-        if not math.isfinite(v):
-            raise CLIError(f"{what}: {name}={value} must be finite")
-        out[name] = v
+            out[name] = parse_float(value.strip(), f"{what}: {name}", **bounds)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
     return out
 
 
 def _start_params(args):
+    """Start plant: ``--plant`` or ``--preset``, with the ``--start`` values."""
     from ..params import PlantParams
-    from ..plant_io import load_plant
 
-    if args.plant is not None:
-        params = load_plant(args.plant)
-    elif args.preset == "test_bed":
-        test_bed = getattr(PlantParams, "test_bed", None)
-        if test_bed is None:
-            raise CLIError("--preset test_bed: this version has no PlantParams.test_bed()")
-        params = test_bed()
-    else:
-        params = PlantParams()
+    params = load_plant_arg(args)
     changes = _pairs(args.start, PlantParams._field_names, "--start")
     return params.replace(**changes) if changes else params
 
@@ -131,17 +111,13 @@ def run(args) -> int:
     from ..logs import load_log
     from ..params import PlantParams
     from ..plant_io import plant_document
+    from ..status import exit_code
     from .common import parse_names
 
     fields = parse_names(args.fit, PlantParams._field_names, "PlantParams field")
-    if not math.isfinite(args.continuity_weight) or args.continuity_weight < 0:
-        raise CLIError(f"--continuity-weight must be >= 0, got {args.continuity_weight}")
     start = _start_params(args)
     log = load_log(args.log)
-    noise = _pairs(args.noise, log.signals, "--noise")
-    for s, v in noise.items():
-        if v <= 0:
-            raise CLIError(f"--noise: {s}={v} must be > 0")
+    noise = _pairs(args.noise, log.signals, "--noise", minimum=0.0, strict=True)
     for f in fields:
         if float(getattr(start, f)) <= 0:
             raise CLIError(
@@ -164,6 +140,7 @@ def run(args) -> int:
         )
         meta = {
             "log": str(args.log),
+            "start_plant": plant_label(args),
             "fields": list(res.fields),
             "identifiable": res.identifiable,
             "reasons": res.reasons,
@@ -172,7 +149,7 @@ def run(args) -> int:
             "noise": res.noise,
             "cost": res.cost,
             "iterations": res.iterations,
-            "converged": res.converged,
+            "status": res.status.name,
             "wall_s": res.wall_s,
             "method": res.method,
             "segments": int(res.segment_starts.size),
@@ -181,7 +158,7 @@ def run(args) -> int:
             else float(log.n * log.dt),
         }
         out.write_json("params.json", plant_document(res.params, res.stderr, meta))
-        text = summary_markdown(res, args.log)
+        text = summary_markdown(res, args.log, plant_label(args))
         out.write_text("summary.md", text)
         if not args.no_plot:
             fit_plot(res, out.file("fit.png"))
@@ -191,19 +168,24 @@ def run(args) -> int:
         raise
     print(text, end="")
     print(f"wrote {path}/")
-    return 0
+    return exit_code(res.status)
 
 
 def _fmt(v) -> str:
     return "—" if v is None else f"{v:.5g}"
 
 
-def summary_markdown(res, source) -> str:
-    """The ``summary.md`` text: the fitted fields and the residuals."""
+def summary_markdown(res, source, start_label: str = "the start plant") -> str:
+    """The ``summary.md`` text: the start plant, how the fit ended, the fitted fields and the
+    residuals."""
+    from ..status import message
+
     lines = [
         f"# Plant fit of {source}",
         "",
-        f"{res.method}, {res.iterations} steps, converged: {res.converged}, "
+        f"Start values and fields not fitted: {start_label}.",
+        "",
+        f"{res.method}, {res.iterations} steps: {message(res.status)} ({res.status.name}), "
         f"{res.wall_s:.1f} s; {res.segment_starts.size} segments; "
         f"s² = {res.cost:.3g} (≈ 1 when the model fits to the noise)",
         "",

@@ -1,6 +1,7 @@
-"""Command-line inputs shared by ``pneujax simulate`` and ``pneujax autotune``: ``--plant FILE``
-(a ``pneujax-plant/1`` file, e.g. from ``pneujax fit``) and ``--trajectory-file CSV`` (the
-user's own desired trajectory, columns ``t,y_d`` in s and m).
+"""Command-line inputs shared by ``pneujax simulate``, ``autotune`` and ``fit``: the plant
+(``--preset {test-bed,thesis}``, default ``test-bed``, or ``--plant FILE``, a ``pneujax-plant/1``
+file, e.g. from ``pneujax fit``) and ``--trajectory-file CSV`` (the user's own desired
+trajectory, columns ``t,y_d`` in s and m; ``simulate`` and ``autotune``).
 
 Each ``add_*`` adds the option to a parser; each ``load_*`` turns the parsed value into library
 objects, raising :class:`CLIError` (one line, exit code 2) on a bad file. Load them before any
@@ -13,16 +14,70 @@ from .._timing import TS
 from ..references import REFERENCES, Reference
 from .common import CLIError
 
+PRESETS = {"test-bed": "PlantParams.test_bed()", "thesis": "PlantParams()"}
+"""``--preset`` names and the plant each stands for: ``test-bed`` is the App. A model with the
+unmodelled effects on, calibrated to the bench's Table 5.4 (:meth:`PlantParams.test_bed`);
+``thesis`` is the chapter-2 / App. A model exactly as printed (:class:`PlantParams`)."""
 
-def add_plant_arg(parser) -> None:
-    """Add ``--plant FILE``."""
+DEFAULT_PRESET = "test-bed"
+"""The plant every command uses when neither ``--preset`` nor ``--plant`` is given (README,
+"Which plant"): the one closest to the bench the thesis measured."""
+
+
+def add_plant_arg(parser, what: str = "the plant simulated") -> None:
+    """Add ``--preset {test-bed,thesis}`` and ``--plant FILE`` (which overrides the preset).
+
+    Args:
+        parser: An argparse (sub)parser.
+        what: What the plant is for, in the help text (e.g. ``"the start values"``).
+    """
+    parser.add_argument(
+        "--preset",
+        default=DEFAULT_PRESET,
+        choices=list(PRESETS),
+        help=f"{what}: test-bed (PlantParams.test_bed(), the App. A model calibrated to the "
+        "bench's Table 5.4 with its unmodelled effects; default) or thesis (PlantParams(), "
+        "the App. A model as printed)",
+    )
     parser.add_argument(
         "--plant",
         default=None,
         metavar="FILE",
-        help="plant parameters from a pneujax-plant/1 JSON (e.g. written by 'pneujax fit'); "
-        "default: PlantParams()",
+        help=f"{what} from a pneujax-plant/1 JSON (e.g. written by 'pneujax fit'); overrides "
+        "--preset",
     )
+
+
+def preset_plant(name: str):
+    """The :class:`PlantParams` of the ``--preset`` ``name`` (:data:`PRESETS`)."""
+    from ..params import PlantParams
+
+    if name not in PRESETS:
+        raise CLIError(f"unknown --preset {name!r}; valid: {', '.join(PRESETS)}")
+    return PlantParams.test_bed() if name == "test-bed" else PlantParams()
+
+
+def load_plant_arg(args):
+    """The :class:`PlantParams` of ``--plant`` if given, else of ``--preset`` (never None)."""
+    from ..plant_io import load_plant
+
+    path = getattr(args, "plant", None)
+    if path is None:
+        return preset_plant(getattr(args, "preset", DEFAULT_PRESET))
+    try:
+        return load_plant(path)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+
+
+def plant_label(args) -> str:
+    """How tables, plots and reports name the plant of ``args``: ``"plant file PATH"`` or
+    ``"preset test-bed (PlantParams.test_bed())"``."""
+    path = getattr(args, "plant", None)
+    if path is not None:
+        return f"plant file {path}"
+    name = getattr(args, "preset", DEFAULT_PRESET)
+    return f"preset {name} ({PRESETS[name]})"
 
 
 def add_trajectory_file_arg(parser) -> None:
@@ -37,34 +92,19 @@ def add_trajectory_file_arg(parser) -> None:
     )
 
 
-def load_plant_arg(args):
-    """The :class:`PlantParams` of ``--plant``, or ``None`` when not given."""
-    from ..plant_io import load_plant
-
-    path = getattr(args, "plant", None)
-    if path is None:
-        return None
-    try:
-        return load_plant(path)
-    except ValueError as err:
-        raise CLIError(str(err)) from None
-
-
 def load_trajectory_file_arg(args, params=None, dt: float = TS) -> list[Reference]:
     """The references of ``--trajectory-file`` (in the order given; empty when none).
 
     Args:
         args: Parsed arguments.
-        params: Plant parameters whose stroke ``L`` bounds ``y_d`` (default ``PlantParams()``).
+        params: Plant parameters whose stroke ``L`` bounds ``y_d`` (default: ``--preset``'s).
         dt: Controller sample time, s.
 
     Raises:
         CLIError: a bad file, or a name (file stem) that is a built-in trajectory or is given
             twice.
     """
-    from ..params import PlantParams
-
-    stroke = float((params or PlantParams()).L)
+    stroke = float((params if params is not None else load_plant_arg(args)).L)
     refs = []
     for path in getattr(args, "trajectory_file", None) or []:
         try:

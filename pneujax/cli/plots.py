@@ -43,50 +43,111 @@ def loss_curves(results: dict, path) -> None:
     plt.close(fig)
 
 
-def tracking_before_after(result, path, duration=None) -> None:
-    """Tracking with the thesis' gains and the tuned gains on every trajectory of ``result``."""
-    from .._simulate import simulate
-    from ..controllers import thesis_gains
+def _ensemble_axes(ensemble):
+    """``(batched PlantParams, vmap in_axes)`` of a :class:`tuning.robust.Ensemble` or of a
+    batched :class:`~pneujax.PlantParams` (fields with a leading axis are mapped)."""
+    from .._pytree import fields_of
+    from ..params import PlantParams
+
+    if hasattr(ensemble, "axes"):
+        return ensemble.params, ensemble.axes
+    mapped = {f: 0 for f, v in fields_of(ensemble) if np.ndim(v) > 0}
+    if not mapped:
+        raise ValueError("ensemble: no PlantParams field has a leading (plants) axis")
+    return ensemble, PlantParams.axes(None, **mapped)
+
+
+def tuning_ensemble(config, params):
+    """The tuning ensemble of a :class:`tuning.TuneConfig` around ``params`` (the same draws
+    the tuner used: :func:`tuning.robust.draw_ensemble` with its size, seed and ranges), or
+    None for a nominal run."""
+    if not config.ensemble:
+        return None
+    from tuning.robust import draw_ensemble
+
+    return draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
+
+
+def tracking_runs(controller, gains, trajectory, params, ensemble=None, duration=None):
+    """One gain set on one trajectory: ``(nominal SimResult, errors (n_plants, n) m or None)``,
+    the second the tracking error on every plant of ``ensemble``."""
+    import jax
+
+    from .._simulate import reference_arrays, rollout
+
+    ref, y0 = reference_arrays(trajectory, duration=duration)
+    nominal = rollout(controller, gains, ref, y0, params)
+    if ensemble is None:
+        return nominal, None
+    plants, axes = _ensemble_axes(ensemble)
+    err = jax.vmap(lambda prm: rollout(controller, gains, ref, y0, prm).error, in_axes=(axes,))
+    return nominal, np.asarray(err(plants))
+
+
+def tracking_before_after(
+    result, path, params, ensemble=None, plant: str = "", duration=None
+) -> None:
+    """Tracking with the start gains and the tuned gains, on the tuning's nominal plant, for
+    every trajectory of ``result`` (a :class:`tuning.TuneResult`).
+
+    Left: position; right: tracking error ``y − y_d``. With an ``ensemble`` (a robust run), the
+    right panel shades the p10–p90 band of the error over its plants for both gain sets, and
+    the legend gives each set's p90 RMSE over them. The start gains are the thesis' gains of
+    the trajectory, or yd1's for a trajectory read from a file
+    (:func:`pneujax.controllers.reference_gains`).
+
+    Args:
+        result: The tuning's result.
+        path: PNG path.
+        params: The tuning's nominal plant.
+        ensemble: The tuning ensemble (:class:`tuning.robust.Ensemble` or batched
+            :class:`~pneujax.PlantParams`), or None (a nominal run: no band).
+        plant: How the nominal plant is named in the title (preset name or file path).
+        duration: Run length, s (default: the trajectories').
+    """
+    from ..controllers import reference_gains
+    from ..references import THESIS_TRAJECTORIES
 
     plt = _plt()
-    trajs = result.trajectories
-    fig, axes = plt.subplots(len(trajs), 1, figsize=(9, 2.2 * len(trajs)), squeeze=False)
-    for ax, t in zip(axes[:, 0], trajs, strict=True):
-        before = simulate(
-            result.controller, thesis_gains(result.controller, t), t, duration=duration
-        )
-        ax.plot(before.t, before.y_d * 1e3, "k:", lw=1, label="desired (reconstructed)")
-        ax.plot(
-            before.t,
-            before.y * 1e3,
-            "C3",
-            lw=0.9,
-            label=f"thesis gains, RMSE {float(before.rmse) * 1e3:.2f} mm",
-        )
+    c, trajs = result.controller, result.trajectories
+    fig, axes = plt.subplots(len(trajs), 2, figsize=(13, 2.5 * len(trajs) + 0.6), squeeze=False)
+    n_plants = None
+    for (ax_y, ax_e), t in zip(axes, trajs, strict=True):
+        start = "thesis gains" if t in THESIS_TRAJECTORIES else "start gains (yd1's thesis)"
+        sets = [(start, reference_gains(c, t), "C3")]
         if t in result.per_trajectory:
-            after = simulate(result.controller, result.per_trajectory[t], t, duration=duration)
-            ax.plot(
-                after.t,
-                after.y * 1e3,
-                "C0",
-                lw=0.9,
-                label=f"tuned, RMSE {float(after.rmse) * 1e3:.2f} mm",
-            )
+            sets.append(("tuned", result.per_trajectory[t], "C0"))
         if result.shared is not None:
-            sh = simulate(result.controller, result.shared, t, duration=duration)
-            ax.plot(
-                sh.t,
-                sh.y * 1e3,
-                "C2",
-                lw=0.7,
-                alpha=0.8,
-                label=f"tuned shared, RMSE {float(sh.rmse) * 1e3:.2f} mm",
-            )
-        ax.set_ylabel(f"{t}: y [mm]")
-        ax.legend(fontsize=6, loc="upper right")
-        ax.grid(True, alpha=0.3)
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle(f"{result.controller}: tracking before/after tuning (simulation)")
+            sets.append(("tuned shared", result.shared, "C2"))
+        for i, (name, gains, color) in enumerate(sets):
+            band = ensemble if name != "tuned shared" else None
+            nom, err = tracking_runs(c, gains, t, params, band, duration)
+            tt = np.asarray(nom.t)
+            if i == 0:
+                ax_y.plot(tt, np.asarray(nom.y_d) * 1e3, "k:", lw=1, label="desired")
+            label = f"{name}: nominal {float(nom.rmse) * 1e3:.2f} mm"
+            if err is not None:
+                n_plants = err.shape[0]
+                p90 = np.percentile(np.sqrt(np.mean(err**2, axis=1)), 90) * 1e3
+                label += f", p90 {p90:.2f} mm"
+                lo, hi = np.percentile(err * 1e3, [10, 90], axis=0)
+                ax_e.fill_between(tt, lo, hi, color=color, alpha=0.25, lw=0)
+            ax_y.plot(tt, np.asarray(nom.y) * 1e3, color=color, lw=0.9, label=label)
+            ax_e.plot(tt, np.asarray(nom.error) * 1e3, color=color, lw=0.7)
+        ax_y.set_ylabel(f"{t}: y [mm]")
+        ax_e.set_ylabel("y − y_d [mm]")
+        ax_y.legend(fontsize=6, loc="upper right")
+        for ax in (ax_y, ax_e):
+            ax.grid(True, alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    title = f"{c}: tracking before/after tuning, simulated on the nominal plant {plant}".rstrip()
+    if n_plants:
+        title += (
+            f"\nshaded: p10–p90 of the error over the {n_plants}-plant tuning ensemble; "
+            "p90: of the RMSE over those plants"
+        )
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

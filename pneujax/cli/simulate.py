@@ -1,10 +1,13 @@
 """``pneujax simulate``: one controller on chosen trajectories, or a grid of its gains.
 
+The plant is ``--preset test-bed`` (default, ``PlantParams.test_bed()``), ``--preset thesis``
+(``PlantParams()``) or ``--plant FILE``; every table and plot names it.
+
 Single run (no ``--grid``): simulates the controller with the given gains (``--gains thesis``: the
-Table 5.1/5.2/5.3 gains of each trajectory; or a gains JSON from ``pneujax autotune``, per
-trajectory or shared) on each trajectory, prints the RMSE table (simulation, mm, next to the
-thesis' experimental Table 5.4, labelled) and writes into ``--out`` (default
-``results/simulate``):
+Table 5.1/5.2/5.3 gains of each trajectory, yd1's for a ``--trajectory-file`` trajectory; or a
+gains JSON from ``pneujax autotune``, per trajectory or shared) on each trajectory, prints the
+RMSE table (simulation, mm, next to the thesis' experimental Table 5.4, labelled) and writes into
+``--out`` (default ``results/simulate``):
 
 * ``rmse.md``, ``rmse.csv`` — the table;
 * ``<trajectory>_tracking.png``, ``_error.png``, ``_u.png``, ``_pressures.png`` per trajectory.
@@ -18,7 +21,7 @@ devices), shows progress on stderr, and writes:
   axis), ``axis_<gain>`` (each axis' values), ``gain_<gain>`` (value per point, ``(n_points,)``),
   ``rmse`` (``(n_points, n_traj)``, m, NaN where non-finite or not done), ``done``
   (``(n_points,)`` bool), ``rmse_base`` (RMSE at the ``--gains`` gains, m), ``dtype``,
-  ``duration_s``, ``interrupted``;
+  ``duration_s``, ``status`` (``"successful"`` or ``"interrupted"``), ``wall_s``, ``plant``;
 * ``rmse.csv`` — one row per point and trajectory (``rmse_mm`` empty where not done);
 * ``summary.md`` — best point per trajectory and of the mean normalised RMSE;
 * ``heatmap_<trajectory>.png`` and ``heatmap_mean_normalised.png`` — RMSE over the two
@@ -43,9 +46,10 @@ import time
 import numpy as np
 
 from .._timing import TS
-from ..controllers import CONTROLLERS, THESIS_RMSE_MM, get_controller, thesis_gains
+from ..controllers import CONTROLLERS, THESIS_RMSE_MM, get_controller, reference_gains
 from ..references import register_reference
 from ..report import THESIS_GAIN_TABLE
+from ..status import RESULTS, exit_code
 from .common import (
     CLIError,
     OutputDir,
@@ -67,6 +71,7 @@ from .inputs import (
     add_trajectory_file_arg,
     load_plant_arg,
     load_trajectory_file_arg,
+    plant_label,
 )
 
 
@@ -156,14 +161,14 @@ def _load_gains(args, controller: str, trajectories: list[str]):
                 "--gains-mode shared needs a gains file (--gains PATH); the thesis "
                 "gives gains per trajectory"
             )
-        missing = [t for t in trajectories if t not in THESIS_RMSE_MM[controller]]
-        if missing:
-            raise CLIError(
-                f"no thesis gains for trajectory {missing[0]!r}; pass --gains PATH (with "
-                "--gains-mode shared for a trajectory the gains file was not tuned on)"
-            )
-        gains = {t: thesis_gains(controller, t) for t in trajectories}
-        return gains, f"thesis Table {THESIS_GAIN_TABLE[controller]}"
+        # A trajectory of the user's has no thesis gains: it gets yd1's (reference_gains), the
+        # gains a tuning on it starts from.
+        gains = {t: reference_gains(controller, t) for t in trajectories}
+        label = f"thesis Table {THESIS_GAIN_TABLE[controller]}"
+        own = [t for t in trajectories if t not in THESIS_RMSE_MM[controller]]
+        if own:
+            label += f" (yd1's for {', '.join(own)})"
+        return gains, label
     from ..gains_io import load_gains
 
     gains = {t: load_gains(args.gains, controller, t, args.gains_mode) for t in trajectories}
@@ -250,8 +255,8 @@ def _run_single(args, ctrl, trajectories, gains, label, dtype, out) -> int:
         )
     n = int(next(iter(results.values())).t.shape[0])
     head = (
-        f"{ctrl.name}: gains {label}; ROS2, {args.substeps} substeps; {dtype}; "
-        f"{n} samples ({n * TS:g} s)"
+        f"{ctrl.name}: gains {label}; plant {plant_label(args)}; ROS2, {args.substeps} "
+        f"substeps; {dtype}; {n} samples ({n * TS:g} s)"
     )
     text = rmse_table(ctrl, results, gains, head)
     print(text, end="")
@@ -261,7 +266,7 @@ def _run_single(args, ctrl, trajectories, gains, label, dtype, out) -> int:
         from .plots import run_traces
 
         for t, r in results.items():
-            run_traces(r, t, f"{ctrl.name}, {label}", out)
+            run_traces(r, t, f"{ctrl.name}, {label}, {plant_label(args)}", out)
     return 0
 
 
@@ -309,7 +314,7 @@ def _run_grid(args, ctrl, trajectories, gains, label, dtype, specs, heat, out) -
         progress(
             f"grid: chunk {p.chunk}/{p.n_chunks}, {p.done}/{p.n_points} points "
             f"({100 * p.done / p.n_points:.1f}%), {p.points_per_s:.0f} points/s, "
-            f"{p.steps_per_s / 1e6:.2f} M steps/s, elapsed {_fmt_time(p.elapsed_s)}, "
+            f"{p.steps_per_s / 1e6:.2f} M steps/s, elapsed {_fmt_time(p.wall_s)}, "
             f"ETA {_fmt_time(eta)}"
         )
 
@@ -326,22 +331,21 @@ def _run_grid(args, ctrl, trajectories, gains, label, dtype, specs, heat, out) -
         callback=report if out is not None else None,
     )
     if out is None:
-        return 130 if res.interrupted else 0
+        return exit_code(res.status)
     progress_done()
     elapsed = time.perf_counter() - t0
-    np.savez(out.file("rmse.npz"), **grid_arrays(res, specs, base_rmse))
+    np.savez(out.file("rmse.npz"), **grid_arrays(res, specs, base_rmse, plant_label(args)))
     out.write_text("rmse.csv", grid_csv(res, specs))
-    summary = grid_summary(res, specs, base_rmse, label, dtype, elapsed)
+    summary = grid_summary(res, specs, base_rmse, label, dtype, elapsed, plant_label(args))
     print(summary, end="")
     out.write_text("summary.md", summary)
     if not args.no_plots:
         from .plots import grid_maps
 
-        grid_maps(res, specs, heat, base_rmse, label, out)
-    if res.interrupted:
+        grid_maps(res, specs, heat, base_rmse, f"{label}; {plant_label(args)}", out)
+    if res.status == RESULTS.interrupted:
         progress(
             f"grid: interrupted: {int(res.done.sum())}/{n_points} points done; partial "
             "results written (see 'done')"
         )
-        return 130
-    return 0
+    return exit_code(res.status)

@@ -108,7 +108,7 @@ def main(argv=None) -> int:
             res, first, warm = timed_fit(log, method, 1, max_steps=args.compare_steps)
             print(
                 f"  {method:10s}: {res.iterations:4d} steps, first {first:6.1f} s, warm "
-                f"{warm:6.2f} s, s² = {res.cost:.6f}, converged {res.converged}"
+                f"{warm:6.2f} s, s² = {res.cost:.6f}, {res.status.name}"
             )
             print("    " + recovery(res))
     return 0

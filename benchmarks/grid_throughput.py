@@ -378,7 +378,7 @@ def big_child(args) -> int:
         if p.chunk % 10 == 0 or p.chunk == p.n_chunks:
             print(
                 f"big: chunk {p.chunk}/{p.n_chunks}, {p.done}/{p.n_points} points, "
-                f"{p.steps_per_s / 1e6:.2f} M steps/s, {p.elapsed_s:.0f} s",
+                f"{p.steps_per_s / 1e6:.2f} M steps/s, {p.wall_s:.0f} s",
                 file=sys.stderr,
                 flush=True,
             )

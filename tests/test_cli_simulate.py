@@ -17,8 +17,10 @@ DUR = "0.2"
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def rmse_mm(controller, gains, traj):
-    return 1e3 * float(pj.simulate(controller, gains, traj, duration=float(DUR)).rmse)
+def rmse_mm(controller, gains, traj, params=None):
+    """RMSE (mm) on ``params``, by default the commands' default plant (``--preset test-bed``)."""
+    params = pj.PlantParams.test_bed() if params is None else params
+    return 1e3 * float(pj.simulate(controller, gains, traj, params, duration=float(DUR)).rmse)
 
 
 def test_thesis_gains_table_and_plots(tmp_path, capsys):
@@ -187,7 +189,8 @@ def test_float32_grid_close_to_float64(tmp_path):
     from pneujax.grid import evaluate_grid, grid_points
 
     spec = "kp=20:300:3:log"
-    ref = evaluate_grid("pid", grid_points([spec], "pid"), ["yd1", "yd3"], duration=float(DUR))
+    ref = evaluate_grid("pid", grid_points([spec], "pid"), ["yd1", "yd3"], duration=float(DUR),
+                       params=pj.PlantParams.test_bed())  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = tmp_path / "g32"
     code = "import sys; from pneujax.cli import main; sys.exit(main(sys.argv[1:]))"

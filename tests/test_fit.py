@@ -62,7 +62,7 @@ def fitted(log):
 
 
 def test_recovers_mass_friction_valve_within_stderr(fitted):
-    assert fitted.converged
+    assert fitted.status == pj.RESULTS.successful and fitted.converged and fitted.wall_s > 0
     for f, true in TRUTH.items():
         v, se = fitted.value(f), fitted.stderr[f]
         assert fitted.identifiable[f], fitted.reasons
@@ -112,7 +112,7 @@ def test_recovers_coulomb_friction():
     res = fit_plant(
         closed_loop_log(truth, seed=1), ["M", "Fv", "c_valve", "Fc"], pj.PlantParams(Fc=10.0)
     )
-    assert res.converged and all(res.identifiable.values()), res.reasons
+    assert res.status == pj.RESULTS.successful and all(res.identifiable.values()), res.reasons
     for f, true in {**TRUTH, "Fc": 15.0}.items():
         err = abs(res.value(f) - true)
         assert err < 0.01 * true and err < 3 * res.stderr[f], (f, res.value(f), res.stderr[f])
@@ -138,7 +138,7 @@ def test_cli_fit_writes_plant_file_plot_summary(tmp_path, log, fitted, capsys):
     save_log(tmp_path / "run.csv", log)
     out = tmp_path / "fit"
     argv = ["fit", str(tmp_path / "run.csv"), "--fit", "M,Fv,c_valve,u_max", "--out", str(out)]
-    assert main(argv) == 0
+    assert main([*argv, "--preset", "thesis"]) == 0  # fitted's start: PlantParams()
     text = capsys.readouterr().out
     plant = load_plant(out / "params.json")
     doc = json.loads((out / "params.json").read_text())
@@ -191,7 +191,7 @@ def test_cli_fit_bad_input(tmp_path, capsys, case, match):
     if case != "absent":
         _write(path, header, rows)
     out = tmp_path / "out"
-    code = main(["fit", str(path), "--fit", fit, "--out", str(out)])
+    code = main(["fit", str(path), "--fit", fit, "--preset", "thesis", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 2
     assert err.startswith("pneujax fit: error:") and err.count("\n") == 1

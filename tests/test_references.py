@@ -8,7 +8,7 @@ import pytest
 from pneujax import REFERENCES, THESIS_TRAJECTORIES, Reference, get_reference, rmse
 from pneujax.references import register_reference
 
-SINES = {  # name: (amplitude m, frequency Hz), NOTES.md
+SINES = {  # name: (amplitude m, frequency Hz), docs/thesis_reading.md, "Trajectories"
     "yd1": (0.30, 0.1),
     "yd2": (0.30, 0.2),
     "yd3": (0.03, 0.1),
@@ -41,7 +41,7 @@ def test_square_waves_start_high_and_switch_every_2_5_s(name, low, high):
 
 
 def test_start_positions():
-    assert get_reference("yd5").start_position() == 0.10  # a step at t = 0 (NOTES.md)
+    assert get_reference("yd5").start_position() == 0.10  # a step at t = 0 (docs/thesis_reading.md)
     assert get_reference("yd6").start_position() == 0.355
     for name in SINES:
         assert get_reference(name).start_position() == pytest.approx(0.38)
@@ -142,3 +142,20 @@ def test_from_samples_holds_and_differentiates():
 def test_from_samples_rejects_bad_input(bad):
     with pytest.raises(ValueError, match="y_d"):
         Reference.from_samples("bad", bad, 0.01)
+
+
+def test_registered_restores_the_registry_even_after_an_error():
+    from pneujax.references import REFERENCES, Reference, register_reference, registered
+
+    before = dict(REFERENCES)
+    mine = Reference.from_samples("mine", [0.3, 0.31, 0.32, 0.33], 1.5e-3)
+    with registered(mine):
+        assert get_reference("mine") is mine
+        register_reference(Reference.from_samples("other", [0.3] * 4, 1.5e-3))
+    assert REFERENCES == before  # both gone: the block's own registration too
+    with pytest.raises(RuntimeError), registered(mine):
+        raise RuntimeError("boom")
+    assert REFERENCES == before
+    with pytest.raises(ValueError, match="exists"), registered(mine, mine):
+        pass
+    assert REFERENCES == before

@@ -526,7 +526,7 @@ def run(args) -> int:
         if not args.no_plots:
             from .plots import loss_curves, tracking_before_after, tuning_ensemble
 
-            loss_curves(results, out.file("loss_curves.png"))
+            loss_curves(results, out.file("loss_curves.png"), plant_label(args))
             for c, r in results.items():
                 tracking_before_after(
                     r,

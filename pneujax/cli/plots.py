@@ -14,9 +14,10 @@ def _plt():
     return plt
 
 
-def loss_curves(results: dict, path) -> None:
+def loss_curves(results: dict, path, plant: str = "") -> None:
     """Loss (RMSE / RMSE with the thesis' gains) per step: every member in grey, and the best
-    exact values so far: mean over trajectories of the best per-trajectory member, best shared."""
+    exact values so far: mean over trajectories of the best per-trajectory member, best shared.
+    ``plant`` (the tuning's nominal plant, as the user named it) goes into the title."""
     from tuning.autotune import best_summary
 
     plt = _plt()
@@ -38,6 +39,8 @@ def loss_curves(results: dict, path) -> None:
         ax.set_xlabel("step")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
+    if plant:
+        fig.suptitle(f"tuned on {plant}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -141,7 +144,8 @@ def tracking_before_after(
             ax.grid(True, alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    title = f"{c}: tracking before/after tuning, simulated on the nominal plant {plant}".rstrip()
+    title = f"{c}: tracking before/after tuning, simulated on the tuning's nominal plant"
+    title += f" ({plant})" if plant else ""
     if n_plants:
         title += (
             f"\nshaded: p10–p90 of the error over the {n_plants}-plant tuning ensemble; "

@@ -52,7 +52,7 @@ def _ensemble_axes(ensemble):
     from .._pytree import fields_of
     from ..params import PlantParams
 
-    if hasattr(ensemble, "axes"):
+    if not isinstance(ensemble, PlantParams):  # a tuning.robust.Ensemble
         return ensemble.params, ensemble.axes
     mapped = {f: 0 for f, v in fields_of(ensemble) if np.ndim(v) > 0}
     if not mapped:

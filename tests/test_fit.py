@@ -197,3 +197,18 @@ def test_cli_fit_bad_input(tmp_path, capsys, case, match):
     assert err.startswith("pneujax fit: error:") and err.count("\n") == 1
     assert __import__("re").search(match, err), err
     assert sorted(p.name for p in tmp_path.iterdir()) == (["log.csv"] if case != "absent" else [])
+
+
+def test_ctrl_c_during_the_solve_returns_the_best_point_so_far(log, monkeypatch):
+    import scipy.optimize
+
+    def interrupted(fun, x0, **kw):  # one residual evaluation, then Ctrl-C
+        fun(x0)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", interrupted)
+    start = pj.PlantParams()
+    res = fit_plant(log, ["M", "Fv", "c_valve", "u_max"], start)
+    assert res.status == pj.RESULTS.interrupted and not res.converged
+    assert res.value("M") == float(start.M) and res.iterations == 0  # the only point evaluated
+    assert pj.status.exit_code(res.status) == 130

@@ -17,6 +17,7 @@ Run::
 
     python experiments/own_bench.py --out results/own_bench           # full: 10 s log
     python experiments/own_bench.py --short --out /tmp/own_bench       # minutes, not a result
+    python experiments/own_bench.py --reuse-fit --tune-args "--time-budget 3600"  # count-bounded
 
 ``--short`` uses a 4 s log, a 4 s trajectory, fewer fit steps and a small tuning budget; its
 ratio only shows that the path runs.
@@ -97,6 +98,11 @@ def main() -> None:
     ap.add_argument(
         "--tune-args", default="", help="extra autotune arguments, e.g. '--time-budget 60'"
     )
+    ap.add_argument(
+        "--reuse-fit",
+        action="store_true",
+        help="keep OUT/log.csv and OUT/fit/ from an earlier run with the same seed (skip the fit)",
+    )
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,9 +119,11 @@ def main() -> None:
     jax.config.update("jax_enable_x64", True)
     plant, factors = unseen_plant(a.seed)
     print("unseen plant factors over test_bed():", {f: round(v, 4) for f, v in factors.items()})
-    write_log(out / "log.csv", plant, log_s, a.seed)
-    fit_args = ["--max-steps", "20"] if a.short else []
-    pneujax("fit", out / "log.csv", "--fit", ",".join(FIELDS), "--out", out / "fit", *fit_args)
+    if not (a.reuse_fit and (out / "fit" / "params.json").is_file()):
+        write_log(out / "log.csv", plant, log_s, a.seed)
+        fit_args = ["--max-steps", "20"] if a.short else []
+        fields = ",".join(FIELDS)
+        pneujax("fit", out / "log.csv", "--fit", fields, "--out", out / "fit", *fit_args)
     fitted = json.loads((out / "fit" / "params.json").read_text())["params"]
     for f in FIELDS:
         err = fitted[f] / float(getattr(plant, f)) - 1

@@ -9,7 +9,7 @@ the arrays it holds one JSON document (member ``__meta__``, UTF-8 bytes) with
   box, duration, ...) and ``key_sha256``, its hash: a checkpoint resumes only the same problem;
 * ``arrays``: name, shape and dtype of every array, in order, and ``sha256``, the hash of their
   bytes in that order (a changed or swapped array is detected);
-* ``extra``: the JSON part of the state (step count, history).
+* ``extra``: the JSON part of the state (the history).
 
 :func:`load_checkpoint` rebuilds the state into the structure of a *template* (a state of the
 same problem built without any simulation), so the file decides no types: names, shapes and
@@ -33,7 +33,7 @@ import numpy as np
 
 FORMAT = "pneujax-tune-checkpoint"
 """Format tag stored in every checkpoint."""
-VERSION = 1
+VERSION = 2
 """Version of the checkpoint layout; bumped whenever the saved state changes shape."""
 _META = "__meta__"
 
@@ -162,27 +162,20 @@ def load_checkpoint(path: str | os.PathLike, template, key: dict):
 # -- the tuner's state -------------------------------------------------------------------------
 
 
-def _split(state):
-    """A :class:`~tuning.autotune.TuneState` as (array pytree, JSON dict)."""
-    arrays = {f: getattr(state, f) for f in state.array_fields()}
-    return arrays, {"step": int(state.step), "history": state.history}
-
-
 def save_state(path: str | os.PathLike, state, key: dict) -> None:
-    """Save a :class:`~tuning.autotune.TuneState` for the problem ``key``."""
-    tree, extra = _split(state)
-    save_checkpoint(path, tree, extra, key)
+    """Save a :class:`~tuning.driver.TuneState` (its arrays; the history as JSON) for ``key``."""
+    save_checkpoint(path, state.arrays(), {"history": state.history}, key)
 
 
 def load_state(path: str | os.PathLike, key: dict, template):
-    """Load a :class:`~tuning.autotune.TuneState` saved by :func:`save_state`.
+    """Load a :class:`~tuning.driver.TuneState` saved by :func:`save_state`.
 
     ``template`` is a state of the same problem (:func:`tuning.autotune.state_template`).
     Raises :class:`CheckpointError` (a ``ValueError``) for anything but a checkpoint of ``key``.
     """
-    tree_t, _ = _split(template)
-    tree, extra = load_checkpoint(path, tree_t, key)
-    step, history = extra.get("step"), extra.get("history")
-    if not isinstance(step, int) or step < 0 or not isinstance(history, list):
-        raise CheckpointError(f"checkpoint {str(path)!r}: bad step or history in its metadata")
-    return type(template)(step=step, history=history, **tree)
+    tree, extra = load_checkpoint(path, template.arrays(), key)
+    history = extra.get("history")
+    phase = int(tree["phase"])
+    if not isinstance(history, list) or not 0 <= phase <= len(tree["states"]):
+        raise CheckpointError(f"checkpoint {str(path)!r}: bad phase or history in its metadata")
+    return type(template)(phase=phase, states=tuple(tree["states"]), history=history)

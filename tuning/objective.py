@@ -6,9 +6,10 @@ trajectory) pair. All simulations of all members and random starts run in **one*
 jit-compiled computation of the exact closed loop (:func:`pneujax.tracking_rmse`).
 
 Member losses are normalised RMSEs, ``Σ_j w_j RMSE_j / RMSE_j(thesis)`` with ``w_j = 1`` for a
-per-trajectory member and ``1/n_traj`` for a shared member (NOTES.md: the plain mean is dominated
-by the ≈ 240 mm of unavoidable lag on y_d5). Members are independent, so the gradient of the sum
-of member losses with respect to all gain sets is each member's own gradient.
+per-trajectory member and ``1/n_traj`` for a shared member (``docs/thesis_reading.md``, "Loss
+normalisation": the plain mean is dominated by the ≈ 240 mm of unavoidable lag on y_d5).
+Members are independent, so the gradient of the sum of member losses with respect to all gain
+sets is each member's own gradient.
 
 Gradient methods (``grad_method``):
 
@@ -19,13 +20,20 @@ Gradient methods (``grad_method``):
 * ``"forward"``: forward-mode sensitivities, one tangent per tuned gain, all carried in the same
   scan as the values (``jax.jacfwd`` per simulation): no stored residuals at all. 3.5× for the
   PID (3 gains), but 7.9× for the SMC and 9.5× for the NPID (10 gains).
+
+Compilation. Every jitted function is pure and cached at module level (``functools.lru_cache``)
+on a hashable :class:`Spec` (controller, tuned fields, layout sizes, substeps, gradient method,
+chatter weight, risk settings, ensemble axes): all arrays (references, initial positions,
+plants, base gains, the thesis' normalisers) arrive as arguments (:attr:`Problem.data`), as in
+:mod:`pneujax.grid`. Two problems with the same spec share the compiled programs, so a second
+identical :func:`tuning.autotune` call in one process compiles nothing.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +42,7 @@ import numpy as np
 from pneujax import TS, stack_references, tracking_rmse
 from pneujax.controllers import get_controller, reference_gains
 from pneujax.params import PlantParams
+from pneujax.references import get_reference
 
 from .metrics import tracking_metrics
 from .robust import check_risk, risk
@@ -132,20 +141,241 @@ def make_layout(n_traj: int, n_per: int, n_shared: int) -> Layout:
     )
 
 
+DU_FLOOR = 1e-3
+"""Floor of the thesis' chatter in the loss's normaliser, V: a thesis command that never changes
+(0 V chatter) would divide by zero (``docs/thesis_reading.md``, "Loss normalisation")."""
+
+
+def normalised_loss(rmse, du, rmse_thesis, du_thesis, weight: float):
+    """The tuning loss of one simulation, written once for every caller (jnp; works on numpy):
+    ``RMSE/RMSE_thesis + λ · Δu_RMS / max(Δu_RMS_thesis, DU_FLOOR)`` (RMSE (5.7) in m, Δu_RMS
+    in V, :mod:`tuning.metrics`; λ = ``weight``, 0: the plain RMSE ratio)."""
+    loss = rmse / rmse_thesis
+    if weight > 0:
+        loss = loss + weight * du / jnp.maximum(du_thesis, DU_FLOOR)
+    return loss
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """The static structure of a :class:`Problem`: the cache key of its compiled functions.
+
+    Attributes:
+        controller: Controller name.
+        field_index: Indices of the tuned fields in the controller's gains.
+        n_traj, n_per, n_shared: Layout sizes (:func:`make_layout`).
+        substeps: Integrator substeps per sample of the tuning loss.
+        grad_method: ``"reverse"`` or ``"forward"``.
+        dt: Sample time, s.
+        chatter_weight: λ of :func:`normalised_loss`.
+        risk: ``(measure, alpha, temperature)`` over an ensemble, or None (one plant).
+        uncertain: The ensemble's batched plant fields (vmap axis 0), or None (one plant).
+        replicated: ``out_shardings`` of every jitted call (a sharded ensemble), or None.
+    """
+
+    controller: str
+    field_index: tuple
+    n_traj: int
+    n_per: int
+    n_shared: int
+    substeps: int
+    grad_method: str
+    dt: float
+    chatter_weight: float
+    risk: tuple | None
+    uncertain: tuple | None
+    replicated: object = None
+
+    @property
+    def layout(self) -> Layout:
+        return _layout(self.n_traj, self.n_per, self.n_shared)
+
+
+@lru_cache(maxsize=64)
+def _layout(n_traj: int, n_per: int, n_shared: int) -> Layout:
+    return make_layout(n_traj, n_per, n_shared)
+
+
+_JITTED: list = []
+"""Every jitted function the cached factories below created (one per spec)."""
+
+
+def _jit(spec: Spec, fn):
+    """``jax.jit(fn)``, with replicated outputs when the ensemble is sharded."""
+    if spec.replicated is None:
+        out = jax.jit(fn)
+    else:
+        out = jax.jit(fn, out_shardings=spec.replicated)
+    _JITTED.append(out)
+    return out
+
+
+# -- traceable pieces: pure functions of (spec, arrays) --------------------------------------
+# data = (refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis (T,))
+
+
+def _gains_at(spec: Spec, base, log_values, traj):
+    """Full gains: the base gains of trajectory index ``traj`` with the tuned fields set to
+    ``exp(log_values)`` (``(..., P)``, matching ``traj``'s shape)."""
+    values = jnp.exp(log_values)
+    leaves = list(jax.tree_util.tree_map(lambda b: b[traj], base))
+    for k, i in enumerate(spec.field_index):
+        leaves[i] = values[..., k]
+    return get_controller(spec.controller).gains_type(*leaves)
+
+
+def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse"):
+    """``(RMSE m, Δu_RMS V)`` of one simulation (Δu 0 unless ``chatter``); on an ensemble, the
+    risk of the RMSEs over its plants and their mean chatter. ``grad_guard``: the loop's
+    derivative guard (:mod:`pneujax._guard`), ``"forward"`` under ``jax.jacfwd``."""
+
+    def run(params):
+        if chatter:
+            return tracking_metrics(
+                spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing, grad_guard
+            )
+        r = tracking_rmse(
+            spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing,
+            grad_guard=grad_guard,
+        )  # fmt: skip
+        return r, jnp.zeros_like(r)
+
+    if spec.uncertain is None:
+        return run(plants)
+    axes = PlantParams.axes(None, **{f: 0 for f in spec.uncertain})
+    r, du = jax.vmap(run, in_axes=(axes,))(plants)
+    measure, alpha, temperature = spec.risk
+    return risk(r, measure, alpha, temperature), jnp.mean(du)
+
+
+def _runs(spec: Spec, data, gains, traj, smoothing):
+    """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``, at the
+    tuning's substeps (chatter computed only when it is penalised)."""
+    refs, y0, plants = data[:3]
+    one = partial(_one, spec, plants, substeps=spec.substeps, chatter=spec.chatter_weight > 0)
+    return jax.vmap(one, (0, 0, 0, None))(gains, refs[traj], y0[traj], smoothing)
+
+
+def _sim_metrics(spec: Spec, theta, smoothing, data):
+    lay = spec.layout
+    gains = _gains_at(spec, data[3], theta[lay.sim_member], lay.sim_traj)
+    return _runs(spec, data, gains, lay.sim_traj, smoothing)
+
+
+def _member_loss(spec: Spec, data, sim_rmse, sim_du):
+    lay = spec.layout
+    t = lay.sim_traj
+    loss = normalised_loss(sim_rmse, sim_du, data[4][t], data[5][t], spec.chatter_weight)
+    return lay.member_loss(loss, jnp.ones(lay.n_traj))
+
+
+def _loss_and_grad(spec: Spec, theta, smoothing, data):
+    """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
+    refs, y0, plants, base, rmse_thesis, du_thesis = data
+    lay = spec.layout
+    if spec.grad_method == "reverse":
+
+        def total(th):
+            r, du = _sim_metrics(spec, th, smoothing, data)
+            return jnp.sum(_member_loss(spec, data, r, du)), (r, du)
+
+        (_, (r, du)), g = jax.value_and_grad(total, has_aux=True)(theta)
+        return _member_loss(spec, data, r, du), g, r
+
+    # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
+    def sim_fn(th_s, s_idx):
+        j = jnp.asarray(lay.sim_traj)[s_idx]
+        r, du = _one(
+            spec, plants, _gains_at(spec, base, th_s, j), refs[j], y0[j], smoothing,
+            spec.substeps, spec.chatter_weight > 0, grad_guard="forward",
+        )  # fmt: skip
+        loss = normalised_loss(r, du, rmse_thesis[j], du_thesis[j], spec.chatter_weight)
+        return loss, (r, du)
+
+    th_sim = theta[lay.sim_member]
+    jac, (r, du) = jax.vmap(jax.jacfwd(sim_fn, has_aux=True))(th_sim, jnp.arange(th_sim.shape[0]))
+    g = jax.ops.segment_sum(
+        jac * jnp.asarray(lay.sim_weight)[:, None], jnp.asarray(lay.sim_member), lay.n_members
+    )
+    return _member_loss(spec, data, r, du), g, r
+
+
+def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int):
+    """Exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)``."""
+    one = partial(_one, spec, plants, smoothing=0.0, substeps=substeps, chatter=True)
+    return jax.vmap(one)(gains, refs, y0)
+
+
+# -- the compiled functions, one per spec (and substep count) --------------------------------
+
+
+@lru_cache(maxsize=64)
+def value_and_grad_fn(spec: Spec):
+    """Jitted ``(theta, smoothing, data) -> (loss (M,), grad (M, P), rmse (S,))``."""
+    return _jit(spec, partial(_loss_and_grad, spec))
+
+
+@lru_cache(maxsize=64)
+def exact_fn(spec: Spec):
+    """Jitted ``(theta, data) -> member losses (M,)`` of the exact controllers."""
+
+    def exact(theta, data):
+        return _member_loss(spec, data, *_sim_metrics(spec, theta, 0.0, data))
+
+    return _jit(spec, exact)
+
+
+@lru_cache(maxsize=64)
+def _cross_fn(spec: Spec):
+    def cross(theta, traj, data):
+        gains = _gains_at(spec, data[3], theta, traj)
+        r, du = _runs(spec, data, gains, traj, 0.0)
+        return normalised_loss(r, du, data[4][traj], data[5][traj], spec.chatter_weight)
+
+    return _jit(spec, cross)
+
+
+@lru_cache(maxsize=64)
+def _report_fn(spec: Spec, substeps: int):
+    """Jitted ``(theta, data) -> (rmse (S,), du (S,), rmse_thesis (T,), du_thesis (T,))``."""
+
+    def report(theta, data):
+        refs, y0, plants, base = data[:4]
+        lay = spec.layout
+        sims = lay.sim_traj
+        gains = _gains_at(spec, base, theta[lay.sim_member], sims)
+        tuned = _exact_batch(spec, plants, gains, refs[sims], y0[sims], substeps)
+        thesis = _exact_batch(spec, plants, base, refs, y0, substeps)
+        return (*tuned, *thesis)
+
+    return _jit(spec, report)
+
+
+@lru_cache(maxsize=64)
+def _thesis_fn(spec: Spec, substeps: int):
+    """Jitted ``(data) -> (rmse_thesis (T,), du_thesis (T,))`` of the base gains."""
+    return _jit(spec, lambda data: _exact_batch(spec, data[2], data[3], data[0], data[1], substeps))
+
+
+def compiled_programs() -> int:
+    """Programs compiled so far by this module's cached functions (a second identical tuning
+    run in the same process adds none: the tests count them)."""
+    return sum(fn._cache_size() for fn in _JITTED)
+
+
 class Problem:
-    """Everything static about one tuning problem, with its jitted evaluations.
+    """Everything static about one tuning problem, and its evaluations.
 
     Args:
         space: The tuned fields and their box.
         trajectories: Trajectory names.
-        layout: Member/simulation layout.
+        layout: Member/simulation layout (:func:`make_layout`).
         params: Plant parameters (nominal by default).
         duration: Run length of the tuning loss, s (default: each reference's own, 20 s for
             the thesis' six).
         substeps: Integrator substeps per sample.
         grad_method: ``"reverse"`` or ``"forward"``.
-        chatter_weight: Weight ``λ`` of the chatter penalty (>= 0): a simulation adds
-            ``λ · Δu_RMS / Δu_RMS(thesis)`` to its normalised RMSE (:mod:`tuning.metrics`).
+        chatter_weight: Weight ``λ`` of the chatter penalty (>= 0; :func:`normalised_loss`).
             0 (no penalty) runs the cheaper RMSE-only scan.
         ensemble: Optional :class:`tuning.robust.Ensemble`: every simulation then runs on all
             its plants (vmapped) and its RMSE is the ``risk_measure`` over them (chatter: the
@@ -156,16 +386,14 @@ class Problem:
             tuning loss may use the first part of each run only, every reported number uses
             the whole run.
 
-    Devices. A sharded ensemble (:attr:`tuning.robust.Ensemble.mesh`, over every process's
-    devices in a ``jax.distributed`` run) is passed as an argument of every jitted call (JAX
-    refuses to close over an array on another process's devices), and the outputs are fully
-    replicated on that mesh (:attr:`replicated`): every process reads the same losses,
-    gradients and RMSEs, so host-side decisions (best updates, reseeding, CMA-ES) agree.
-    Without an ensemble the plant is a constant of the computation and nothing is sharded.
+    Compilation: the jitted functions are the module's cached ones for :attr:`spec`; every
+    array is in :attr:`data` (module docstring).
 
-    Inputs. Every jitted call takes :attr:`data` ``(refs, y0, plants)`` as an argument: the
-    references are never closed-over constants, which XLA would fold at compile time (2–3 s
-    per compilation and every simulation's samples baked into the program).
+    Devices. A sharded ensemble (:attr:`tuning.robust.Ensemble.mesh`, over every process's
+    devices in a ``jax.distributed`` run) is an argument of every jitted call (JAX refuses to
+    close over an array on another process's devices), and the outputs are fully replicated on
+    that mesh: every process reads the same losses, gradients and RMSEs, so host-side decisions
+    (best updates, reseeding, CMA-ES) agree.
     """
 
     def __init__(
@@ -187,38 +415,45 @@ class Problem:
     ):
         if not (np.isfinite(chatter_weight) and chatter_weight >= 0):
             raise ValueError(f"chatter_weight must be a finite number >= 0, got {chatter_weight!r}")
-        self.chatter_weight = float(chatter_weight)
         if grad_method not in GRAD_METHODS:
             raise ValueError(f"unknown grad_method {grad_method!r}; valid: {list(GRAD_METHODS)}")
+        if ensemble is not None:
+            check_risk(risk_measure, alpha, temperature)
         self.space = space
         self.ctrl = get_controller(space.controller)
         self.trajectories = tuple(trajectories)
         self.layout = layout
         self.params = PlantParams() if params is None else params
-        self.substeps = substeps
-        self.grad_method = grad_method
-        self.dt = dt
-        if ensemble is not None:
-            check_risk(risk_measure, alpha, temperature)
+        self.chatter_weight = float(chatter_weight)
+        self.substeps, self.grad_method, self.dt = substeps, grad_method, dt
         self.ensemble = ensemble
-        self.plants = None if ensemble is None else ensemble.params
-        """The ensemble's batched plants (the argument of every jitted call), or None."""
-        self.replicated = None if ensemble is None else ensemble.replicated
-        """``out_shardings`` of the jitted calls (None: not sharded, JAX's default)."""
-        self._risk = partial(risk, measure=risk_measure, alpha=alpha, temperature=temperature)
-        refs, y0 = stack_references(self.trajectories, dt, duration)
-        self.refs, self.y0 = refs, y0
+        self.spec = Spec(
+            self.ctrl.name,
+            tuple(self.ctrl.gain_names.index(f) for f in space.fields),
+            layout.n_traj,
+            layout.n_per,
+            layout.n_shared,
+            int(substeps),
+            grad_method,
+            float(dt),
+            self.chatter_weight,
+            None if ensemble is None else (risk_measure, float(alpha), float(temperature)),
+            None if ensemble is None else tuple(sorted(ensemble.factors)),
+            None if ensemble is None else ensemble.replicated,
+        )
+        self.replicated = self.spec.replicated
+        plants = self.params if ensemble is None else ensemble.params
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
         # them, and the normalisation of the loss is the thesis' RMSE.
         base = [reference_gains(self.ctrl.name, t) for t in self.trajectories]
-        self.base = jax.tree_util.tree_map(lambda *xs: jnp.asarray(xs), *base)
-        self.field_index = tuple(self.ctrl.gain_names.index(f) for f in space.fields)
-        self._sim_member = jnp.asarray(layout.sim_member)
-        self._sim_traj = jnp.asarray(layout.sim_traj)
-        self._weight = jnp.asarray(layout.sim_weight)
-        self._batch_fns = {}
-        thesis_rmse, thesis_du = self._batch(self.base, refs, y0, substeps)
-        self.thesis_rmse, self.thesis_chatter = np.asarray(thesis_rmse), np.asarray(thesis_du)
+        base = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *base)
+        refs, y0 = stack_references(self.trajectories, dt, duration)
+        n_t = len(self.trajectories)
+        ones = np.ones(n_t)
+        thesis = _thesis_fn(self.spec, int(substeps))(
+            self._place((refs, y0, plants, base, ones, ones))
+        )
+        self.thesis_rmse, self.thesis_chatter = (np.asarray(x) for x in thesis)
         if not np.all(np.isfinite(self.thesis_rmse)):
             bad = [
                 t
@@ -226,114 +461,123 @@ class Problem:
                 if not np.isfinite(r)
             ]
             raise ValueError(f"the thesis gains give a non-finite RMSE on {bad}")
-        self._thesis = jnp.asarray(self.thesis_rmse)
-        # A thesis command that never changes (0 V chatter) would divide by zero: floor 1 mV.
-        self._thesis_du = jnp.asarray(np.maximum(self.thesis_chatter, 1e-3))
-        self.data = (self._place(refs), self._place(y0), self.plants)
-        """``(refs (T, n, 4), y0 (T,), plants)``: the argument of every jitted call."""
+        norm = (self.thesis_rmse, self.thesis_chatter)
+        self.data = self._place((refs, y0, plants, base, *norm))
+        """``(refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis
+        (T,))``: the argument of every jitted call."""
         self.report_data = self.data
         """:attr:`data` over the report's run length."""
         if report_duration is not None and report_duration != duration:
             r_refs, r_y0 = stack_references(self.trajectories, dt, report_duration)
-            self.report_data = (self._place(r_refs), self._place(r_y0), self.plants)
-        self._report_fns = {}
-        self._value_and_grad_jit = self.jit(self.loss_and_grad)
-        self._exact = self.jit(lambda theta, data: self._sim_metrics(theta, 0.0, data))
-        self._cross = self.jit(lambda g, traj, data: self._runs(data, g, traj, 0.0))
+            self.report_data = self._place((r_refs, r_y0, plants, base, *norm))
 
-    def _place(self, x):
-        """``x`` as a fully replicated array on the ensemble's mesh when it is sharded (every
-        process holds the same values), else unchanged."""
-        if self.replicated is None:
-            return x
-        x = np.asarray(x)
-        return jax.make_array_from_callback(x.shape, self.replicated, lambda idx: x[idx])
+    @classmethod
+    def from_config(cls, space, trajectories, layout, config, params=None, ensemble=None):
+        """The problem a :class:`tuning.autotune.TuneConfig` describes (the one place that
+        reads its fields): tuning run length ``tune_duration`` (or ``duration``), reports over
+        the whole run, ``substeps``, ``grad_method``, ``chatter_weight`` and the risk settings
+        (``risk``, ``cvar_alpha``, ``risk_temperature``) over ``ensemble``.
 
-    def jit(self, fn):
-        """``jax.jit(fn)``, with replicated outputs when the ensemble is sharded."""
+        Raises:
+            ValueError: ``tune_duration`` with trajectories of different lengths and no
+                ``duration``.
+        """
+        trajectories = tuple(trajectories)
+        tune, report = config.duration, None  # None: the tuning loss sees the whole run
+        if config.tune_duration is not None:
+            report = config.duration
+            if report is None:
+                own = {get_reference(t).duration for t in trajectories}
+                if len(own) != 1:
+                    raise ValueError(
+                        f"trajectories have different durations {sorted(own)}; pass duration"
+                    )
+                report = own.pop()
+            if config.tune_duration < report:
+                tune = config.tune_duration
+            else:  # the search sees the whole run
+                report = None
+        return cls(
+            space,
+            trajectories,
+            layout,
+            params,
+            tune,
+            config.substeps,
+            config.grad_method,
+            chatter_weight=config.chatter_weight,
+            ensemble=ensemble,
+            risk_measure=config.risk,
+            alpha=config.cvar_alpha,
+            temperature=config.risk_temperature,
+            report_duration=report,
+        )
+
+    def _place(self, tree):
+        """``tree``'s leaves as fully replicated arrays on the ensemble's mesh when it is
+        sharded (every process holds the same values; the sharded plants stay as they are),
+        else unchanged."""
         if self.replicated is None:
-            return jax.jit(fn)
-        return jax.jit(fn, out_shardings=self.replicated)
+            return tree
+
+        def place(x):
+            if isinstance(x, jax.Array) and not x.is_fully_addressable:
+                return x
+            x = np.asarray(x)
+            return jax.make_array_from_callback(x.shape, self.replicated, lambda idx: x[idx])
+
+        return jax.tree_util.tree_map(place, tree)
 
     def value_and_grad(self, theta, smoothing, data=None):
-        """Jitted :meth:`loss_and_grad`; ``data`` defaults to :attr:`data` (inside another
-        jitted function, pass it in as that function's argument)."""
-        return self._value_and_grad_jit(theta, smoothing, self.data if data is None else data)
+        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (jitted;
+        ``data`` defaults to :attr:`data`)."""
+        fn = value_and_grad_fn(self.spec)
+        return fn(theta, smoothing, self.data if data is None else data)
 
-    def exact_rmse(self, theta):
-        """Exact RMSE (m) of every simulation, ``(S,)``."""
-        return self._exact(theta, self.data)[0]
+    def loss_and_grad(self, theta, smoothing, data):
+        """Traceable :meth:`value_and_grad` (inside another jitted function)."""
+        return _loss_and_grad(self.spec, theta, smoothing, data)
 
     def exact_loss(self, theta):
         """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``."""
-        return self.member_loss(*self._exact(theta, self.data))
+        return exact_fn(self.spec)(jnp.asarray(theta), self.data)
 
     def cross_rmse(self, theta_c):
-        """Exact normalised loss terms of every candidate log-gain row on every trajectory,
-        returned as an RMSE-equivalent ``(C, T)`` (m): ``RMSE + λ Δu/Δu_thesis · RMSE_thesis``,
-        so that dividing by the thesis' RMSE gives the per-trajectory loss."""
+        """Exact normalised loss of every candidate log-gain row on every trajectory, as an
+        RMSE-equivalent ``(C, T)`` (m; divided by the thesis' RMSE it is the per-trajectory
+        loss :func:`normalised_loss`)."""
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        r, du = self._cross(self.gains_at(jnp.asarray(theta_c)[cand], traj), traj, self.data)
-        r = (
-            np.asarray(r)
-            + self.chatter_weight
-            * np.asarray(du / self._thesis_du[traj])
-            * (self.thesis_rmse[traj])
-        )
-        return r.reshape(n_c, n_t)
+        fn = _cross_fn(self.spec)
+        loss = np.asarray(fn(jnp.asarray(theta_c)[cand], traj, self.data))
+        return (loss * self.thesis_rmse[traj]).reshape(n_c, n_t)
 
     def report_metrics(self, theta, substeps: int):
         """Exact RMSE (m) and chatter Δu_RMS (V) of every simulation at ``substeps`` (the
         accuracy results are reported at, which may be finer than the tuning's) over the
         report's run length, and of the thesis' gains: ``(rmse (S,), du (S,), rmse_thesis
         (T,), du_thesis (T,))``."""
-        fn = self._report_fn(substeps)
+        fn = _report_fn(self.spec, substeps)
         return tuple(np.asarray(x) for x in fn(jnp.asarray(theta), self.report_data))
 
     def time_report(self, theta, substeps: int) -> float:
-        """Compile :meth:`report_metrics` at ``substeps`` (once per problem) and return the wall
-        seconds of one run of it, compilation excluded: what a time-budgeted tuner must keep
-        for its final evaluation."""
-        fn = self._report_fn(substeps)
+        """Run :meth:`report_metrics` at ``substeps`` once (compiling it if needed) and return
+        the wall seconds of a second run: what a time-budgeted tuner keeps for its final
+        evaluation."""
+        fn = _report_fn(self.spec, substeps)
         theta = jnp.asarray(theta)
-        jax.block_until_ready(fn(theta, self.report_data))  # compiles (or reads the cache)
+        jax.block_until_ready(fn(theta, self.report_data))
         t0 = time.perf_counter()
         jax.block_until_ready(fn(theta, self.report_data))
         return time.perf_counter() - t0
 
-    def _report_fn(self, substeps: int):
-        """The jitted ``(theta, data) -> (rmse, du, rmse_thesis, du_thesis)`` at ``substeps``
-        (one compilation per substep count and problem)."""
-        if substeps not in self._report_fns:
-
-            def report(theta, data):
-                refs, y0, plants = data
-                sims = self._sim_traj
-                gains = self.gains_for_sims(theta)
-                tuned = self._exact_batch(plants, gains, refs[sims], y0[sims], substeps)
-                thesis = self._exact_batch(plants, self.base, refs, y0, substeps)
-                return (*tuned, *thesis)
-
-            self._report_fns[substeps] = self.jit(report)
-        return self._report_fns[substeps]
-
-    def _batch(self, gains, refs, y0, substeps: int):
-        """Exact ``(RMSE (B,), Δu_RMS (B,))`` of a batch (on the ensemble: its risk / mean)."""
-        fn = self._batch_fns.get(substeps)
-        if fn is None:  # one jitted function per substeps: same shapes, one compilation
-
-            def batch(gains, refs, y0, plants):
-                return self._exact_batch(plants, gains, refs, y0, substeps)
-
-            fn = self._batch_fns[substeps] = self.jit(batch)
-        return fn(gains, refs, y0, self.plants)
-
-    def _exact_batch(self, plants, gains, refs, y0, substeps: int):
-        """Traceable exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)``."""
-        one = partial(self._one, plants, smoothing=0.0, substeps=substeps, chatter=True)
-        return jax.vmap(one)(gains, refs, y0)
+    def sim_loss(self, sim_rmse, sim_du):
+        """Normalised loss of each simulation ``(S,)`` (:func:`normalised_loss`)."""
+        t = self.layout.sim_traj
+        return normalised_loss(
+            sim_rmse, sim_du, self.thesis_rmse[t], self.thesis_chatter[t], self.chatter_weight
+        )
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:
@@ -345,106 +589,6 @@ class Problem:
         )
 
     def gains_at(self, log_values, traj):
-        """Full gains: the thesis' gains of trajectory index ``traj`` (an int or an array) with the
-        tuned fields set to ``exp(log_values)`` (``(..., P)``, matching ``traj``'s shape)."""
-        values = jnp.exp(log_values)
-        leaves = list(jax.tree_util.tree_map(lambda b: b[traj], self.base))
-        for k, i in enumerate(self.field_index):
-            leaves[i] = values[..., k]
-        return self.ctrl.gains_type(*leaves)
-
-    def gains_for_sims(self, theta):
-        """Full gains pytree, batched over simulations, from member log-gains ``(M, P)``."""
-        return self.gains_at(theta[self._sim_member], self._sim_traj)
-
-    # -- evaluations ---------------------------------------------------------------------
-    def _one(
-        self, plants, gains, ref, y0, smoothing, substeps=None, chatter=None, grad_guard="reverse"
-    ):
-        """``(RMSE m, Δu_RMS V)`` of one simulation (chatter 0 when it is neither penalised nor
-        asked for); on an ensemble (``plants``, batched), the risk of the RMSEs and the mean
-        chatter. ``grad_guard``: the loop's derivative guard (:mod:`pneujax._guard`),
-        ``"forward"`` under ``jax.jacfwd``."""
-        sub = self.substeps if substeps is None else substeps
-        with_du = self.chatter_weight > 0 if chatter is None else chatter
-
-        def run(params):
-            if with_du:
-                return tracking_metrics(
-                    self.ctrl.name, gains, ref, y0, params, self.dt, sub, smoothing, grad_guard
-                )
-            r = tracking_rmse(
-                self.ctrl.name,
-                gains,
-                ref,
-                y0,
-                params,
-                self.dt,
-                sub,
-                smoothing,
-                grad_guard=grad_guard,
-            )
-            return r, jnp.zeros_like(r)
-
-        if self.ensemble is None:
-            return run(self.params)
-        r, du = jax.vmap(run, in_axes=(self.ensemble.axes,))(plants)
-        return self._risk(r), jnp.mean(du)
-
-    def _runs(self, data, gains, traj, smoothing):
-        """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``."""
-        refs, y0, plants = data
-        return jax.vmap(partial(self._one, plants), (0, 0, 0, None))(
-            gains, refs[traj], y0[traj], smoothing
-        )
-
-    def _sim_metrics(self, theta, smoothing, data):
-        """``(RMSE (S,), Δu_RMS (S,))`` of every simulation."""
-        return self._runs(data, self.gains_for_sims(theta), self._sim_traj, smoothing)
-
-    def sim_loss(self, sim_rmse, sim_du):
-        """Normalised loss of each simulation ``(S,)``: ``RMSE/RMSE_thesis + λ Δu/Δu_thesis``."""
-        loss = sim_rmse / self._thesis[self._sim_traj]
-        if self.chatter_weight > 0:
-            loss = loss + self.chatter_weight * sim_du / self._thesis_du[self._sim_traj]
-        return loss
-
-    def member_loss(self, sim_rmse, sim_du=None):
-        """Member losses ``(M,)`` from simulation RMSEs ``(S,)`` and chatter ``(S,)``
-        (normalised by the thesis')."""
-        du = jnp.zeros_like(sim_rmse) if sim_du is None else sim_du
-        return self.layout.member_loss(self.sim_loss(sim_rmse, du), jnp.ones(len(self._thesis)))
-
-    def loss_and_grad(self, theta, smoothing, data):
-        """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta`` (traceable;
-        ``data``: :attr:`data`, an argument so that neither the references nor a sharded
-        ensemble is closed over)."""
-        refs, y0, plants = data
-        if self.grad_method == "reverse":
-
-            def total(th):
-                r, du = self._sim_metrics(th, smoothing, data)
-                return jnp.sum(self.member_loss(r, du)), (r, du)
-
-            (_, (r, du)), g = jax.value_and_grad(total, has_aux=True)(theta)
-            return self.member_loss(r, du), g, r
-
-        # Forward mode: per simulation, the Jacobian of its loss w.r.t. its member's P gains.
-        def sim_fn(th_s, s_idx):
-            j = self._sim_traj[s_idx]
-            r, du = self._one(
-                plants, self.gains_at(th_s, j), refs[j], y0[j], smoothing, grad_guard="forward"
-            )
-            loss = r / self._thesis[j]
-            if self.chatter_weight > 0:
-                loss = loss + self.chatter_weight * du / self._thesis_du[j]
-            return loss, (r, du)
-
-        th_sim = theta[self._sim_member]
-        jac, (r, du) = jax.vmap(jax.jacfwd(sim_fn, has_aux=True))(
-            th_sim, jnp.arange(th_sim.shape[0])
-        )
-        g = jax.ops.segment_sum(
-            jac * self._weight[:, None], self._sim_member, self.layout.n_members
-        )
-        return self.member_loss(r, du), g, r
+        """Full gains: the thesis' gains of trajectory index ``traj`` (an int or an array) with
+        the tuned fields set to ``exp(log_values)``."""
+        return _gains_at(self.spec, self.data[3], log_values, traj)

@@ -21,8 +21,13 @@ Writes into ``--out`` (default ``results/autotune``):
   (:mod:`tuning.checkpoint`: loading it never runs code; a truncated, foreign or edited file is
   refused with one line and exit code 2).
 
-An interrupted run (Ctrl-C) still writes everything for the best gains found so far, and
-``--resume`` continues from the checkpoints.
+A run stops by its counts (the presets', :mod:`tuning.presets`): the same command and seed give
+the same gains on every machine. ``--time-budget`` is an optional, machine-dependent cap.
+
+An interrupted run (Ctrl-C, in any phase: random starts, CMA-ES or gradient) still writes
+everything for the controllers that finished and the best gains so far of the one in progress,
+and ``--resume`` continues from the checkpoints to the gains of an uninterrupted run, bit for
+bit (exit code 130 after an interrupt, :func:`pneujax.status.exit_code`).
 
 Several processes (``--coordinator HOST:PORT --num-processes N --process-id I``, or detected
 under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the same tuning.
@@ -56,6 +61,7 @@ import numpy as np
 from .._pytree import fields_of
 from ..controllers import THESIS_RMSE_MM
 from ..references import register_reference
+from ..status import exit_code
 from .common import (
     CLIError,
     OutputDir,
@@ -76,13 +82,6 @@ from .distributed import (
 from .inputs import add_plant_arg, add_trajectory_file_arg, load_plant_arg, load_trajectory_file_arg
 
 CHECKPOINT_SUFFIX = ".npz"
-DEFAULT_ROBUST_BUDGET_S = 120.0
-"""Default ``--time-budget`` of a robust run, s: tuning time of the whole command, so that with
-the held-out report and the plots the default ``pneujax autotune`` stays within about 3 min on a
-2-core CPU (measured: 231 s of tuning without a budget). A faster machine reaches the presets'
-step and generation counts first; a slower one returns the best found in the budget."""
-
-
 NO_CACHE_ENV = "PNEUJAX_NO_COMPILE_CACHE"
 """Environment variable: set to 1 to turn the persistent compilation cache off."""
 
@@ -220,10 +219,11 @@ def add_parser(sub) -> None:
         "--time-budget",
         type=positive_float,
         default=None,
-        help="wall seconds for the whole command's tuning, shared equally by the controllers "
-        "still to tune; each returns its best within its share (default: "
-        f"{DEFAULT_ROBUST_BUDGET_S:g} s for a robust run, which keeps the whole command within "
-        "about 3 min on a 2-core CPU; no limit for --nominal)",
+        help="optional wall-clock cap, s, on the whole command's tuning, shared equally by the "
+        "controllers still to tune; each returns its best within its share. Machine-dependent: "
+        "with it the gains depend on the machine's speed, load and compile cache. Default: no "
+        "cap; the run stops by its counts (explore samples, CMA-ES generations, gradient "
+        "steps) and gives the same gains on every machine",
     )
     p.add_argument(
         "--no-compile-cache",
@@ -294,15 +294,13 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def _stage(rec: dict, cfg) -> str:
-    """Progress label of a history record: a random-start batch, a CMA-ES generation or a
-    gradient step (a hybrid numbers its steps after its generations)."""
-    phase = rec.get("phase")
-    if phase == "explore":
-        return f"random starts, batch {rec['step']}"
-    if phase == "cmaes":
-        return f"CMA-ES record {rec['step']}"
-    return f"step {rec['step']}/{cfg.steps}"
+_PHASE_LABELS = {"explore": "random starts, batch", "cmaes": "CMA-ES generation"}
+
+
+def _stage(rec: dict) -> str:
+    """Progress label of a history record: its phase and its count within that phase."""
+    label = _PHASE_LABELS.get(rec.get("phase"), "gradient step")
+    return f"{label} {rec['phase_step']}/{rec['phase_steps']}"
 
 
 def _robust_changes(args) -> dict:
@@ -356,32 +354,68 @@ def _config(args, controller: str, robust: dict | None = None):
 
 
 def _key(controller, trajectories, mode, cfg, plant=None) -> dict:
+    """What a checkpoint must match to be resumed: the problem and every setting of the search
+    (the optional time cap aside)."""
+    config = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "time_budget"}
+    if config["uncertainty"] is not None:
+        config["uncertainty"] = sorted(config["uncertainty"].items())
     return {
         "plant": None if plant is None else {k: float(v) for k, v in fields_of(plant)},
         "controller": controller,
         "trajectories": list(trajectories),
         "mode": mode,
-        "n_starts": cfg.n_starts,
-        "seed": cfg.seed,
-        "band": cfg.band,
-        "duration": cfg.duration,
-        "substeps": cfg.substeps,
-        "chatter_weight": cfg.chatter_weight,
-        "method": cfg.method,
-        "ensemble": cfg.ensemble,
-        "risk": cfg.risk,
-        "cvar_alpha": cfg.cvar_alpha,
-        "uncertainty": None if cfg.uncertainty is None else sorted(cfg.uncertainty.items()),
+        "config": config,
     }
 
 
+@dataclasses.dataclass
+class _Setup:
+    """The parsed inputs of one ``pneujax autotune`` call."""
+
+    controllers: list
+    trajectories: list
+    params: object
+    robust: dict
+    configs: dict
+    nominal_gains: dict | None
+
+
 def run(args) -> int:
-    from tuning import autotune
-    from tuning.autotune import best_summary, member_counts, state_template
-    from tuning.checkpoint import save_state
+    setup = _parse_inputs(args)
+    check_distributed_args(args)
+    code = supervise_if_needed(args)  # a multi-process run: in a watched child
+    if code is not None:
+        return code
+    dist = init_distributed(args)  # before the first JAX computation
+    resume, out = _check_inputs(args, setup, dist)
+    enable_compile_cache(args)
+    try:
+        t_all = time.perf_counter()
+        results, status = _tune_all(args, setup, resume, dist)
+        seconds = time.perf_counter() - t_all
+        held = None
+        if setup.robust and results:  # a collective computation on a sharded ensemble
+            held = heldout_tables(
+                results, setup.trajectories, setup.configs, args.heldout, setup.nominal_gains,
+                setup.params,
+            )  # fmt: skip
+        if out is None or not results:  # another process writes, or nothing was tuned
+            if out is not None:
+                out.discard()
+            return exit_code(status)
+        table_md = _write_outputs(out, args, setup, results, held)
+        path = out.commit()
+    except BaseException:
+        if out is not None:
+            out.discard()
+        raise
+    _print_summary(table_md, results, seconds, path, status)
+    return exit_code(status)
 
-    from ..gains_io import gains_document
 
+def _parse_inputs(args) -> _Setup:
+    """Controllers, plant, trajectories (thesis names and ``--trajectory-file``), the tuning
+    configuration of each controller and ``--nominal-gains``; CLIError for bad input."""
     controllers = parse_controllers(args.controllers)
     params = load_plant_arg(args)
     files = load_trajectory_file_arg(args, params)
@@ -403,27 +437,19 @@ def run(args) -> int:
             }
         except (OSError, ValueError, KeyError) as err:
             raise CLIError(f"--nominal-gains: {err}") from None
-    if args.resume and any(cfg.method != "gradient" for cfg in configs.values()):
-        raise CLIError("--resume continues a gradient run; it cannot be used with --method")
-    check_distributed_args(args)
-    code = supervise_if_needed(args)  # a multi-process run: in a watched child
-    if code is not None:
-        return code
-    dist = init_distributed(args)  # before the first JAX computation
-    ckpt_dir = Path(args.out) / "checkpoint"
-    # Every checkpoint is read and checked before anything is written (bad input writes nothing);
-    # a refusal in any process ends all of them (agree_on_input).
+    return _Setup(controllers, trajectories, params, robust, configs, nominal_gains)
+
+
+def _check_inputs(args, setup: _Setup, dist):
+    """Every checkpoint is read and checked before anything is written (bad input writes
+    nothing); a refusal in any process ends all of them (agree_on_input). Returns
+    ``(resume states {controller: TuneState}, output folder or None)``."""
     resume, out, error = {}, None, None
     try:
-        if robust:
-            _check_ensemble_split(robust["ensemble"], args.heldout)
+        if setup.robust:
+            _check_ensemble_split(setup.robust["ensemble"], args.heldout)
         if args.resume:
-            for c in controllers:
-                resume[c] = _load_checkpoint(
-                    ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}",
-                    _key(c, trajectories, args.mode, configs[c], params),
-                    state_template(c, trajectories, args.mode, configs[c]),
-                )
+            resume = _load_checkpoints(args, setup)
         if dist.is_writer:
             out = OutputDir(args.out)
     except CLIError as err:
@@ -434,119 +460,151 @@ def run(args) -> int:
         if out is not None:  # another process refused: nothing is written here either
             out.discard()
         raise
-    enable_compile_cache(args)
-    results, interrupted = {}, False
-    try:
-        t_all = time.perf_counter()
-        for i, c in enumerate(controllers):
-            cfg = configs[c]
-            t0 = time.perf_counter()
-            budget = args.time_budget
-            if budget is None and robust:
-                budget = DEFAULT_ROBUST_BUDGET_S
-            if budget is not None:
-                left = budget - (t0 - t_all)
-                share = max(left, 1e-3) / (len(controllers) - i)
-                cfg = dataclasses.replace(cfg, time_budget=share)
+    return resume, out
 
-            n_per, n_shared = member_counts(args.mode, cfg.n_starts)
 
-            def show(rec, c=c, cfg=cfg, t0=t0, n_per=n_per, n_shared=n_shared):
-                if not dist.is_writer:
-                    return
-                per, shared = best_summary(rec["best"], len(trajectories), n_per, n_shared)
-                progress(
-                    f"[{c}] {_stage(rec, cfg)}  smoothing {rec['smoothing']:.3g}"
-                    f"  best loss: per-trajectory {per:.4f}  shared {shared:.4f}"
-                    f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
-                )
+def _load_checkpoints(args, setup: _Setup) -> dict:
+    """The checkpoints in ``--out/checkpoint/``: one per controller that had started (the
+    controllers after an interrupted one start afresh); CLIError if there is none, or one is
+    refused."""
+    from tuning.autotune import state_template
 
-            def keep(state, c=c, cfg=cfg):
-                if not dist.is_writer:
-                    return
-                ckpt_dir.mkdir(parents=True, exist_ok=True)
-                path = ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}"
-                save_state(path, state, _key(c, trajectories, args.mode, cfg, params))
-
-            try:
-                res = autotune(
-                    c,
-                    trajectories,
-                    mode=args.mode,
-                    config=cfg,
-                    params=params,
-                    resume=resume.get(c),
-                    callback=show,
-                    on_state=keep,
-                )
-            finally:
-                if dist.is_writer:
-                    progress_done()
-            results[c] = res
-            if res.steps_done < cfg.steps and cfg.time_budget is None and cfg.method == "gradient":
-                interrupted = True
-                break
-        seconds = time.perf_counter() - t_all
-        if robust:  # a collective computation on a sharded ensemble: in every process
-            held_md, held_csv = heldout_tables(
-                results, trajectories, configs, args.heldout, nominal_gains, params
+    ckpt_dir = Path(args.out) / "checkpoint"
+    resume = {}
+    for c in setup.controllers:
+        path = ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}"
+        if path.is_file():
+            cfg = setup.configs[c]
+            resume[c] = _load_checkpoint(
+                path,
+                _key(c, setup.trajectories, args.mode, cfg, setup.params),
+                state_template(c, setup.trajectories, args.mode, cfg),
             )
-        if out is None:  # another process writes
-            return 130 if interrupted else 0
-        doc = gains_document(
-            {
-                c: {"per_trajectory": r.per_trajectory, "shared": r.shared}
-                for c, r in results.items()
-            }
+    if not resume:
+        raise CLIError(f"--resume: no checkpoint in {str(ckpt_dir)!r}")
+    return resume
+
+
+def _tune_all(args, setup: _Setup, resume: dict, dist):
+    """Tune the controllers in turn (``--time-budget``, if given, shared equally by those still
+    to tune). A Ctrl-C keeps the controllers done and the best so far of the one in progress,
+    and tunes no more. Returns ``({controller: TuneResult}, overall status)``."""
+    from pneujax.status import RESULTS
+    from tuning import autotune
+
+    results, status = {}, RESULTS.successful
+    t_all = time.perf_counter()
+    for i, c in enumerate(setup.controllers):
+        cfg = setup.configs[c]
+        if args.time_budget is not None:
+            left = args.time_budget - (time.perf_counter() - t_all)
+            cfg = dataclasses.replace(
+                cfg, time_budget=max(left, 1e-3) / (len(setup.controllers) - i)
+            )
+        show, keep = _progress_and_checkpoint(args, setup, c, cfg, dist)
+        try:
+            res = autotune(
+                c, setup.trajectories, mode=args.mode, config=cfg, params=setup.params,
+                resume=resume.get(c), callback=show, on_state=keep,
+            )  # fmt: skip
+        except KeyboardInterrupt:  # outside the search (e.g. while compiling): nothing to keep
+            return results, RESULTS.interrupted
+        finally:
+            if dist.is_writer:
+                progress_done()
+        results[c] = res
+        if res.status == RESULTS.interrupted:
+            return results, res.status
+        if res.status != RESULTS.successful:
+            status = res.status
+    return results, status
+
+
+def _progress_and_checkpoint(args, setup: _Setup, c: str, cfg, dist):
+    """The progress line and checkpoint callbacks of controller ``c`` (process 0 only)."""
+    from tuning.autotune import best_summary, member_counts
+    from tuning.checkpoint import save_state
+
+    n_per, n_shared = member_counts(args.mode, cfg.n_starts)
+    n_traj, t0 = len(setup.trajectories), time.perf_counter()
+    path = Path(args.out) / "checkpoint" / f"{c}{CHECKPOINT_SUFFIX}"
+    key = _key(c, setup.trajectories, args.mode, cfg, setup.params)
+
+    def show(rec):
+        if dist.is_writer:
+            per, shared = best_summary(rec["best"], n_traj, n_per, n_shared)
+            progress(
+                f"[{c}] {_stage(rec)}  smoothing {rec['smoothing']:.3g}"
+                f"  best loss: per-trajectory {per:.4f}  shared {shared:.4f}"
+                f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
+            )
+
+    def keep(state):
+        if dist.is_writer:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_state(path, state, key)
+
+    return show, keep
+
+
+def _write_outputs(out, args, setup: _Setup, results: dict, held) -> str:
+    """gains.json, rmse.md/.csv, robust_heldout.md/.csv, history_<c>.json and the plots into
+    the staging folder ``out``; returns the RMSE table (markdown) that is printed."""
+    from ..gains_io import gains_document
+
+    doc = gains_document(
+        {c: {"per_trajectory": r.per_trajectory, "shared": r.shared} for c, r in results.items()}
+    )
+    out.write_json("gains.json", doc)
+    table_md, table_csv = rmse_tables(results, setup.trajectories)
+    if setup.robust:
+        cfg0 = next(iter(setup.configs.values()))
+        table_md = (
+            f"Robust run: the tuned and thesis RMSE columns are the {cfg0.risk} RMSE over "
+            f"the {cfg0.ensemble}-plant tuning ensemble; robust_heldout.md has the "
+            "nominal-plant and held-out numbers.\n\n" + table_md
         )
-        out.write_json("gains.json", doc)
-        table_md, table_csv = rmse_tables(results, trajectories)
-        if robust:
-            cfg0 = next(iter(configs.values()))
-            table_md = (
-                f"Robust run: the tuned and thesis RMSE columns are the {cfg0.risk} RMSE over "
-                f"the {cfg0.ensemble}-plant tuning ensemble; robust_heldout.md has the "
-                "nominal-plant and held-out numbers.\n\n" + table_md
-            )
-        out.write_text("rmse.md", table_md)
-        out.write_text("rmse.csv", table_csv)
-        if robust:
-            out.write_text("robust_heldout.md", held_md)
-            out.write_text("robust_heldout.csv", held_csv)
-        for c, r in results.items():
-            out.write_json(
-                f"history_{c}.json",
-                {
-                    "controller": c,
-                    "fields": list(r.fields),
-                    "steps_done": r.steps_done,
-                    "nan_events": r.nan_events,
-                    "seconds": r.seconds,
-                    "at_box_edge": r.at_box_edge,
-                    "history": r.history,
-                },
-            )
-        if not args.no_plots:
-            from .plots import loss_curves, tracking_before_after
+    out.write_text("rmse.md", table_md)
+    out.write_text("rmse.csv", table_csv)
+    if held is not None:
+        out.write_text("robust_heldout.md", held[0])
+        out.write_text("robust_heldout.csv", held[1])
+    for c, r in results.items():
+        out.write_json(
+            f"history_{c}.json",
+            {
+                "controller": c,
+                "fields": list(r.fields),
+                "steps_done": r.steps_done,
+                "status": r.status.name,
+                "nan_events": r.nan_events,
+                "wall_s": r.wall_s,
+                "at_box_edge": r.at_box_edge,
+                "history": r.history,
+            },
+        )
+    if not args.no_plots:
+        from .plots import loss_curves, tracking_before_after
 
-            loss_curves(results, out.file("loss_curves.png"))
-            for c, r in results.items():
-                tracking_before_after(r, out.file(f"tracking_{c}.png"), configs[c].duration)
-        path = out.commit()
-    except BaseException:
-        if out is not None:
-            out.discard()
-        raise
+        loss_curves(results, out.file("loss_curves.png"))
+        for c, r in results.items():
+            tracking_before_after(r, out.file(f"tracking_{c}.png"), setup.configs[c].duration)
+    return table_md
+
+
+def _print_summary(table_md: str, results: dict, seconds: float, path, status) -> None:
+    from pneujax.status import RESULTS, message
+
     print(table_md)
     for c, r in results.items():
         edges = {k: v for k, v in r.at_box_edge.items() if v}
         if edges:
             print(f"{c}: gains at a box edge (widen --band to explore further): {edges}")
-    print(f"tuned {', '.join(results)} in {seconds:.1f} s; wrote {path}/")
-    if interrupted:
-        print("interrupted: best gains so far written; continue with --resume")
-        return 130
-    return 0
+    print(f"tuned {', '.join(results) or 'nothing'} in {seconds:.1f} s; wrote {path}/")
+    if status != RESULTS.successful:
+        print(message(status))
+    if status == RESULTS.interrupted:
+        print("continue with --resume")
 
 
 def _check_ensemble_split(ensemble: int, heldout: int) -> None:
@@ -640,7 +698,8 @@ def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
             )
     lines = [
         "RMSE (5.7) in mm. Simulation: nominal plant, exact controllers, 20 s runs of the "
-        "reconstructed trajectories (NOTES.md). Experiment: thesis Table 5.4 (test bed). "
+        'reconstructed trajectories (docs/thesis_reading.md, "Trajectories"). '
+        "Experiment: thesis Table 5.4 (test bed). "
         "Chatter: RMS of the per-sample change of u, mV (valve wear).",
         "",
         "| controller | trajectory | thesis gains (sim) | tuned per trajectory (sim) | ratio | "

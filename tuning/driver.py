@@ -1,0 +1,130 @@
+"""The one loop that runs a tuner's phases (:mod:`tuning.phases`) over one state.
+
+The driver alone owns what is not the search itself: the counts (each phase's ``count``), the
+optional wall-clock cap (a deadline per phase, off by default), progress (``callback(record)``
+after every step), checkpoints (``on_state(state)`` after every step and at the end),
+the collective stop of a ``jax.distributed`` run (:func:`tuning.collective.stop_together`,
+process 0's clock decides) and ``KeyboardInterrupt`` (the state so far is kept, and the run
+says :data:`pneujax.status.RESULTS.interrupted`).
+
+:class:`TuneState` is all of a run: the index of the running phase, one state per phase (a
+phase not yet started holds its zero template) and the history of records. It is data only
+(:mod:`tuning.checkpoint`), and a run resumed from it continues bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from pneujax.status import RESULTS
+
+from .collective import stop_together
+
+
+@dataclasses.dataclass
+class TuneState:
+    """Resumable state of a run.
+
+    Attributes:
+        phase: Index of the running phase (``len(phases)``: all done).
+        states: One state per phase (NamedTuples of arrays); phases after ``phase`` hold their
+            :meth:`template`.
+        history: One JSON-able record per step, every phase (``step``: 1, 2, … over the run;
+            ``phase``, ``phase_step`` of ``phase_steps``; ``seconds`` since the call).
+    """
+
+    phase: int
+    states: tuple
+    history: list
+
+    def arrays(self) -> dict:
+        """The array part (for :mod:`tuning.checkpoint`)."""
+        return {"phase": np.asarray(self.phase, np.int64), "states": tuple(self.states)}
+
+
+def initial_state(phases: Sequence) -> TuneState:
+    """Phase 0 initialised from the thesis' gains, the others their templates."""
+    states = [phases[0].init(None)] + [ph.template() for ph in phases[1:]]
+    return TuneState(0, tuple(states), [])
+
+
+def template_state(phases: Sequence) -> TuneState:
+    """A zero state of the structure, shapes and dtypes of a run of ``phases``."""
+    return TuneState(0, tuple(ph.template() for ph in phases), [])
+
+
+def run_phases(
+    phases: Sequence,
+    state: TuneState,
+    *,
+    deadlines: Sequence | None = None,
+    callback: Callable | None = None,
+    on_state: Callable | None = None,
+    t_call: float | None = None,
+) -> tuple[TuneState, RESULTS]:
+    """Run ``phases`` from ``state`` to the end of the last one.
+
+    Args:
+        phases: The phases (:mod:`tuning.phases`).
+        state: Where to start (:func:`initial_state`, or a resumed state).
+        deadlines: Per phase, a ``time.perf_counter()`` value by which its last step should end
+            (None: no clock). No step starts that would end after it at the pace of the phase's
+            last step; the next phase then starts from the best so far.
+        callback: ``callback(record)`` after every step (progress).
+        on_state: ``on_state(state)`` after every step and once at the end (checkpoints).
+        t_call: Time origin of the records' ``seconds``.
+
+    Returns:
+        ``(state, status)``: ``successful``, ``time_budget`` (a deadline cut a phase short) or
+        ``interrupted`` (``KeyboardInterrupt``; the state is the last complete step's).
+    """
+    t_call = time.perf_counter() if t_call is None else t_call
+    deadlines = list(deadlines or [None] * len(phases))
+    status = RESULTS.successful
+    try:
+        while state.phase < len(phases):
+            i = state.phase
+            ph, s = phases[i], state.states[i]
+            t_step = 0.0  # the last step's duration (the first one may include compilation)
+            while ph.done(s) < ph.count:
+                end = deadlines[i]
+                if end is not None and stop_together(time.perf_counter() + t_step >= end):
+                    status = RESULTS.time_budget
+                    break
+                t0 = time.perf_counter()
+                s, rec = ph.step(s)
+                rec = {
+                    "step": len(state.history) + 1,
+                    **rec,
+                    "phase": ph.name,
+                    "phase_step": ph.done(s),
+                    "phase_steps": ph.count,
+                    "seconds": time.perf_counter() - t_call,
+                }
+                state = _with(state, i, s, state.history + [rec])
+                if callback is not None:
+                    callback(rec)
+                if on_state is not None:
+                    on_state(state)
+                t_step = time.perf_counter() - t0
+            s = ph.finish(s)
+            nxt = list(state.states)
+            nxt[i] = s
+            if i + 1 < len(phases):
+                nxt[i + 1] = phases[i + 1].init(ph.best(s))
+            state = TuneState(i + 1, tuple(nxt), state.history)
+    except KeyboardInterrupt:
+        status = RESULTS.interrupted
+    if on_state is not None:
+        on_state(state)
+    return state, status
+
+
+def _with(state: TuneState, i: int, s, history: list) -> TuneState:
+    states = list(state.states)
+    states[i] = s
+    return TuneState(state.phase, tuple(states), history)

@@ -8,6 +8,7 @@ import json
 import pickle
 import zipfile
 
+import jax
 import numpy as np
 import pytest
 
@@ -18,31 +19,37 @@ from tuning.checkpoint import CheckpointError, load_state, save_state
 KEY = {"controller": "pid", "trajectories": ["yd1", "yd3"], "mode": "both", "seed": 0}
 
 
-def _state():
-    cfg = TuneConfig(n_starts=2)
+def _state(method="gradient"):
+    cfg = TuneConfig(n_starts=2, method=method, cma_generations=3, explore_samples=7)
     s = state_template("pid", ["yd1", "yd3"], "both", cfg)
     rng = np.random.default_rng(0)
-    shape = s.carry.theta.shape
-    adam = s.carry.opt_state.inner[0]
-    inner = (adam._replace(mu=rng.normal(size=shape)), *s.carry.opt_state.inner[1:])
-    opt = s.carry.opt_state._replace(inner=inner)
-    s.carry = s.carry._replace(theta=rng.normal(size=shape), opt_state=opt)
-    s.best_loss = np.array([0.5, np.inf, 0.25, 1.0, 2.0, 3.0])
-    s.step, s.history = 4, [{"step": 4, "best": [0.5, float("inf")]}]
+    grad = s.states[-1]
+    shape = grad.carry.theta.shape
+    adam = grad.carry.opt_state.inner[0]
+    inner = (adam._replace(mu=rng.normal(size=shape)), *grad.carry.opt_state.inner[1:])
+    carry = grad.carry._replace(
+        theta=rng.normal(size=shape),
+        opt_state=grad.carry.opt_state._replace(inner=inner),
+        best_loss=np.array([0.5, np.inf, 0.25, 1.0, 2.0, 3.0]),
+    )
+    states = (*s.states[:-1], grad._replace(done=np.asarray(4, np.int64), carry=carry))
+    s = type(s)(phase=len(states) - 1, states=states, history=[{"step": 4, "best": [0.5, 1e300]}])
     return s, state_template("pid", ["yd1", "yd3"], "both", cfg)
 
 
 def test_round_trip_is_exact(tmp_path):
-    s, template = _state()
-    path = tmp_path / "pid.npz"
-    save_state(path, s, KEY)
-    back = load_state(path, KEY, template)
-    assert back.step == 4 and back.history == s.history
-    np.testing.assert_array_equal(back.carry.theta, s.carry.theta)
-    np.testing.assert_array_equal(back.best_loss, s.best_loss)
-    back_adam, adam = back.carry.opt_state.inner[0], s.carry.opt_state.inner[0]
-    np.testing.assert_array_equal(back_adam.mu, adam.mu)
-    assert back_adam.count.dtype == adam.count.dtype
+    for method in ("gradient", "hybrid"):  # one phase; explore, CMA-ES and gradient
+        s, template = _state(method)
+        path = tmp_path / f"{method}.npz"
+        save_state(path, s, KEY)
+        back = load_state(path, KEY, template)
+        assert back.phase == s.phase and back.history == s.history
+        for a, b in zip(
+            jax.tree_util.tree_leaves(back.states), jax.tree_util.tree_leaves(s.states), strict=True
+        ):
+            np.testing.assert_array_equal(a, b)
+            assert np.asarray(a).dtype == np.asarray(b).dtype
+        assert len(back.states) == (3 if method == "hybrid" else 1)
 
 
 def _one_line_error(path, key=KEY, template=None):
@@ -81,7 +88,16 @@ def test_truncated_foreign_and_pickled_files_are_refused(tmp_path):
     assert not marker.exists()
 
 
+def _float_array(src) -> str:
+    """Member name of the first float array with at least one axis (the one the tests edit)."""
+    with zipfile.ZipFile(src) as z:
+        meta = json.loads(bytes(np.load(io.BytesIO(z.read("__meta__.npy")))).decode())
+    k = next(i for i, a in enumerate(meta["arrays"]) if a["dtype"] == "<f8" and a["shape"])
+    return f"a{k}.npy"
+
+
 def _rewrite(src, dst, edit_meta=None, edit_array=None):
+    target = _float_array(src)
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
         for item in zin.namelist():
             raw = zin.read(item)
@@ -91,7 +107,7 @@ def _rewrite(src, dst, edit_meta=None, edit_array=None):
                 buf = io.BytesIO()
                 np.save(buf, np.frombuffer(json.dumps(meta).encode(), np.uint8))
                 raw = buf.getvalue()
-            if item == "a0.npy" and edit_array is not None:
+            if item == target and edit_array is not None:
                 buf = io.BytesIO()
                 np.save(buf, edit_array(np.load(io.BytesIO(raw))))
                 raw = buf.getvalue()
@@ -105,7 +121,7 @@ def _rewrite(src, dst, edit_meta=None, edit_array=None):
         (lambda m: m["key"].update(seed=1), None, "different run"),
         (lambda m: m.update(key_sha256="0" * 64), None, "different run"),
         (lambda m: m.update(format="other"), None, "not a pneujax checkpoint"),
-        (lambda m: m["arrays"][0].update(shape=[1, 1]), None, "other arrays"),
+        (lambda m: m["arrays"][0].update(shape=[1, 1, 1]), None, "other arrays"),
         (None, lambda a: a + 1.0, "checksum"),
         (None, lambda a: a[:1], "shapes or dtypes"),
         (lambda m: m.update(extra=[1]), None, "state record"),
@@ -132,4 +148,4 @@ def test_key_with_tuples_matches_after_the_json_round_trip(tmp_path):
     s, template = _state()
     key = {**KEY, "uncertainty": [("M", (0.9, 1.1))]}
     save_state(tmp_path / "k.npz", s, key)
-    assert load_state(tmp_path / "k.npz", key, template).step == 4
+    assert load_state(tmp_path / "k.npz", key, template).states[-1].done == 4

@@ -191,12 +191,34 @@ def test_compile_cache_goes_to_the_user_cache_folder_and_can_be_turned_off(tmp_p
         jax.config.update("jax_compilation_cache_dir", before)
 
 
-def test_resume_with_a_population_method_is_refused(tmp_path, capsys):
-    out = tmp_path / "X"
-    args = [*SMALL, "--method", "cmaes", "--resume", "--out", str(out)]
-    assert main(["autotune", *args]) == 2
-    assert "--resume continues a gradient run" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == []
+def test_ctrl_c_in_the_default_method_keeps_every_controller_and_resumes_bit_for_bit(
+    tmp_path, capsys, monkeypatch
+):
+    # The default method (the presets' hybrid: SMC random starts, CMA-ES, gradient) on a tiny
+    # nominal problem; Ctrl-C in the SMC's CMA-ES phase, after the PID finished.
+    import pneujax.cli.autotune as cli_autotune
+
+    small = ["--controllers", "pid,smc", "--trajectories", "yd3", "--steps", "2", "--duration",
+             "0.3", "--nominal", "--no-plots"]  # fmt: skip
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert main(["autotune", *small, "--out", str(whole)]) == 0
+    real = cli_autotune.progress
+
+    def interrupt(line):
+        real(line)
+        if line.startswith("[smc] CMA-ES generation 3/"):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_autotune, "progress", interrupt)
+    assert main(["autotune", *small, "--out", str(cut)]) == 130
+    monkeypatch.setattr(cli_autotune, "progress", real)
+    assert "interrupted by the user" in capsys.readouterr().out
+    doc = json.loads((cut / "gains.json").read_text())
+    assert {"pid", "smc"} <= set(json.dumps(doc).replace('"', " ").split())  # both written
+    hist = json.loads((cut / "history_smc.json").read_text())
+    assert hist["status"] == "interrupted" and hist["history"][-1]["phase"] == "cmaes"
+    assert main(["autotune", *small, "--resume", "--out", str(cut)]) == 0
+    assert (cut / "gains.json").read_bytes() == (whole / "gains.json").read_bytes()
 
 
 def test_trajectory_file_and_plant_file(tmp_path, capsys):

@@ -140,7 +140,8 @@ theta = np.vstack([p.thesis_theta(), p.thesis_theta() + 0.2])
 sharded = p.value_and_grad(theta, 0.3)  # smoothed: no saturation, a non-zero gradient
 assert all(x.is_fully_replicated for x in sharded)
 whole = jax.tree.map(lambda x: jax.numpy.asarray(np.asarray(x)), ens.params)  # uncommitted
-single = p.value_and_grad(theta, 0.3, (*p.data[:2], whole))  # the same plants on one device
+# the same plants on one device:
+single = p.value_and_grad(theta, 0.3, (*p.data[:2], whole, *p.data[3:]))
 print(json.dumps([[np.asarray(x).tolist() for x in r] for r in (sharded, single)]))
 """
 

@@ -1,5 +1,7 @@
-"""The tuner: gradients vs central differences, recovery of a known optimum, no recompilation,
-NaN safety, box projection, determinism and resume. Short horizons keep it fast."""
+"""The tuner: gradients vs central differences, recovery of a known optimum, compile once, NaN
+safety, box projection, determinism, the preset default, and resume in every phase. Short
+horizons keep it fast; the autotune calls share one problem shape (TRAJS, 0.3 s, 2 starts) so
+that they share compiled programs."""
 
 from __future__ import annotations
 
@@ -11,10 +13,12 @@ import pytest
 
 import pneujax
 from pneujax import simulate, thesis_gains
+from pneujax.status import RESULTS
 from tuning import TuneConfig, autotune, make_space
-from tuning.autotune import best_summary, init_carry, make_optimizer, make_update, state_template
+from tuning.autotune import best_summary, state_template
 from tuning.checkpoint import load_state, save_state
-from tuning.objective import Problem, make_layout
+from tuning.objective import Problem, compiled_programs, make_layout
+from tuning.phases import Explore, init_carry, make_optimizer, update_fn
 from tuning.rollback import rollback_nonfinite
 
 TRAJS = ("yd1", "yd3")
@@ -95,6 +99,7 @@ def test_recovers_the_optimum_of_a_one_gain_problem_found_by_grid_search():
         "pid",
         ["yd3"],
         mode="per_trajectory",
+        config=TuneConfig(),
         fields=["kp"],
         steps=40,
         learning_rate=0.1,
@@ -109,44 +114,43 @@ def test_recovers_the_optimum_of_a_one_gain_problem_found_by_grid_search():
     assert res.rmse_per_trajectory["yd3"] <= grid[i] * 1.01
 
 
+def _box(p):
+    return (p.space.log_lo, p.space.log_hi)
+
+
 def test_jitted_update_does_not_recompile(pid_problem):
-    tx = make_optimizer(TuneConfig(learning_rate=0.05))
-    update = make_update(pid_problem, tx)
+    tx = make_optimizer(0.05)
+    update = update_fn(pid_problem.spec, 0.05)
+    assert update_fn(pid_problem.spec, 0.05) is update  # cached on the static spec
     theta = jnp.asarray(np.vstack([pid_problem.thesis_theta(), pid_problem.thesis_theta().mean(0)]))
-    carry, _ = update(init_carry(tx, theta), jnp.asarray(0.1))
+    carry, _ = update(init_carry(tx, theta), jnp.asarray(0.1), pid_problem.data, _box(pid_problem))
     n = update._cache_size()
-    carry, info = update(carry, jnp.asarray(0.0))  # new smoothing
+    carry, info = update(carry, jnp.asarray(0.0), pid_problem.data, _box(pid_problem))
     jax.block_until_ready(carry)
     assert update._cache_size() == n == 1
 
 
 def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     p = pid_problem
-    theta = jnp.asarray(np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)]))
+    theta = np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)])
     good_theta = theta - 0.05
-    real = p.value_and_grad
-
-    def poisoned(th, s, data=None):  # member 1's loss and gradient become NaN
-        loss, g, r = real(th, s, data)
-        return loss.at[1].set(jnp.nan), g.at[1].set(jnp.nan), r
-
-    p_nan = object.__new__(Problem)
-    p_nan.__dict__.update(p.__dict__)
-    p_nan.value_and_grad = poisoned
-    tx = make_optimizer(TuneConfig(learning_rate=0.1))
-    update = make_update(p_nan, tx)
-    carry = init_carry(tx, theta)
-    carry = carry._replace(opt_state=carry.opt_state._replace(good_params=good_theta))
-    new, info = update(carry, jnp.asarray(0.0))
+    theta[1] = np.nan  # member 1's gains, loss and gradient are NaN
+    tx = make_optimizer(0.1)
+    carry = init_carry(tx, jnp.asarray(good_theta))._replace(theta=jnp.asarray(theta))
+    carry = carry._replace(opt_state=carry.opt_state._replace(good_params=jnp.asarray(good_theta)))
+    new, info = update_fn(p.spec, 0.1)(carry, jnp.asarray(0.0), p.data, _box(p))
     ok, theta_new = np.asarray(info["ok"]), np.asarray(new.theta)
     assert ok.tolist() == [True, False, True]
     # The bad member goes back to its last finite point, with half the step; no NaN anywhere.
-    np.testing.assert_allclose(theta_new[1], np.asarray(good_theta)[1], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(theta_new[1], good_theta[1], rtol=0, atol=1e-14)
     assert np.asarray(new.opt_state.scale).tolist() == [1.0, 0.5, 1.0]
-    assert np.all(np.isfinite(theta_new))
+    assert np.asarray(new.nan_count).tolist() == [0, 1, 0]
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(new))
-    # The good members moved.
-    assert not np.allclose(theta_new[0], np.asarray(theta)[0])
+    # The good members moved, and their exact (smoothing 0) losses became their best.
+    assert not np.allclose(theta_new[0], theta[0])
+    np.testing.assert_array_equal(
+        np.asarray(new.best_loss)[[0, 2]], np.asarray(info["loss"])[[0, 2]]
+    )
 
 
 def test_rollback_is_per_member_unlike_optax_apply_if_finite():
@@ -193,19 +197,20 @@ def test_autotune_survives_unstable_starts_and_stays_in_the_box():
 
 def test_same_seed_same_result_and_resume_equals_uninterrupted(tmp_path):
     kw = dict(mode="both", steps=6, n_starts=2, duration=0.3, eval_every=2, seed=7)
-    a = autotune("pid", TRAJS, **kw)
+    cfg = TuneConfig(**{k: v for k, v in kw.items() if k != "mode"})
+    a = autotune("pid", TRAJS, config=cfg)
     key = {"test": "resume"}
     path = tmp_path / "pid.npz"
 
     def keep(s):  # the state after 4 of 6 steps, through the data-only checkpoint file
-        if s.step == 4:
+        if len(s.history) == 4:
             save_state(path, s, key)
 
-    b = autotune("pid", TRAJS, **kw, on_state=keep)
+    b = autotune("pid", TRAJS, config=cfg, on_state=keep)
     assert a.per_trajectory == b.per_trajectory and a.shared == b.shared
-    template = state_template("pid", TRAJS, "both", TuneConfig(n_starts=2))
-    resumed = autotune("pid", TRAJS, **kw, resume=load_state(path, key, template))
-    assert resumed.steps_done == 6
+    template = state_template("pid", TRAJS, "both", cfg)
+    resumed = autotune("pid", TRAJS, config=cfg, resume=load_state(path, key, template))
+    assert resumed.steps_done == 6 and resumed.status == RESULTS.successful
     assert resumed.per_trajectory == a.per_trajectory and resumed.shared == a.shared
 
 
@@ -257,9 +262,10 @@ def test_chatter_metric_matches_the_simulated_command_and_enters_the_loss():
 
 
 def test_cmaes_and_hybrid_methods_and_time_budget():
-    kw = dict(mode="both", steps=2, n_starts=2, duration=0.3, seed=3, cma_generations=3)
+    kw = dict(mode="both", config=TuneConfig(), steps=2, n_starts=2, duration=0.3, seed=3)
+    kw["cma_generations"] = 3
     c = autotune("pid", TRAJS, method="cmaes", **kw)
-    assert c.steps_done == 3 and len(c.history) == 3
+    assert c.steps_done == 3 and len(c.history) == 3 and c.status == RESULTS.successful
     h = autotune("pid", TRAJS, method="hybrid", **kw)
     # Every record has one entry per member (CMA-ES records widened to the two starts), and
     # the steps are numbered through both phases: what the progress line and plots read.
@@ -274,9 +280,10 @@ def test_cmaes_and_hybrid_methods_and_time_budget():
         assert h.rmse_per_trajectory[t] <= c.rmse_per_trajectory[t] * (1 + 1e-9)
     # A budget that is already spent: no step is taken, the start's gains are returned.
     g = autotune(
-        "pid", TRAJS, mode="per_trajectory", steps=5, n_starts=1, duration=0.3, time_budget=1e-3
-    )
-    assert g.steps_done == 0
+        "pid", TRAJS, mode="per_trajectory", config=TuneConfig(), steps=5, n_starts=1,
+        duration=0.3, time_budget=1e-3,
+    )  # fmt: skip
+    assert g.steps_done == 0 and g.status == RESULTS.time_budget
     for t in TRAJS:  # the thesis' gains, through exp(log(gain)): equal to rounding
         assert g.rmse_per_trajectory[t] == pytest.approx(g.rmse_thesis[t], rel=1e-12)
     with pytest.raises(ValueError, match="method"):
@@ -287,7 +294,7 @@ def test_cmaes_and_hybrid_methods_and_time_budget():
 
 def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
     kw = dict(mode="per_trajectory", steps=2, n_starts=1, seed=1, duration=0.6)
-    res = autotune("pid", ("yd3",), tune_duration=0.3, **kw)
+    res = autotune("pid", ("yd3",), config=TuneConfig(), tune_duration=0.3, **kw)
     # Reported numbers are over the whole 0.6 s run, computed here independently by simulate.
     for gains, reported in (
         (res.per_trajectory["yd3"], res.rmse_per_trajectory["yd3"]),
@@ -300,17 +307,92 @@ def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
 
 
 def test_random_starts_keep_the_best_point_of_each_member_and_its_true_loss():
-    from tuning.cmaes import random_starts
-
     space = make_space("pid", TRAJS, band=10.0)
     pop = Problem(space, TRAJS, make_layout(2, 3, 3), duration=DUR, substeps=1)
     one = Problem(space, TRAJS, make_layout(2, 1, 1), duration=DUR, substeps=1)
     center = np.vstack([one.thesis_theta(), one.thesis_theta().mean(0)])
-    theta, loss, batches = random_starts(pop, center, 3, 7, seed=4)
-    assert batches == 3  # ceil(7 / 3) batches of the population size
+    phase = Explore(pop, 7, seed=4, n_members=3)
+    assert phase.count == 3  # ceil(7 / 3) batches of the population size
+    s = phase.init(None)
+    np.testing.assert_array_equal(s.best_theta, center)  # the thesis' gains are the start
+    for _ in range(phase.count):
+        s, rec = phase.step(s)
+    theta, loss = phase.best(s)
+    assert int(s.done) == 3 and rec["best"] == loss.tolist()
     assert np.all((theta >= space.log_lo) & (theta <= space.log_hi))
     start = np.asarray(one.exact_loss(center))
     assert np.all(loss <= start)  # the centre is one of the points
     # The kept loss is the true loss of the kept point, evaluated independently.
     np.testing.assert_allclose(np.asarray(one.exact_loss(theta)), loss, rtol=1e-9)
     assert np.any(loss < start)  # 3-7 random points in a 10x box beat the thesis somewhere
+
+
+# The resume tests: one short hybrid run with every phase (2 explore batches, 3 CMA-ES
+# generations, 3 gradient steps: records 1-2, 3-5, 6-8).
+HYBRID = TuneConfig(
+    method="hybrid", n_starts=2, steps=3, cma_generations=3, explore_samples=14, duration=0.3,
+    eval_every=2, seed=5,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def hybrid_run():
+    return autotune("pid", TRAJS, config=HYBRID)
+
+
+def test_a_second_identical_call_compiles_nothing(hybrid_run):
+    n = compiled_programs()
+    again = autotune("pid", TRAJS, config=HYBRID)
+    assert compiled_programs() == n
+    # ... and gives the same gains, history and status, bit for bit.
+    assert again.per_trajectory == hybrid_run.per_trajectory and again.shared == hybrid_run.shared
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in again.history]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in hybrid_run.history]
+    # Progress counts within each phase, never past the phase's own count.
+    assert [(r["phase"], r["phase_step"], r["phase_steps"]) for r in again.history] == [
+        *[("explore", i, 2) for i in (1, 2)],
+        *[("cmaes", i, 3) for i in (1, 2, 3)],
+        *[("gradient", i, 3) for i in (1, 2, 3)],
+    ]
+    assert 0 < again.wall_s and again.status == RESULTS.successful
+
+
+@pytest.mark.parametrize("stop_at", [1, 4, 7])  # in the explore, CMA-ES and gradient phases
+def test_interrupt_in_any_phase_then_resume_gives_the_uninterrupted_gains(
+    tmp_path, hybrid_run, stop_at
+):
+    key, path = {"test": stop_at}, tmp_path / "ckpt.npz"
+
+    def ctrl_c(rec):
+        if rec["step"] == stop_at:
+            raise KeyboardInterrupt
+
+    cut = autotune(
+        "pid", TRAJS, config=HYBRID, callback=ctrl_c, on_state=lambda s: save_state(path, s, key)
+    )
+    assert cut.status == RESULTS.interrupted and cut.steps_done == stop_at
+    for t in TRAJS:  # the best so far is kept, never worse than the thesis' gains
+        assert cut.rmse_per_trajectory[t] <= cut.rmse_thesis[t]
+    state = load_state(path, key, state_template("pid", TRAJS, "both", HYBRID))
+    done = autotune("pid", TRAJS, config=HYBRID, resume=state)
+    assert done.status == RESULTS.successful and done.steps_done == hybrid_run.steps_done
+    assert done.per_trajectory == hybrid_run.per_trajectory and done.shared == hybrid_run.shared
+    assert done.rmse_per_trajectory == hybrid_run.rmse_per_trajectory
+    assert [r["best"] for r in done.history] == [r["best"] for r in hybrid_run.history]
+
+
+def test_the_library_default_is_the_preset(monkeypatch):
+    import tuning.presets
+
+    asked = []
+    real = tuning.presets.preset
+
+    def spy(controller, robust=True):
+        asked.append(controller)
+        return real(controller, robust)
+
+    monkeypatch.setattr(tuning.presets, "preset", spy)
+    with pytest.raises(ValueError, match="steps"):  # the preset, then the bad override
+        autotune("smc", TRAJS, steps=0)
+    assert asked == ["smc"]
+    assert tuning.presets.preset("smc").method == "hybrid" != TuneConfig().method

@@ -266,9 +266,15 @@ class GradState(NamedTuple):
 
 
 def make_optimizer(learning_rate: float) -> optax.GradientTransformationExtraArgs:
-    """Adam on log-gains at ``learning_rate``, wrapped in the per-member NaN rollback
-    (:func:`tuning.rollback.rollback_nonfinite`, half step per rollback)."""
-    return rollback_nonfinite(optax.adam(learning_rate), shrink=0.5)
+    """Adam on log-gains at ``learning_rate`` (:func:`inner_optimizer`), wrapped in the
+    per-member NaN rollback (:func:`tuning.rollback.rollback_nonfinite`, half step per
+    rollback)."""
+    return rollback_nonfinite(inner_optimizer(learning_rate), shrink=0.5)
+
+
+def inner_optimizer(learning_rate: float) -> optax.GradientTransformation:
+    """The optimiser the rollback wraps: ``optax.adam(learning_rate)``."""
+    return optax.adam(learning_rate)
 
 
 def init_carry(tx, theta0, loss0=None) -> TuneCarry:
@@ -375,7 +381,7 @@ class Gradient:
         if k == self.reseed_step:
             moves = reseed(p, np.asarray(carry.best_theta), np.asarray(carry.best_loss))
             if moves:
-                carry = _restart(self.tx, moves, carry)
+                carry = _restart(inner_optimizer(cfg.learning_rate), moves, carry)
                 restarts = [[m, c] for m, c, _ in moves]
         if k == 0 or (eps > 0 and (k + 1) % cfg.eval_every == 0):
             carry = improve_fn(p.spec)(carry, p.data)
@@ -422,13 +428,13 @@ def reseed(problem: Problem, best_theta: np.ndarray, best_loss: np.ndarray) -> l
     return moves
 
 
-def _restart(tx, moves, carry: TuneCarry) -> TuneCarry:
+def _restart(inner, moves, carry: TuneCarry) -> TuneCarry:
     """Restart members from candidates: new gains, fresh optimiser rows, full step size."""
     members = np.array([m for m, _, _ in moves])
     rows = carry.best_theta[np.array([c for _, c, _ in moves])]
     theta = carry.theta.at[members].set(rows)
     mask = jnp.zeros(theta.shape[0], bool).at[members].set(True)
-    opt_state = reset_members(tx, carry.opt_state, mask, theta)
+    opt_state = reset_members(inner, carry.opt_state, mask, theta)
     best_theta = carry.best_theta.at[members].set(rows)
     best_loss = carry.best_loss.at[members].set(jnp.asarray([loss for _, _, loss in moves]))
     return carry._replace(

@@ -39,17 +39,32 @@ class RollbackState(NamedTuple):
     scale: jax.Array
 
 
-def select_rows(mask, new, old, *, shared_from_new: bool):
-    """Member-wise choice between two pytrees (leading axis = members): ``new`` where ``mask``
-    is true, else ``old``. Leaves without a member axis (Adam's step count) come from ``new`` if
+def member_axes(inner: optax.GradientTransformation, params) -> optax.OptState:
+    """Which leaves of ``inner``'s state have a member axis (a pytree of bools of the state's
+    structure): the leaves whose leading dimension follows the number of members, found by
+    initialising the state abstractly (``jax.eval_shape``) for ``M`` and ``M + 1`` members. No
+    leaf is guessed from its shape (a scalar step count stays shared even if ``M`` is 1)."""
+    shape = jnp.shape(params)
+    one = jax.eval_shape(inner.init, jax.ShapeDtypeStruct(shape, jnp.result_type(params)))
+    more = (shape[0] + 1, *shape[1:])
+    two = jax.eval_shape(inner.init, jax.ShapeDtypeStruct(more, jnp.result_type(params)))
+    return jax.tree_util.tree_map(
+        lambda a, b: len(a.shape) > 0 and a.shape[0] != b.shape[0], one, two
+    )
+
+
+def select_rows(mask, new, old, axes, *, shared_from_new: bool):
+    """Member-wise choice between two pytrees: ``new`` where ``mask`` ``(M,)`` is true, else
+    ``old``, on the leaves ``axes`` marks as having a leading member axis
+    (:func:`member_axes`). The other leaves (Adam's step count) come from ``new`` if
     ``shared_from_new``, else from ``old``."""
 
-    def one(n, o):
-        if hasattr(n, "ndim") and n.ndim >= 1 and n.shape[0] == mask.shape[0]:
+    def one(has_axis, n, o):
+        if has_axis:
             return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
         return n if shared_from_new else o
 
-    return jax.tree_util.tree_map(one, new, old)
+    return jax.tree_util.tree_map(one, axes, new, old)
 
 
 def member_finite(grads, value=None):
@@ -84,14 +99,15 @@ def rollback_nonfinite(
     def update(grads, state, params=None, *, value=None, **extra):
         del extra
         ok = member_finite(grads, value)
+        axes = member_axes(inner, params)
         at = jnp.where(ok[:, None], params, state.good_params)
-        inner_state = select_rows(ok, state.inner, state.good_inner, shared_from_new=True)
+        inner_state = select_rows(ok, state.inner, state.good_inner, axes, shared_from_new=True)
         scale = jnp.where(ok, state.scale, shrink * state.scale)
         safe = jnp.where(ok[:, None], grads, 0.0)
         # optax mixes a float decay with its int32 step count; allow that under strict promotion.
         with jax.numpy_dtype_promotion("standard"):
             step, new_inner = inner.update(safe, inner_state, at)
-        new_inner = select_rows(ok, new_inner, inner_state, shared_from_new=True)
+        new_inner = select_rows(ok, new_inner, inner_state, axes, shared_from_new=True)
         step = jnp.where(ok[:, None], scale[:, None] * step, 0.0)
         updates = (at - params) + step
         return updates, RollbackState(new_inner, inner_state, at, scale)
@@ -100,14 +116,15 @@ def rollback_nonfinite(
 
 
 def reset_members(
-    tx: optax.GradientTransformation, state: RollbackState, mask, params
+    inner: optax.GradientTransformation, state: RollbackState, mask, params
 ) -> RollbackState:
     """Restart the members where ``mask`` is true at ``params`` (``(M, P)``, the new rows):
-    fresh optimiser rows, ``params`` as their last good point, step-size scale 1."""
-    fresh = tx.init(params)
+    fresh rows of ``inner``'s state (the optimiser :func:`rollback_nonfinite` wraps), ``params``
+    as their last good point, step-size scale 1."""
+    fresh, axes = inner.init(params), member_axes(inner, params)
     return RollbackState(
-        inner=select_rows(mask, fresh.inner, state.inner, shared_from_new=False),
-        good_inner=select_rows(mask, fresh.good_inner, state.good_inner, shared_from_new=False),
+        inner=select_rows(mask, fresh, state.inner, axes, shared_from_new=False),
+        good_inner=select_rows(mask, fresh, state.good_inner, axes, shared_from_new=False),
         good_params=jnp.where(mask[:, None], params, state.good_params),
         scale=jnp.where(mask, 1.0, state.scale),
     )

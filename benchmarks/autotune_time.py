@@ -30,7 +30,7 @@ def main(argv=None) -> None:
     for c in ("pid", "smc", "npid"):
         h = json.loads((Path(args.out) / f"history_{c}.json").read_text())
         print(
-            f"{c:<5} optimisation {h['seconds']:6.1f} s  ({h['steps_done']} steps, "
+            f"{c:<5} optimisation {h['wall_s']:6.1f} s  ({h['steps_done']} steps, "
             f"{h['nan_events']} rejected)"
         )
     print(

@@ -1,34 +1,41 @@
-"""Best loss against wall time: gradient, CMA-ES, hybrid, random search and the default tuner.
+"""Best loss against wall time: the default tuner, CMA-ES and random search at equal time.
 
-Issue 11's equal-time comparison. For each controller, objective (nominal plant, and the robust
-ensemble of :mod:`tuning.robust`) and seed, every method gets the same wall-clock budget
-(``--budget`` seconds per controller, after one warm-up call of each method that fills JAX's
-compilation cache, turned on here in a temporary folder), per-trajectory mode, the same box and
-the same normalised loss (preset chatter weights included). The score is the exact loss of
-the best gains found (mean over trajectories of RMSE/RMSE_thesis + penalty; 1 = the thesis'
-gains), recorded against wall time from the method's call.
+Issue 16's done-when measurement. For each controller and objective (nominal plant, and the
+robust ensemble of :mod:`tuning.robust`), every method gets the same wall-clock budget
+(``--budget`` seconds per call), per-trajectory mode, the same box and the same normalised loss:
 
-Random search draws log-uniform points in the box in batches of 8 per trajectory, all evaluated
-in one vmapped exact call (:meth:`tuning.objective.Problem.exact_loss`). Caveat: its loss is at
-the tuning's integrator substeps (1), the tuners' final losses at their report substeps (2);
-the two differ by a few per cent at most on the thesis' runs, not by the factors compared here.
-Another caveat for short budgets: a tuner's budget includes its tracing and the reads of the
-compilation cache, so a 3 s budget measures start-up more than search.
+* ``default``: ``tuning.autotune(c, trajectories, time_budget=B)`` with the controller's preset
+  (its counts are caps; the budget may end it first);
+* ``cmaes``: a batched pycma CMA-ES from the thesis' gains (no random starts, no gradient),
+  generations unbounded, stopped by the budget;
+* ``random``: log-uniform points in the box in batches of 8 per trajectory, one vmapped exact
+  call per batch (:meth:`tuning.objective.Problem.exact_loss`), until the budget.
 
-Prints a table (median and min–max over seeds of the final loss, and the ratio of each method's
-median to CMA-ES's) and writes ``tuner_comparison.png`` (median best loss against time) and
-``tuner_comparison.csv`` into ``--out``.
+No persistent compilation cache: each method is first called once with the same arguments
+(warm-up, seed 10000), so that the timed calls run on programs compiled in this process (the
+tuner compiles once per process, :mod:`tuning.objective`). The score is the exact loss of the
+best gains found (mean over trajectories of RMSE/RMSE_thesis + penalty; 1 = the thesis' gains;
+with ``--chatter-weight 0``, the default, the RMSE ratio itself). The script prints the actual
+wall seconds of every budgeted call (``TuneResult.wall_s``), a table of the median and min-max
+over seeds, and per cell the ratio of each method's median to CMA-ES's with per-controller
+geometric means (the issue's target: <= 1.0 for each controller). Caveat: random search's loss
+is at the tuning's integrator substeps (1), the tuners' final losses at their report substeps
+(2); they differ by a few per cent at most.
+
+Writes ``tuner_comparison.png`` (median best loss against time) and ``tuner_comparison.csv``
+into ``--out``.
 
 Run from the repository root: ``PYTHONPATH=. python experiments/tuner_comparison.py
 [--budget 20] [--seeds 5] [--controllers pid,smc,npid] [--duration 20] [--no-robust]``.
-A short check: ``--budget 3 --seeds 2 --duration 2 --trajectories yd1,yd3``.
+The issue's measurement: ``--budget 20 --seeds 3 --no-robust``. A short check: ``--budget 3
+--seeds 1 --duration 1 --trajectories yd1,yd3 --no-robust --controllers pid``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import tempfile
+import dataclasses
 import time
 from pathlib import Path
 
@@ -42,9 +49,8 @@ import pneujax  # noqa: E402
 pneujax.enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one CPU kernel
 
 from tuning import autotune, make_space, preset  # noqa: E402
-from tuning.objective import Problem, make_layout  # noqa: E402
+from tuning.objective import Problem, make_layout, normalised_loss  # noqa: E402
 from tuning.robust import (  # noqa: E402
-    DEFAULT_ENSEMBLE,
     HELDOUT_SEED_OFFSET,
     draw_ensemble,
     heldout_table,
@@ -54,7 +60,7 @@ from tuning.robust import (  # noqa: E402
 HELDOUT_SIZE = 32
 """Plants in the held-out ensemble of the robust comparison (fresh draws)."""
 
-METHODS = ("default", "gradient", "cmaes", "hybrid", "random")
+METHODS = ("default", "cmaes", "random")
 
 
 def _curve_from_history(res):
@@ -69,36 +75,38 @@ def _curve_from_history(res):
 
 
 def _cell_losses(res, cfg):
-    """Exact loss of the returned gains on each trajectory (the report's numbers, 2 substeps):
-    ``RMSE/RMSE_thesis + w · Δu/Δu_thesis``; with ``w = 0`` it is the RMSE ratio itself."""
-    w = cfg.chatter_weight
-    vals = []
-    for t in res.trajectories:
-        loss = res.rmse_per_trajectory[t] / res.rmse_thesis[t]
-        if w > 0:
-            loss += w * res.chatter_per_trajectory[t] / max(res.chatter_thesis[t], 1e-3)
-        vals.append(loss)
-    return np.array(vals)
-
-
-def random_search(controller, trajectories, cfg, budget, seed, ensemble, duration):
-    """Random log-uniform search in the box for ``budget`` seconds; ``(curve, cell losses)``."""
-    t0 = time.perf_counter()
-    n_per = 8
-    space = make_space(controller, trajectories, cfg.band)
-    p = Problem(
-        space,
-        trajectories,
-        make_layout(len(trajectories), n_per, 0),
-        duration=duration,
-        substeps=cfg.substeps,
-        chatter_weight=cfg.chatter_weight,
-        ensemble=ensemble,
-        risk_measure=cfg.risk,
-        alpha=cfg.cvar_alpha,
+    """Exact loss of the returned gains on each trajectory (the report's numbers, 2 substeps),
+    :func:`tuning.objective.normalised_loss`; with ``w = 0`` it is the RMSE ratio itself."""
+    return np.array(
+        [
+            float(
+                normalised_loss(
+                    res.rmse_per_trajectory[t],
+                    res.chatter_per_trajectory[t],
+                    res.rmse_thesis[t],
+                    res.chatter_thesis[t],
+                    cfg.chatter_weight,
+                )
+            )  # fmt: skip
+            for t in res.trajectories
+        ]
     )
+
+
+def random_search(controller, trajectories, cfg, budget, seed):
+    """Random log-uniform search in the box for ``budget`` seconds: ``(curve, cell losses,
+    seconds)``. The problem is the tuner's (:meth:`Problem.from_config`), over the whole run."""
+    t0 = time.perf_counter()
+    ensemble = None
+    if cfg.ensemble:
+        ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, cfg.uncertainty, nominal_plant())
+    space = make_space(controller, trajectories, cfg.band)
+    layout = make_layout(len(trajectories), 8, 0)
+    whole = dataclasses.replace(cfg, tune_duration=None)
+    params = nominal_plant() if ensemble is not None else None
+    p = Problem.from_config(space, trajectories, layout, whole, params, ensemble)
     rng = np.random.default_rng(seed)
-    best = np.full(len(trajectories), 1.0)  # the thesis' gains are the start
+    best = np.full(len(trajectories), 1.0 + cfg.chatter_weight)  # the thesis' gains: the start
     curve = []
     while time.perf_counter() - t0 < budget:
         theta = rng.uniform(space.log_lo, space.log_hi, (p.layout.n_members, len(space.fields)))
@@ -107,36 +115,22 @@ def random_search(controller, trajectories, cfg, budget, seed, ensemble, duratio
         for j in range(len(trajectories)):
             best[j] = min(best[j], loss[p.layout.per_trajectory_members(j)].min())
         curve.append((time.perf_counter() - t0, float(np.mean(best))))
-    return curve, best.copy()
+    return curve, best.copy(), time.perf_counter() - t0
 
 
 def run_one(method, controller, trajectories, budget, seed, robust, duration, chatter=None):
-    """One timed run: ``(curve, cell losses (T,), per-trajectory gains or None)``."""
-    cfg = preset(controller)
+    """One timed run: ``(curve, cell losses (T,), per-trajectory gains or None, seconds)``."""
+    cfg = preset(controller, robust=robust)
+    cfg = dataclasses.replace(cfg, seed=seed, duration=duration)
     if chatter is not None:
-        cfg.chatter_weight = chatter
-    ensemble = None
-    if robust:  # the default's ensemble (same draws for every method)
-        cfg.ensemble = cfg.ensemble or DEFAULT_ENSEMBLE
-        ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, nominal=nominal_plant())
-    else:  # the nominal thesis plant, PlantParams()
-        cfg.ensemble = 0
+        cfg = dataclasses.replace(cfg, chatter_weight=chatter)
     if method == "random":
-        curve, cells = random_search(
-            controller, trajectories, cfg, budget, seed, ensemble, duration
-        )
-        return curve, cells, None
-    kw = dict(mode="per_trajectory", config=cfg, seed=seed, time_budget=budget, duration=duration)
-    if method != "default":
-        kw["method"] = method
-    if method == "cmaes":  # plain CMA-ES from the thesis' gains, without the random starts
-        kw["explore_samples"] = 0
-    # The budget decides when each phase stops (steps and generations are only maximums; with
-    # a budget the gradient's smoothing schedule follows the clock).
-    kw["cma_generations"] = kw["steps"] = 100_000
-    kw["schedule"] = "time"  # the gradient phase anneals over its share of the budget
-    res = autotune(controller, trajectories, **kw)
-    return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory
+        curve, cells, seconds = random_search(controller, trajectories, cfg, budget, seed)
+        return curve, cells, None, seconds
+    if method == "cmaes":  # plain CMA-ES from the thesis' gains until the budget
+        cfg = dataclasses.replace(cfg, method="cmaes", explore_samples=0, cma_generations=10**6)
+    res = autotune(controller, trajectories, mode="per_trajectory", config=cfg, time_budget=budget)
+    return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory, res.wall_s
 
 
 def _geomean(x) -> float:
@@ -205,8 +199,6 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="results/tuner_comparison")
     args = ap.parse_args(argv)
     chatter = None if args.chatter_weight == "preset" else float(args.chatter_weight)
-    cache = tempfile.mkdtemp(prefix="pneujax-jax-cache-")
-    jax.config.update("jax_compilation_cache_dir", cache)
     trajs = args.trajectories.split(",")
     methods = args.methods.split(",")
     ctrls = args.controllers.split(",")
@@ -223,15 +215,16 @@ def main(argv=None) -> None:
     for c in ctrls:
         for obj in objectives:
             robust = obj == "robust"
-            for m in methods:  # warm-up: fills the compilation cache
-                run_one(m, c, trajs, min(args.budget, 2.0), 10_000, robust, args.duration, chatter)
+            for m in methods:  # warm-up: the same call, compiles this process's programs
+                run_one(m, c, trajs, args.budget, 10_000, robust, args.duration, chatter)
             for m in methods:
-                per_seed, per_seed_p90 = [], []
+                per_seed, per_seed_p90, secs = [], [], []
                 for s in range(args.seeds):
-                    curve, cell, gains = run_one(
+                    curve, cell, gains, seconds = run_one(
                         m, c, trajs, args.budget, s, robust, args.duration, chatter
                     )
                     per_seed.append(cell)
+                    secs.append(seconds)
                     curves[(c, obj, m, s)] = curve
                     if robust and gains is not None:
                         per_seed_p90.append(_heldout_p90(c, gains, trajs, args.duration))
@@ -247,12 +240,16 @@ def main(argv=None) -> None:
                         "median": float(np.median(finals)),
                         "min": float(np.min(finals)),
                         "max": float(np.max(finals)),
+                        "seconds_min": float(np.min(secs)),
+                        "seconds_max": float(np.max(secs)),
                         **{f"{t}_median": float(v) for t, v in zip(trajs, np.median(per_seed, 0))},
                     }
                 )
                 print(
                     f"{c:<5} {obj:<8} {m:<9} final loss median {rows[-1]['median']:.4f} "
-                    f"[{rows[-1]['min']:.4f}, {rows[-1]['max']:.4f}] over {args.seeds} seeds",
+                    f"[{rows[-1]['min']:.4f}, {rows[-1]['max']:.4f}] over {args.seeds} seeds; "
+                    f"budgeted calls took {', '.join(f'{x:.2f}' for x in secs)} s "
+                    f"(budget {args.budget:g} s)",
                     flush=True,
                 )
     cma = {(r["controller"], r["objective"]): r["median"] for r in rows if r["method"] == "cmaes"}

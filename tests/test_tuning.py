@@ -341,9 +341,23 @@ def hybrid_run():
 
 
 def test_a_second_identical_call_compiles_nothing(hybrid_run):
-    n = compiled_programs()
-    again = autotune("pid", TRAJS, config=HYBRID)
-    assert compiled_programs() == n
+    import logging
+
+    class Count(logging.Handler):
+        lines: list = []
+
+        def emit(self, record):
+            if "ompil" in record.getMessage():
+                self.lines.append(record.getMessage())
+
+    n, handler, log = compiled_programs(), Count(), logging.getLogger("jax")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            again = autotune("pid", TRAJS, config=HYBRID)
+    finally:
+        log.removeHandler(handler)
+    assert compiled_programs() == n and handler.lines == [], handler.lines[:3]
     # ... and gives the same gains, history and status, bit for bit.
     assert again.per_trajectory == hybrid_run.per_trajectory and again.shared == hybrid_run.shared
     strip = [{k: v for k, v in r.items() if k != "seconds"} for r in again.history]

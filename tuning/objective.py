@@ -450,7 +450,9 @@ class Problem:
         refs, y0 = stack_references(self.trajectories, dt, duration)
         n_t = len(self.trajectories)
         ones = np.ones(n_t)
-        thesis = _thesis_fn(self.spec, int(substeps))(
+        # The thesis' batch does not depend on the layout: one program for every layout.
+        no_layout = dataclasses.replace(self.spec, n_per=0, n_shared=0)
+        thesis = _thesis_fn(no_layout, int(substeps))(
             self._place((refs, y0, plants, base, ones, ones))
         )
         self.thesis_rmse, self.thesis_chatter = (np.asarray(x) for x in thesis)

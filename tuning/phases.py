@@ -282,8 +282,9 @@ def init_carry(tx, theta0, loss0=None) -> TuneCarry:
     (``loss0`` None: inf)."""
     theta0 = jnp.asarray(theta0)
     m = theta0.shape[0]
-    loss0 = jnp.full(m, jnp.inf) if loss0 is None else jnp.asarray(loss0, theta0.dtype)
-    return TuneCarry(theta0, tx.init(theta0), theta0, loss0, jnp.zeros(m, int))
+    loss0 = jnp.full(m, jnp.inf, theta0.dtype) if loss0 is None else loss0
+    loss0 = jnp.asarray(loss0, theta0.dtype)  # not weakly typed: the jitted step's own types
+    return TuneCarry(theta0, tx.init(theta0), theta0, loss0, jnp.zeros(m, jnp.asarray(0).dtype))
 
 
 @lru_cache(maxsize=64)

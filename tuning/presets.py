@@ -1,4 +1,9 @@
-"""Default tuning settings per controller (what ``pneujax autotune`` runs without options)."""
+"""Default tuning settings per controller: what ``pneujax autotune`` runs without options, and
+what :func:`tuning.autotune` runs without a ``config``.
+
+A preset stops by its counts (explore samples, CMA-ES generations, gradient steps), never by
+the clock: the same seed gives the same gains on every machine, cold or warm cache, idle or
+busy. ``time_budget`` is an option the user asks for."""
 
 from __future__ import annotations
 
@@ -11,15 +16,17 @@ from .robust import DEFAULT_ENSEMBLE
 #
 # * Robust: an ensemble of DEFAULT_ENSEMBLE (8) plants drawn around PlantParams.test_bed()
 #   (tuning.robust), CVaR_0.75 of their RMSEs (the worst two). Measured on 32 held-out plants
-#   with these settings (the robust_heldout.md of a default run, 120 s budget): tuned
-#   per-trajectory p90 RMSE 0.014-0.64x the thesis' gains' on the sines (above 0.5 only for
-#   the PID on y_d2), 0.17-0.99x on the square waves.
-# * method "hybrid": 10 CMA-ES generations, then 15 Adam steps of 0.2 in log-gain from CMA-ES's
+#   (the robust_heldout.md of a default run, then with a 120 s budget, before the counts were
+#   resized): tuned per-trajectory p90 RMSE 0.014-0.64x the thesis' gains' on the sines (above
+#   0.5 only for the PID on y_d2), 0.17-0.99x on the square waves.
+# * method "hybrid": CMA-ES generations, then Adam steps of 0.2 in log-gain from CMA-ES's
 #   best and from the thesis' gains (n_starts=2; start 0 anneals a smoothing of sign/saturation,
-#   which found SMC optima on y_d3/y_d4 100x below CMA-ES's). With a time budget CMA-ES gets
-#   hybrid_fraction of it (NPID 3/4: CMA-ES needs ~10 s of 20 s to converge there, PID and SMC
-#   ~5 s), and experiments/tuner_comparison.py compares it with CMA-ES alone at equal time.
-# * SMC only: 60 random points per member before CMA-ES (explore_samples). Measured at 20 s
+#   which found SMC optima on y_d3/y_d4 100x below CMA-ES's). With a time budget (an option)
+#   the explore and CMA-ES phases get hybrid_fraction of it (NPID 3/4: CMA-ES needs ~10 s of
+#   20 s to converge there, PID and SMC ~5 s), and experiments/tuner_comparison.py compares the
+#   preset with CMA-ES alone at equal time.
+# * SMC only: random points per member before CMA-ES (explore_samples; 60 then, 21 now, 3
+#   batches of the population of 7). Measured at 20 s
 #   (experiments/tuner_comparison.py, nominal plant, 5 seeds, loss / CMA-ES's per cell): SMC
 #   y_d3 0.97 -> 0.008 and y_d4 0.99 -> 0.023 with them; on the NPID they cost CMA-ES time
 #   (y_d3 1.004 -> 1.167) and on the PID they change nothing (geomean 1.000 -> 1.001): random
@@ -36,20 +43,30 @@ from .robust import DEFAULT_ENSEMBLE
 # 1: 0.65, with the SMC reading "notes". On the robust default (test-bed ensemble, SMC reading
 # "swapped") the tuned per-trajectory gains chatter less than the thesis' ones on every
 # trajectory: SMC 0.46-0.92x (w = 0.1), NPID 0.05-0.14x (w = 1).
+#
+# Counts (no clock: every machine gives the same gains). Sized so that the default command (all
+# three controllers, robust, held-out report, plots) takes about 3 min on a cold 2-core CPU: the
+# earlier counts (10 generations, 15 steps, SMC 60 random points = 9 batches) took 231 s of
+# tuning without a budget, plus compilation. A CMA-ES generation or a random batch costs about
+# half a gradient step (24 simulations x 8 plants through reverse mode against 84 x 8 forward;
+# timed one phase step at a time, under load, tuning/driver records), the NPID's about 1.4x
+# the PID's. Estimate: 6 generations and 4 steps (SMC: 3 random batches first) are about 1/3
+# of the old tuning work, ~75 s, leaving ~80 s for the cold compilation (6 programs per
+# controller, compiled once per process) and ~25 s for the held-out report and plots.
 _COMMON = dict(
     learning_rate=0.2,
     n_starts=2,
     band=100.0,
     substeps=1,
     method="hybrid",
-    cma_generations=10,
-    steps=15,
+    cma_generations=6,
+    steps=4,
     ensemble=DEFAULT_ENSEMBLE,
     tune_duration=10.0,
 )
 _PRESETS = {
     "pid": TuneConfig(**_COMMON),
-    "smc": TuneConfig(**_COMMON, chatter_weight=0.1, explore_samples=60),
+    "smc": TuneConfig(**_COMMON, chatter_weight=0.1, explore_samples=21),
     "npid": TuneConfig(**_COMMON, chatter_weight=1.0, hybrid_fraction=0.75),
 }
 

@@ -230,8 +230,9 @@ def test_bad_configuration_names_the_value():
 def test_chatter_metric_matches_the_simulated_command_and_enters_the_loss():
     from tuning.metrics import tracking_metrics
 
-    # The NOTES.md reading: the default ("swapped") SMC chatters chaotically, so two XLA programs
-    # (traces vs accumulator) part ways at round-off level after a few hundred samples.
+    # The "notes" SMC reading (docs/thesis_reading.md, "SMC table reading"): the default
+    # ("swapped") SMC chatters chaotically, so two XLA programs (traces vs accumulator) part
+    # ways at round-off level after a few hundred samples.
     g = thesis_gains("smc", "yd3", smc_reading="notes")
     res = simulate("smc", g, "yd3", duration=DUR, substeps=1)
     u = np.asarray(res.u)

@@ -145,7 +145,9 @@ def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     np.testing.assert_allclose(theta_new[1], good_theta[1], rtol=0, atol=1e-14)
     assert np.asarray(new.opt_state.scale).tolist() == [1.0, 0.5, 1.0]
     assert np.asarray(new.nan_count).tolist() == [0, 1, 0]
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(new))
+    finite = new._replace(best_loss=np.asarray(new.best_loss)[[0, 2]])  # member 1: no best yet
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(finite))
+    assert np.asarray(new.best_loss)[1] == np.inf
     # The good members moved, and their exact (smoothing 0) losses became their best.
     assert not np.allclose(theta_new[0], theta[0])
     np.testing.assert_array_equal(
@@ -411,3 +413,21 @@ def test_the_library_default_is_the_preset(monkeypatch):
         autotune("smc", TRAJS, steps=0)
     assert asked == ["smc"]
     assert tuning.presets.preset("smc").method == "hybrid" != TuneConfig().method
+
+
+def test_member_axes_are_found_from_the_optimiser_not_guessed_from_shapes():
+    from tuning.rollback import member_axes
+
+    # 2 members of 2 gains: a (2,)-leaf without a member axis cannot be told by its shape alone.
+    def init(params):
+        return (optax.adam(0.1).init(params), jnp.zeros(params.shape[1]))
+
+    tx = optax.GradientTransformation(init, lambda u, s, p=None: (u, s))
+    axes = member_axes(tx, jnp.zeros((2, 2)))
+    adam_axes, extra = axes
+    assert (adam_axes[0].count, adam_axes[0].mu, adam_axes[0].nu, extra) == (
+        False,
+        True,
+        True,
+        False,
+    )

@@ -196,6 +196,9 @@ def _layout(n_traj: int, n_per: int, n_shared: int) -> Layout:
     return make_layout(n_traj, n_per, n_shared)
 
 
+_REPORT_SECONDS: dict = {}
+"""Measured wall seconds of a report evaluation per (spec, substeps, shape)."""
+
 _JITTED: list = []
 """Every jitted function the cached factories below created (one per spec)."""
 
@@ -564,15 +567,18 @@ class Problem:
         return tuple(np.asarray(x) for x in fn(jnp.asarray(theta), self.report_data))
 
     def time_report(self, theta, substeps: int) -> float:
-        """Run :meth:`report_metrics` at ``substeps`` once (compiling it if needed) and return
-        the wall seconds of a second run: what a time-budgeted tuner keeps for its final
-        evaluation."""
-        fn = _report_fn(self.spec, substeps)
-        theta = jnp.asarray(theta)
-        jax.block_until_ready(fn(theta, self.report_data))
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(theta, self.report_data))
-        return time.perf_counter() - t0
+        """Wall seconds of one run of :meth:`report_metrics` at ``substeps``, compilation
+        excluded: what a time-budgeted tuner keeps for its final evaluation. Measured once
+        per process and problem shape (the first call compiles, then times a second run)."""
+        key = (self.spec, substeps, self.report_data[0].shape)
+        if key not in _REPORT_SECONDS:
+            fn = _report_fn(self.spec, substeps)
+            theta = jnp.asarray(theta)
+            jax.block_until_ready(fn(theta, self.report_data))
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(theta, self.report_data))
+            _REPORT_SECONDS[key] = time.perf_counter() - t0
+        return _REPORT_SECONDS[key]
 
     def sim_loss(self, sim_rmse, sim_du):
         """Normalised loss of each simulation ``(S,)`` (:func:`normalised_loss`)."""

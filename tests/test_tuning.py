@@ -134,25 +134,25 @@ def test_nan_loss_is_rejected_reverted_and_counted(pid_problem):
     p = pid_problem
     theta = np.vstack([p.thesis_theta(), p.thesis_theta().mean(0)])
     good_theta = theta - 0.05
-    theta[1] = np.nan  # member 1's gains, loss and gradient are NaN
-    tx = make_optimizer(0.1)
-    carry = init_carry(tx, jnp.asarray(good_theta))._replace(theta=jnp.asarray(theta))
+    # A NaN normaliser on y_d3: its per-trajectory member 1 and the shared member 2 (which sees
+    # y_d3 too) get a NaN loss and gradient; member 0 (y_d1) does not.
+    data = (*p.data[:4], np.array([p.thesis_rmse[0], np.nan]), p.data[5])
+    tx = make_optimizer(0.05)
+    carry = init_carry(tx, jnp.asarray(theta))
     carry = carry._replace(opt_state=carry.opt_state._replace(good_params=jnp.asarray(good_theta)))
-    new, info = update_fn(p.spec, 0.1)(carry, jnp.asarray(0.0), p.data, _box(p))
+    new, info = update_fn(p.spec, 0.05)(carry, jnp.asarray(0.0), data, _box(p))
     ok, theta_new = np.asarray(info["ok"]), np.asarray(new.theta)
-    assert ok.tolist() == [True, False, True]
-    # The bad member goes back to its last finite point, with half the step; no NaN anywhere.
-    np.testing.assert_allclose(theta_new[1], good_theta[1], rtol=0, atol=1e-14)
-    assert np.asarray(new.opt_state.scale).tolist() == [1.0, 0.5, 1.0]
-    assert np.asarray(new.nan_count).tolist() == [0, 1, 0]
-    finite = new._replace(best_loss=np.asarray(new.best_loss)[[0, 2]])  # member 1: no best yet
+    assert ok.tolist() == [True, False, False]
+    # The bad members go back to their last finite point, with half the step; no NaN anywhere.
+    np.testing.assert_allclose(theta_new[1:], good_theta[1:], rtol=0, atol=1e-14)
+    assert np.asarray(new.opt_state.scale).tolist() == [1.0, 0.5, 0.5]
+    assert np.asarray(new.nan_count).tolist() == [0, 1, 1]
+    finite = new._replace(best_loss=np.asarray(new.best_loss)[0])  # the others: no best yet
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(finite))
-    assert np.asarray(new.best_loss)[1] == np.inf
-    # The good members moved, and their exact (smoothing 0) losses became their best.
+    assert np.asarray(new.best_loss)[1:].tolist() == [np.inf, np.inf]
+    # The good member moved, and its exact (smoothing 0) loss became its best.
     assert not np.allclose(theta_new[0], theta[0])
-    np.testing.assert_array_equal(
-        np.asarray(new.best_loss)[[0, 2]], np.asarray(info["loss"])[[0, 2]]
-    )
+    assert float(new.best_loss[0]) == float(info["loss"][0])
 
 
 def test_rollback_is_per_member_unlike_optax_apply_if_finite():

@@ -108,7 +108,7 @@ def random_search(controller, trajectories, cfg, budget, seed):
     rng = np.random.default_rng(seed)
     best = np.full(len(trajectories), 1.0 + cfg.chatter_weight)  # the thesis' gains: the start
     curve = []
-    while time.perf_counter() - t0 < budget:
+    while not curve or time.perf_counter() - t0 < budget:  # one batch at least
         theta = rng.uniform(space.log_lo, space.log_hi, (p.layout.n_members, len(space.fields)))
         loss = np.asarray(p.exact_loss(theta))
         loss = np.where(np.isfinite(loss), loss, np.inf)
@@ -131,6 +131,26 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
         cfg = dataclasses.replace(cfg, method="cmaes", explore_samples=0, cma_generations=10**6)
     res = autotune(controller, trajectories, mode="per_trajectory", config=cfg, time_budget=budget)
     return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory, res.wall_s
+
+
+def warm_up(method, controller, trajectories, robust, duration, chatter=None) -> None:
+    """One call of ``method`` with the timed calls' problem and no clock, at the smallest
+    counts (1 random batch, 1 generation, 1 step, a reseed at step 0): every program the timed
+    calls run is compiled (the programs depend on the problem's shape, not on the counts),
+    which a budgeted warm-up that stops before its gradient phase would not guarantee."""
+    if method == "random":
+        cfg = preset(controller, robust=robust)
+        random_search(controller, trajectories, dataclasses.replace(cfg, duration=duration), 0, 0)
+        return
+    cfg = dataclasses.replace(preset(controller, robust=robust), duration=duration)
+    if chatter is not None:
+        cfg = dataclasses.replace(cfg, chatter_weight=chatter)
+    if method == "cmaes":
+        cfg = dataclasses.replace(cfg, method="cmaes", explore_samples=0)
+    small = dict(cma_generations=1, steps=1, explore_samples=min(cfg.explore_samples, 1))
+    autotune(controller, trajectories, mode="per_trajectory", config=cfg, **small)
+    # ... and the budgeted path's own: the report's timing probe.
+    autotune(controller, trajectories, mode="per_trajectory", config=cfg, time_budget=1e-3)
 
 
 def _geomean(x) -> float:
@@ -215,8 +235,8 @@ def main(argv=None) -> None:
     for c in ctrls:
         for obj in objectives:
             robust = obj == "robust"
-            for m in methods:  # warm-up: the same call, compiles this process's programs
-                run_one(m, c, trajs, args.budget, 10_000, robust, args.duration, chatter)
+            for m in methods:  # warm-up: compiles every program of the timed calls
+                warm_up(m, c, trajs, robust, args.duration, chatter)
             for m in methods:
                 per_seed, per_seed_p90, secs = [], [], []
                 for s in range(args.seeds):

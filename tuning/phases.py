@@ -382,7 +382,7 @@ class Gradient:
         if k == self.reseed_step:
             moves = reseed(p, np.asarray(carry.best_theta), np.asarray(carry.best_loss))
             if moves:
-                carry = _restart(inner_optimizer(cfg.learning_rate), moves, carry)
+                carry = _restart(p.spec, float(cfg.learning_rate), moves, carry)
                 restarts = [[m, c] for m, c, _ in moves]
         if k == 0 or (eps > 0 and (k + 1) % cfg.eval_every == 0):
             carry = improve_fn(p.spec)(carry, p.data)
@@ -429,18 +429,34 @@ def reseed(problem: Problem, best_theta: np.ndarray, best_loss: np.ndarray) -> l
     return moves
 
 
-def _restart(inner, moves, carry: TuneCarry) -> TuneCarry:
-    """Restart members from candidates: new gains, fresh optimiser rows, full step size."""
-    members = np.array([m for m, _, _ in moves])
-    rows = carry.best_theta[np.array([c for _, c, _ in moves])]
-    theta = carry.theta.at[members].set(rows)
-    mask = jnp.zeros(theta.shape[0], bool).at[members].set(True)
-    opt_state = reset_members(inner, carry.opt_state, mask, theta)
-    best_theta = carry.best_theta.at[members].set(rows)
-    best_loss = carry.best_loss.at[members].set(jnp.asarray([loss for _, _, loss in moves]))
-    return carry._replace(
-        theta=theta, opt_state=opt_state, best_theta=best_theta, best_loss=best_loss
-    )
+def _restart(spec: Spec, learning_rate: float, moves, carry: TuneCarry) -> TuneCarry:
+    """Restart members from candidates: new gains, fresh optimiser rows, full step size (one
+    jitted program per spec: the moves arrive as fixed-shape arrays)."""
+    n = carry.theta.shape[0]
+    src, mask, loss = np.arange(n), np.zeros(n, bool), np.zeros(n)
+    for m, c, cand_loss in moves:
+        src[m], mask[m], loss[m] = c, True, cand_loss
+    return restart_fn(spec, learning_rate)(carry, src, mask, loss)
+
+
+@lru_cache(maxsize=64)
+def restart_fn(spec: Spec, learning_rate: float):
+    """Jitted ``(carry, src (M,), mask (M,), loss (M,)) -> carry``: member ``m`` with
+    ``mask[m]`` restarts at the best gains of member ``src[m]``, whose loss is ``loss[m]``."""
+    inner = inner_optimizer(learning_rate)
+
+    def restart(carry: TuneCarry, src, mask, loss):
+        rows = carry.best_theta[src]
+        theta = jnp.where(mask[:, None], rows, carry.theta)
+        opt_state = reset_members(inner, carry.opt_state, mask, theta)
+        return carry._replace(
+            theta=theta,
+            opt_state=opt_state,
+            best_theta=jnp.where(mask[:, None], rows, carry.best_theta),
+            best_loss=jnp.where(mask, loss, carry.best_loss),
+        )
+
+    return _jit(spec, restart)
 
 
 def _record(loss, best, nan_events: int, smoothing: float = 0.0, restarts=()) -> dict:

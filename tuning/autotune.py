@@ -109,6 +109,8 @@ class TuneConfig:
         ensemble_seed: Seed of the Latin hypercube draws (kept for the whole run).
         uncertainty: ``{field: (lo, hi)}`` factor ranges (default
             :data:`tuning.robust.DEFAULT_RANGES`).
+        front_weight: Robust runs: ``w`` of the front's objective ``(1 − w)·RMSE_nominal +
+            w·risk`` (:mod:`tuning.front`; 1, the default: the risk alone).
     """
 
     steps: int = 60
@@ -139,6 +141,7 @@ class TuneConfig:
     risk_temperature: float = 0.1
     ensemble_seed: int = 0
     uncertainty: dict | None = None
+    front_weight: float = 1.0
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -178,6 +181,8 @@ class TuneConfig:
             bad("hybrid_fraction", self.hybrid_fraction, "in (0, 1)")
         if not isinstance(self.ensemble, int) or self.ensemble < 0:
             bad("ensemble", self.ensemble, "an integer >= 0 (0: nominal plant only)")
+        if not (np.isfinite(self.front_weight) and 0.0 <= self.front_weight <= 1.0):
+            bad("front_weight", self.front_weight, "in [0, 1]")
         if self.ensemble:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:

@@ -171,6 +171,9 @@ class Spec:
         risk: ``(measure, alpha, temperature)`` over an ensemble, or None (one plant).
         uncertain: The ensemble's batched plant fields (vmap axis 0), or None (one plant).
         replicated: ``out_shardings`` of every jitted call (a sharded ensemble), or None.
+        front: The simulation's RMSE is ``(1 − w)·RMSE_nominal + w·risk`` (a point of the
+            robust front, :mod:`tuning.front`); ``w`` and the nominal plant are data (the
+            plants slot of :attr:`Problem.data` is ``(ensemble plants, nominal plant, w)``).
     """
 
     controller: str
@@ -185,6 +188,7 @@ class Spec:
     risk: tuple | None
     uncertain: tuple | None
     replicated: object = None
+    front: bool = False
 
     @property
     def layout(self) -> Layout:
@@ -242,10 +246,15 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
 
     if spec.uncertain is None:
         return run(plants)
+    if spec.front:  # (1 − w)·nominal + w·risk (tuning.front), w traced: one program for all w
+        plants, nominal, w = plants
     axes = PlantParams.axes(None, **{f: 0 for f in spec.uncertain})
     r, du = jax.vmap(run, in_axes=(axes,))(plants)
     measure, alpha, temperature = spec.risk
-    return risk(r, measure, alpha, temperature), jnp.mean(du)
+    r_risk, du_mean = risk(r, measure, alpha, temperature), jnp.mean(du)
+    if spec.front:
+        return (1.0 - w) * run(nominal)[0] + w * r_risk, du_mean
+    return r_risk, du_mean
 
 
 def _runs(spec: Spec, data, gains, traj, smoothing):
@@ -385,6 +394,10 @@ class Problem:
         report_duration: Run length of :meth:`report_metrics`, s (default: ``duration``): the
             tuning loss may use the first part of each run only, every reported number uses
             the whole run.
+        front_weight: ``w`` in ``[0, 1]`` (needs an ensemble): every simulation's RMSE is then
+            ``(1 − w)·RMSE on params + w·risk over the ensemble`` (m), a point of the robust
+            front (:mod:`tuning.front`), normalised by the same mix of the thesis' gains. 1
+            (the default) is the plain risk; every ``w < 1`` shares one compiled program.
 
     Compilation: the jitted functions are the module's cached ones for :attr:`spec`; every
     array is in :attr:`data` (module docstring).
@@ -412,7 +425,13 @@ class Problem:
         alpha: float = 0.75,
         temperature: float = 0.1,
         report_duration: float | None = None,
+        front_weight: float = 1.0,
     ):
+        if not (np.isfinite(front_weight) and 0.0 <= front_weight <= 1.0):
+            raise ValueError(f"front_weight must be in [0, 1], got {front_weight!r}")
+        front = front_weight < 1.0
+        if front and ensemble is None:
+            raise ValueError(f"front_weight {front_weight} < 1 needs an ensemble")
         if not (np.isfinite(chatter_weight) and chatter_weight >= 0):
             raise ValueError(f"chatter_weight must be a finite number >= 0, got {chatter_weight!r}")
         if grad_method not in GRAD_METHODS:
@@ -440,9 +459,13 @@ class Problem:
             None if ensemble is None else (risk_measure, float(alpha), float(temperature)),
             None if ensemble is None else tuple(sorted(ensemble.factors)),
             None if ensemble is None else ensemble.replicated,
+            front,
         )
         self.replicated = self.spec.replicated
+        self.front_weight = float(front_weight)
         plants = self.params if ensemble is None else ensemble.params
+        if front:
+            plants = (plants, self.params, np.float64(front_weight))
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
         # them, and the normalisation of the loss is the thesis' RMSE.
         base = [reference_gains(self.ctrl.name, t) for t in self.trajectories]
@@ -513,6 +536,7 @@ class Problem:
             alpha=config.cvar_alpha,
             temperature=config.risk_temperature,
             report_duration=report,
+            front_weight=config.front_weight if ensemble is not None else 1.0,
         )
 
     def _place(self, tree):

@@ -9,7 +9,7 @@ from tuning.front import Candidate, check_weights, evaluate_candidates, front_ta
 from tuning.robust import draw_ensemble
 
 
-def cand(label, nominal, p90, chatter=0.01, w=0.5):
+def cand(label, nominal, p90, chatter=0.03, w=0.5):
     return Candidate(label, w, None, nominal, chatter, p90, p90, p90)
 
 

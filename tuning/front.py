@@ -48,9 +48,12 @@ VALIDATION_SEED_OFFSET = 2_000_029
 DEFAULT_VALIDATION = 32
 """Plants of the validation ensemble: with 32 draws the p90 sits between the 3rd and 4th worst
 plant, which is what the pick compares."""
-CHATTER_FLOOR = 1e-3
-"""Δu RMS floor (V) of the chatter constraint: a thesis controller that never changes its
-command would forbid any change at all."""
+CHATTER_FLOOR = 0.02
+"""Δu RMS floor (V per 1.5 ms sample) of the chatter constraint: a candidate may chatter up to
+``max(thesis' Δu RMS, CHATTER_FLOOR)``. 20 mV is a smooth command (a 3 V sine at 1 Hz has
+20 mV); what the constraint must forbid is the bang-bang command an unconstrained search drives
+to (0.2–2 V). Without a floor, the thesis' PID (about 2 mV on the fine sines, chatter not
+penalised by its preset) would forbid any tuned PID gains at all."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,11 +117,12 @@ def check_weights(weights) -> tuple[float, ...]:
     return tuple(sorted(w))
 
 
-def pick(candidates: list[Candidate], thesis_index: int = 0) -> Pick:
+def pick(candidates: list[Candidate], thesis_index: int = 0,
+         chatter_floor: float = CHATTER_FLOOR) -> Pick:  # fmt: skip
     """The default pick among ``candidates`` (module docstring); ``candidates[thesis_index]`` is
-    the thesis' gains."""
+    the thesis' gains; a candidate may chatter up to ``max(thesis', chatter_floor)`` V."""
     th = candidates[thesis_index]
-    du_max = max(th.chatter, CHATTER_FLOOR)
+    du_max = max(th.chatter, chatter_floor)
 
     def ok(c: Candidate) -> bool:
         return (

@@ -273,6 +273,23 @@ def add_parser(sub) -> None:
         help="plants in the held-out report of --robust (fresh draws; default 32)",
     )
     p.add_argument(
+        "--front-weights",
+        default=None,
+        help="robust runs: comma-separated weights w in [0, 1] of the robust front, each a "
+        "tuning of (1 - w)*nominal RMSE + w*risk (w = 1: the risk alone, always run). "
+        f"Default {','.join(f'{w:g}' for w in DEFAULT_FRONT)}. The pick per trajectory is "
+        "the lowest p90 over --validation plants among the candidates (thesis gains, each "
+        "weight's gains, points between the thesis' and the w = 1 gains) no worse than the "
+        "thesis' gains on the nominal plant (RMSE, chatter) and at that p90 (pareto.md)",
+    )
+    p.add_argument(
+        "--validation",
+        type=positive_int,
+        default=32,
+        help="plants of the validation ensemble that picks from the front (drawn apart from "
+        "the tuning ensemble and the held-out report; default 32)",
+    )
+    p.add_argument(
         "--nominal-gains",
         default=None,
         metavar="FILE",
@@ -368,6 +385,48 @@ def _key(controller, trajectories, mode, cfg, plant=None) -> dict:
     }
 
 
+DEFAULT_FRONT = (0.5, 1.0)
+"""Front weights of a robust ``pneujax autotune`` (``--front-weights``)."""
+
+
+def _front_weights(args, robust) -> tuple:
+    """The front weights (robust runs; always with 1), CLIError for a bad list."""
+    from tuning.front import check_weights
+
+    if not robust:
+        if args.front_weights is not None:
+            raise CLIError("--front-weights needs a robust run (it cannot be used with --nominal)")
+        return (1.0,)
+    if args.front_weights is None:
+        return DEFAULT_FRONT
+    try:
+        w = check_weights(float(x) for x in args.front_weights.split(","))
+    except ValueError as err:
+        raise CLIError(f"--front-weights {args.front_weights!r}: {err}") from None
+    return tuple(sorted(set(w) | {1.0}))
+
+
+def _jobs(setup) -> list:
+    """``[(controller, w)]``: each controller's plain run (w = 1), then its other weights."""
+    return [(c, 1.0) for c in setup.controllers] + [
+        (c, w) for c in setup.controllers for w in setup.front if w < 1.0
+    ]
+
+
+def _job_config(setup, c: str, w: float):
+    cfg = setup.configs[c]
+    return cfg if w == 1.0 else dataclasses.replace(cfg, front_weight=w)
+
+
+def _job_mode(args, w: float) -> str:
+    """A front point (w < 1) is picked per trajectory: its run tunes that mode only."""
+    return args.mode if w == 1.0 else "per_trajectory"
+
+
+def _job_name(c: str, w: float) -> str:
+    return c if w == 1.0 else f"{c}_w{w:g}"
+
+
 @dataclasses.dataclass
 class _Setup:
     """The parsed inputs of one ``pneujax autotune`` call."""
@@ -378,6 +437,7 @@ class _Setup:
     robust: dict
     configs: dict
     nominal_gains: dict | None
+    front: tuple = (1.0,)
 
 
 def run(args) -> int:
@@ -391,19 +451,21 @@ def run(args) -> int:
     enable_compile_cache(args)
     try:
         t_all = time.perf_counter()
-        results, status = _tune_all(args, setup, resume, dist)
+        jobs, status = _tune_all(args, setup, resume, dist)
         seconds = time.perf_counter() - t_all
-        held = None
-        if setup.robust and results:  # a collective computation on a sharded ensemble
+        results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+        held = front = None
+        if setup.robust and results:  # collective computations on sharded ensembles
+            front = _pick_from_front(args, setup, jobs, results)
             held = heldout_tables(
                 results, setup.trajectories, setup.configs, args.heldout, setup.nominal_gains,
-                setup.params,
+                setup.params, picks=front[1],
             )  # fmt: skip
         if out is None or not results:  # another process writes, or nothing was tuned
             if out is not None:
                 out.discard()
             return exit_code(status)
-        table_md = _write_outputs(out, args, setup, results, held)
+        table_md = _write_outputs(out, args, setup, results, held, front)
         path = out.commit()
     except BaseException:
         if out is not None:
@@ -437,7 +499,8 @@ def _parse_inputs(args) -> _Setup:
             }
         except (OSError, ValueError, KeyError) as err:
             raise CLIError(f"--nominal-gains: {err}") from None
-    return _Setup(controllers, trajectories, params, robust, configs, nominal_gains)
+    front = _front_weights(args, robust)
+    return _Setup(controllers, trajectories, params, robust, configs, nominal_gains, front)
 
 
 def _check_inputs(args, setup: _Setup, dist):
@@ -471,14 +534,14 @@ def _load_checkpoints(args, setup: _Setup) -> dict:
 
     ckpt_dir = Path(args.out) / "checkpoint"
     resume = {}
-    for c in setup.controllers:
-        path = ckpt_dir / f"{c}{CHECKPOINT_SUFFIX}"
+    for c, w in _jobs(setup):
+        path = ckpt_dir / f"{_job_name(c, w)}{CHECKPOINT_SUFFIX}"
         if path.is_file():
-            cfg = setup.configs[c]
-            resume[c] = _load_checkpoint(
+            cfg, mode = _job_config(setup, c, w), _job_mode(args, w)
+            resume[c, w] = _load_checkpoint(
                 path,
-                _key(c, setup.trajectories, args.mode, cfg, setup.params),
-                state_template(c, setup.trajectories, args.mode, cfg),
+                _key(c, setup.trajectories, mode, cfg, setup.params),
+                state_template(c, setup.trajectories, mode, cfg),
             )
     if not resume:
         raise CLIError(f"--resume: no checkpoint in {str(ckpt_dir)!r}")
@@ -486,33 +549,32 @@ def _load_checkpoints(args, setup: _Setup) -> dict:
 
 
 def _tune_all(args, setup: _Setup, resume: dict, dist):
-    """Tune the controllers in turn (``--time-budget``, if given, shared equally by those still
-    to tune). A Ctrl-C keeps the controllers done and the best so far of the one in progress,
-    and tunes no more. Returns ``({controller: TuneResult}, overall status)``."""
+    """Tune the jobs in turn (:func:`_jobs`: each controller, then its other front weights;
+    ``--time-budget``, if given, shared equally by the jobs still to run). A Ctrl-C keeps the
+    jobs done and the best so far of the one in progress, and runs no more. Returns
+    ``({(controller, w): TuneResult}, overall status)``."""
     from pneujax.status import RESULTS
     from tuning import autotune
 
     results, status = {}, RESULTS.successful
-    t_all = time.perf_counter()
-    for i, c in enumerate(setup.controllers):
-        cfg = setup.configs[c]
+    t_all, jobs = time.perf_counter(), _jobs(setup)
+    for i, (c, w) in enumerate(jobs):
+        cfg, mode = _job_config(setup, c, w), _job_mode(args, w)
         if args.time_budget is not None:
             left = args.time_budget - (time.perf_counter() - t_all)
-            cfg = dataclasses.replace(
-                cfg, time_budget=max(left, 1e-3) / (len(setup.controllers) - i)
-            )
-        show, keep = _progress_and_checkpoint(args, setup, c, cfg, dist)
+            cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (len(jobs) - i))
+        show, keep = _progress_and_checkpoint(args, setup, c, w, cfg, mode, dist)
         try:
             res = autotune(
-                c, setup.trajectories, mode=args.mode, config=cfg, params=setup.params,
-                resume=resume.get(c), callback=show, on_state=keep,
+                c, setup.trajectories, mode=mode, config=cfg, params=setup.params,
+                resume=resume.get((c, w)), callback=show, on_state=keep,
             )  # fmt: skip
         except KeyboardInterrupt:  # outside the search (e.g. while compiling): nothing to keep
             return results, RESULTS.interrupted
         finally:
             if dist.is_writer:
                 progress_done()
-        results[c] = res
+        results[c, w] = res
         if res.status == RESULTS.interrupted:
             return results, res.status
         if res.status != RESULTS.successful:
@@ -520,21 +582,22 @@ def _tune_all(args, setup: _Setup, resume: dict, dist):
     return results, status
 
 
-def _progress_and_checkpoint(args, setup: _Setup, c: str, cfg, dist):
-    """The progress line and checkpoint callbacks of controller ``c`` (process 0 only)."""
+def _progress_and_checkpoint(args, setup: _Setup, c: str, w: float, cfg, mode: str, dist):
+    """The progress line and checkpoint callbacks of job ``(c, w)`` (process 0 only)."""
     from tuning.autotune import best_summary, member_counts
     from tuning.checkpoint import save_state
 
-    n_per, n_shared = member_counts(args.mode, cfg.n_starts)
+    n_per, n_shared = member_counts(mode, cfg.n_starts)
     n_traj, t0 = len(setup.trajectories), time.perf_counter()
-    path = Path(args.out) / "checkpoint" / f"{c}{CHECKPOINT_SUFFIX}"
-    key = _key(c, setup.trajectories, args.mode, cfg, setup.params)
+    path = Path(args.out) / "checkpoint" / f"{_job_name(c, w)}{CHECKPOINT_SUFFIX}"
+    key = _key(c, setup.trajectories, mode, cfg, setup.params)
+    label = c if w == 1.0 else f"{c} front w={w:g}"
 
     def show(rec):
         if dist.is_writer:
             per, shared = best_summary(rec["best"], n_traj, n_per, n_shared)
             progress(
-                f"[{c}] {_stage(rec)}  smoothing {rec['smoothing']:.3g}"
+                f"[{label}] {_stage(rec)}  smoothing {rec['smoothing']:.3g}"
                 f"  best loss: per-trajectory {per:.4f}  shared {shared:.4f}"
                 f"  nan {rec['nan_events']}  {time.perf_counter() - t0:.0f}s"
             )
@@ -547,15 +610,48 @@ def _progress_and_checkpoint(args, setup: _Setup, c: str, cfg, dist):
     return show, keep
 
 
-def _write_outputs(out, args, setup: _Setup, results: dict, held) -> str:
-    """gains.json, rmse.md/.csv, robust_heldout.md/.csv, history_<c>.json and the plots into
-    the staging folder ``out``; returns the RMSE table (markdown) that is printed."""
+def _pick_from_front(args, setup: _Setup, jobs: dict, results: dict):
+    """The robust front's candidates judged on the validation ensemble, and the picks
+    (:mod:`pneujax.cli.front`): ``(rows, {controller: {trajectory: gains}})``. A controller
+    whose front weights did not all finish (Ctrl-C) is picked from what did."""
+    from .front import pick_all
+
+    extra = {c: {w: r for (c2, w), r in jobs.items() if c2 == c and w < 1.0} for c in results}
+    nominal = setup.params if setup.params is not None else _nominal()
+    return pick_all(results, extra, setup.trajectories, setup.configs, nominal, args.validation)
+
+
+def _nominal():
+    from tuning.robust import nominal_plant
+
+    return nominal_plant()
+
+
+def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) -> str:
+    """gains.json (the front's picks in a robust run), rmse.md/.csv, pareto.md/.csv/.png,
+    robust_heldout.md/.csv, history_<c>.json and the plots into the staging folder ``out``;
+    returns the RMSE table (markdown) that is printed."""
     from ..gains_io import gains_document
 
+    picks = {} if front is None else front[1]
     doc = gains_document(
-        {c: {"per_trajectory": r.per_trajectory, "shared": r.shared} for c, r in results.items()}
+        {
+            c: {"per_trajectory": picks.get(c, r.per_trajectory), "shared": r.shared}
+            for c, r in results.items()
+        }
     )
     out.write_json("gains.json", doc)
+    if front is not None:
+        from tuning.front import front_tables
+
+        label = _plant_label(setup)
+        md, csv_text = front_tables(front[0], label, args.validation)
+        out.write_text("pareto.md", md)
+        out.write_text("pareto.csv", csv_text)
+        if not args.no_plots:
+            from .pareto import pareto_plot
+
+            pareto_plot(front[0], out.file("pareto.png"), label, args.validation)
     table_md, table_csv = rmse_tables(results, setup.trajectories)
     if setup.robust:
         cfg0 = next(iter(setup.configs.values()))
@@ -632,7 +728,13 @@ def _load_checkpoint(path: Path, key: dict, template):
         raise CLIError(f"--resume: {err}") from None
 
 
-def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None):
+def _plant_label(setup: _Setup) -> str:
+    """The nominal plant's name for tables and plots."""
+    return "PlantParams.test_bed()" if setup.params is None else "the --plant/--preset plant"
+
+
+def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None,
+                   picks=None):  # fmt: skip
     """Markdown and CSV of the held-out robustness report: per controller, trajectory and gain
     set (thesis, nominally tuned if given, robustly tuned), RMSE (mm) on the nominal plant and
     mean, p90 and worst over ``n_heldout`` fresh plant draws around ``nominal`` (the tuning's
@@ -652,7 +754,9 @@ def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None
         sets = {"thesis": {t: reference_gains(c, t) for t in trajectories}}
         if nominal_gains is not None:
             sets["tuned nominal"] = nominal_gains[c]
-        sets["tuned robust"] = r.per_trajectory
+        sets["tuned robust w=1"] = r.per_trajectory
+        if picks is not None:
+            sets["pick (gains.json)"] = picks[c]
         if r.shared is not None:
             sets["tuned robust shared"] = {t: r.shared for t in trajectories}
         rows += heldout_table(c, sets, trajectories, heldout, nominal, duration=cfg.duration)

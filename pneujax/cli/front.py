@@ -23,7 +23,9 @@ def _along(base, tuned, fields, frac: float):
     """Gains at ``frac`` of the log-gain segment from ``base`` to ``tuned`` (tuned fields only)."""
     return base._replace(
         **{
-            f: float(np.exp((1 - frac) * np.log(getattr(base, f)) + frac * np.log(getattr(tuned, f))))
+            f: float(
+                np.exp((1 - frac) * np.log(getattr(base, f)) + frac * np.log(getattr(tuned, f)))
+            )
             for f in fields
         }
     )

@@ -1,10 +1,10 @@
 """``pneujax autotune``: tune the three controllers on the six trajectories, both modes.
 
 By default the tuning is **robust**: over an ensemble of plants drawn around the nominal one
-(``PlantParams.test_bed()``, or ``--plant FILE``; :mod:`tuning.robust`), by CMA-ES then gradient
-descent (:mod:`tuning.presets`), and the tuned gains are checked on fresh plant draws
-(``robust_heldout.md``). ``--nominal`` tunes the nominal plant alone (``PlantParams()`` unless
-``--plant`` is given), the tool's behaviour before robust tuning.
+(``--preset test-bed``, the default, i.e. ``PlantParams.test_bed()``; ``--preset thesis``; or
+``--plant FILE``; :mod:`tuning.robust`), by CMA-ES then gradient descent (:mod:`tuning.presets`),
+and the tuned gains are checked on fresh plant draws (``robust_heldout.md``). ``--nominal`` tunes
+that nominal plant alone, the tool's behaviour before robust tuning.
 
 Writes into ``--out`` (default ``results/autotune``):
 
@@ -61,10 +61,12 @@ import numpy as np
 from .._pytree import fields_of
 from ..controllers import THESIS_RMSE_MM
 from ..references import register_reference
+from ..report import tune_rmse_header
 from ..status import exit_code
 from .common import (
     CLIError,
     OutputDir,
+    nonnegative_float,
     parse_controllers,
     parse_trajectories,
     positive_float,
@@ -79,7 +81,13 @@ from .distributed import (
     init_distributed,
     supervise_if_needed,
 )
-from .inputs import add_plant_arg, add_trajectory_file_arg, load_plant_arg, load_trajectory_file_arg
+from .inputs import (
+    add_plant_arg,
+    add_trajectory_file_arg,
+    load_plant_arg,
+    load_trajectory_file_arg,
+    plant_label,
+)
 
 CHECKPOINT_SUFFIX = ".npz"
 NO_CACHE_ENV = "PNEUJAX_NO_COMPILE_CACHE"
@@ -114,20 +122,6 @@ def enable_compile_cache(args) -> Path | None:
         return None  # an unwritable cache folder only costs compile time
     jax.config.update("jax_compilation_cache_dir", str(path))
     return path
-
-
-def nonnegative_float(text: str) -> float:
-    """argparse type: a finite float >= 0."""
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
 
 
 """File suffix of the per-controller checkpoints in ``<out>/checkpoint/``."""
@@ -239,7 +233,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--nominal",
         action="store_true",
-        help="tune the nominal plant alone (PlantParams(), or --plant), no ensemble",
+        help="tune the nominal plant alone (--preset or --plant), no ensemble",
     )
     p.add_argument(
         "--ensemble",
@@ -438,6 +432,8 @@ class _Setup:
     configs: dict
     nominal_gains: dict | None
     front: tuple = (1.0,)
+    plant: str = ""
+    """How outputs name the nominal plant (:func:`pneujax.cli.inputs.plant_label`)."""
 
 
 def run(args) -> int:
@@ -459,7 +455,7 @@ def run(args) -> int:
             front = _pick_from_front(args, setup, jobs, results)
             held = heldout_tables(
                 results, setup.trajectories, setup.configs, args.heldout, setup.nominal_gains,
-                setup.params, picks=front[1],
+                setup.params, setup.plant, picks=front[1],
             )  # fmt: skip
         if out is None or not results:  # another process writes, or nothing was tuned
             if out is not None:
@@ -500,7 +496,10 @@ def _parse_inputs(args) -> _Setup:
         except (OSError, ValueError, KeyError) as err:
             raise CLIError(f"--nominal-gains: {err}") from None
     front = _front_weights(args, robust)
-    return _Setup(controllers, trajectories, params, robust, configs, nominal_gains, front)
+    return _Setup(
+        controllers, trajectories, params, robust, configs, nominal_gains, front,
+        plant_label(args),
+    )  # fmt: skip
 
 
 def _check_inputs(args, setup: _Setup, dist):
@@ -617,14 +616,9 @@ def _pick_from_front(args, setup: _Setup, jobs: dict, results: dict):
     from .front import pick_all
 
     extra = {c: {w: r for (c2, w), r in jobs.items() if c2 == c and w < 1.0} for c in results}
-    nominal = setup.params if setup.params is not None else _nominal()
-    return pick_all(results, extra, setup.trajectories, setup.configs, nominal, args.validation)
-
-
-def _nominal():
-    from tuning.robust import nominal_plant
-
-    return nominal_plant()
+    return pick_all(
+        results, extra, setup.trajectories, setup.configs, setup.params, args.validation
+    )
 
 
 def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) -> str:
@@ -644,7 +638,7 @@ def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) ->
     if front is not None:
         from tuning.front import front_tables
 
-        label = _plant_label(setup)
+        label = setup.plant
         md, csv_text = front_tables(front[0], label, args.validation)
         out.write_text("pareto.md", md)
         out.write_text("pareto.csv", csv_text)
@@ -652,14 +646,16 @@ def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) ->
             from .pareto import pareto_plot
 
             pareto_plot(front[0], out.file("pareto.png"), label, args.validation)
-    table_md, table_csv = rmse_tables(results, setup.trajectories)
-    if setup.robust:
-        cfg0 = next(iter(setup.configs.values()))
-        table_md = (
-            f"Robust run: the tuned and thesis RMSE columns are the {cfg0.risk} RMSE over "
-            f"the {cfg0.ensemble}-plant tuning ensemble; robust_heldout.md has the "
-            "nominal-plant and held-out numbers.\n\n" + table_md
+    cfg0 = next(iter(setup.configs.values()))
+    head = tune_rmse_header(
+        setup.plant, cfg0.risk if setup.robust else None, cfg0.ensemble, cfg0.cvar_alpha
+    )
+    if front is not None:
+        head += (
+            " In this robust run the tuned per-trajectory columns are the w = 1 (risk-only) "
+            "search; gains.json holds the front's picks (pareto.md, robust_heldout.md)."
         )
+    table_md, table_csv = rmse_tables(results, setup.trajectories, head)
     out.write_text("rmse.md", table_md)
     out.write_text("rmse.csv", table_csv)
     if held is not None:
@@ -680,11 +676,16 @@ def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) ->
             },
         )
     if not args.no_plots:
-        from .plots import loss_curves, tracking_before_after
+        from .plots import loss_curves, tracking_before_after, tuning_ensemble
 
-        loss_curves(results, out.file("loss_curves.png"))
-        for c, r in results.items():
-            tracking_before_after(r, out.file(f"tracking_{c}.png"), setup.configs[c].duration)
+        loss_curves(results, out.file("loss_curves.png"), setup.plant)
+        for c, r in results.items():  # "after": the gains written to gains.json
+            shown = dataclasses.replace(r, per_trajectory=picks.get(c, r.per_trajectory))
+            tracking_before_after(
+                shown, out.file(f"tracking_{c}.png"), setup.params,
+                tuning_ensemble(setup.configs[c], setup.params), setup.plant,
+                setup.configs[c].duration,
+            )  # fmt: skip
     return table_md
 
 
@@ -728,13 +729,8 @@ def _load_checkpoint(path: Path, key: dict, template):
         raise CLIError(f"--resume: {err}") from None
 
 
-def _plant_label(setup: _Setup) -> str:
-    """The nominal plant's name for tables and plots."""
-    return "PlantParams.test_bed()" if setup.params is None else "the --plant/--preset plant"
-
-
 def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None, nominal=None,
-                   picks=None):  # fmt: skip
+                   plant="", picks=None):  # fmt: skip
     """Markdown and CSV of the held-out robustness report: per controller, trajectory and gain
     set (thesis, nominally tuned if given, robustly tuned), RMSE (mm) on the nominal plant and
     mean, p90 and worst over ``n_heldout`` fresh plant draws around ``nominal`` (the tuning's
@@ -761,8 +757,9 @@ def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None
             sets["tuned robust shared"] = {t: r.shared for t in trajectories}
         rows += heldout_table(c, sets, trajectories, heldout, nominal, duration=cfg.duration)
     lines = [
-        f"Held-out robustness: RMSE (mm) on the nominal plant and over {n_heldout} fresh plant "
-        "draws (Latin hypercube over the uncertainty set, never used while tuning).",
+        f"Held-out robustness: RMSE (mm) on the nominal plant{f' ({plant})' if plant else ''} "
+        f"and over {n_heldout} fresh plant draws around it (Latin hypercube over the "
+        "uncertainty set, never used while tuning nor for the pick).",
         "",
         "| controller | trajectory | gains | nominal | mean | p90 | worst |",
         "|---|---|---|---:|---:|---:|---:|",
@@ -781,9 +778,10 @@ def heldout_tables(results, trajectories, configs, n_heldout, nominal_gains=None
     return "\n".join(lines) + "\n", buf.getvalue()
 
 
-def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
+def rmse_tables(results: dict, trajectories, header: str | None = None) -> tuple[str, str]:
     """Markdown and CSV tables of RMSE (mm) and chatter (RMS of Δu, mV) per controller and
-    trajectory, for every gain set."""
+    trajectory, for every gain set; ``header`` (:func:`pneujax.report.tune_rmse_header`) says
+    what the columns are and on which plant."""
     rows = []
     for c, r in results.items():
         for t in trajectories:
@@ -801,10 +799,7 @@ def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
                 }
             )
     lines = [
-        "RMSE (5.7) in mm. Simulation: nominal plant, exact controllers, 20 s runs of the "
-        'reconstructed trajectories (docs/thesis_reading.md, "Trajectories"). '
-        "Experiment: thesis Table 5.4 (test bed). "
-        "Chatter: RMS of the per-sample change of u, mV (valve wear).",
+        header or tune_rmse_header("(unnamed)"),
         "",
         "| controller | trajectory | thesis gains (sim) | tuned per trajectory (sim) | ratio | "
         "tuned shared (sim) | thesis Table 5.4 (experiment) | chatter thesis | "

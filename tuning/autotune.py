@@ -30,7 +30,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from pneujax.controllers import get_controller, reference_gains
+from pneujax.controllers import get_controller
 from pneujax.params import PlantParams
 from pneujax.references import THESIS_TRAJECTORIES, get_reference
 from pneujax.status import RESULTS
@@ -109,6 +109,18 @@ class TuneConfig:
         ensemble_seed: Seed of the Latin hypercube draws (kept for the whole run).
         uncertainty: ``{field: (lo, hi)}`` factor ranges (default
             :data:`tuning.robust.DEFAULT_RANGES`).
+        cma_full_max: Largest number of tuned parameters ``n`` (entries of ``θ``,
+            :attr:`tuning.space.GainSpace.size`) for which CMA-ES learns a full covariance;
+            above it, separable CMA-ES (diagonal covariance, pycma's ``CMA_diagonal``). Full
+            CMA-ES's rank-one rate is ``c1 ≈ 2/n²``: it needs ``O(n²)`` evaluations to learn a
+            covariance, the separable one ``O(n)`` (its rates are about ``(n + 2)/3`` times
+            larger). See :func:`build_phases`.
+        hybrid_gradient_min: From this ``n`` on, ``"hybrid"`` is the gradient phase alone: no
+            random exploration or CMA-ES, and their work goes to gradient steps
+            (``cma_generations // 2`` more steps: a generation costs about half a step,
+            :mod:`tuning.presets`; with a ``time_budget``, the whole budget). A reverse-mode
+            gradient costs the same at any ``n`` (4–6 forward runs), a CMA-ES generation
+            improves by ``O(1/n)`` (experiments/dimension_scaling.py).
     """
 
     steps: int = 60
@@ -139,6 +151,8 @@ class TuneConfig:
     risk_temperature: float = 0.1
     ensemble_seed: int = 0
     uncertainty: dict | None = None
+    cma_full_max: int = 64
+    hybrid_gradient_min: int = 64
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -182,6 +196,10 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        for name in ("cma_full_max", "hybrid_gradient_min"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                bad(name, value, "a positive integer")
         if self.grad_method not in GRAD_METHODS:
             bad("grad_method", self.grad_method, f"one of {list(GRAD_METHODS)}")
         for name in ("duration", "tune_duration"):
@@ -276,12 +294,32 @@ class _Shapes:
         self.space, self.layout = space, layout
 
 
+def search_plan(n: int, config: TuneConfig) -> dict:
+    """What the search does at ``n`` tuned parameters: ``{"method", "cma": "full" |
+    "separable" | None, "steps"}``. ``"hybrid"`` from ``config.hybrid_gradient_min`` on is the
+    gradient phase alone with ``cma_generations // 2`` more steps (about the cost of the
+    generations it skips); CMA-ES (of ``"cmaes"`` or ``"hybrid"``) is separable above
+    ``config.cma_full_max`` (:class:`TuneConfig`)."""
+    method, steps = config.method, config.steps
+    if method == "hybrid" and n >= config.hybrid_gradient_min:
+        method, steps = "gradient", steps + config.cma_generations // 2
+    cma = None
+    if method in ("cmaes", "hybrid"):
+        cma = "separable" if n > config.cma_full_max else "full"
+    return {"method": method, "cma": cma, "steps": steps}
+
+
 def build_phases(space, trajectories, mode: str, config: TuneConfig, params=None, ensemble=None,
                  shapes_only: bool = False):  # fmt: skip
     """The phases of ``config.method`` and the problem the result is reported on:
     ``(phases, final_problem)``. ``shapes_only``: stand-ins that carry the layouts only (for
-    :func:`state_template`; nothing is simulated, ``final_problem`` is None)."""
+    :func:`state_template`; nothing is simulated, ``final_problem`` is None). The number of
+    parameters chooses between full and separable CMA-ES, and a large hybrid runs the
+    gradient phase alone (:func:`search_plan`)."""
     n_traj, (n_per, n_shared) = len(trajectories), member_counts(mode, config.n_starts)
+    plan = search_plan(space.size, config)
+    if plan["steps"] != config.steps:
+        config = dataclasses.replace(config, steps=plan["steps"])
 
     def problem(k_per, k_shared):
         layout = make_layout(n_traj, k_per, k_shared)
@@ -292,15 +330,18 @@ def build_phases(space, trajectories, mode: str, config: TuneConfig, params=None
     one = (min(n_per, 1), min(n_shared, 1))
     n_one = make_layout(n_traj, *one).n_members
     phases, final = [], None
-    if config.method in ("cmaes", "hybrid"):
-        k = popsize_for(len(space.fields))
+    if plan["method"] in ("cmaes", "hybrid"):
+        k = popsize_for(space.size)
         pop = problem(k * one[0], k * one[1])
         if config.explore_samples:
             phases.append(Explore(pop, config.explore_samples, config.seed + 7919, n_one))
-        phases.append(CMAES(pop, config.cma_generations, config.cma_sigma, config.seed, n_one))
-        if config.method == "cmaes":
+        diagonal = plan["cma"] == "separable"
+        phases.append(
+            CMAES(pop, config.cma_generations, config.cma_sigma, config.seed, n_one, diagonal)
+        )
+        if plan["method"] == "cmaes":
             final = None if shapes_only else problem(*one)
-    if config.method in ("gradient", "hybrid"):
+    if plan["method"] in ("gradient", "hybrid"):
         grad = problem(n_per, n_shared)
         phases.append(Gradient(grad, config))
         final = None if shapes_only else grad
@@ -335,7 +376,8 @@ def autotune(
     """Tune ``controller`` on ``trajectories`` through the exact RMSE.
 
     Args:
-        controller: ``"pid"``, ``"smc"`` or ``"npid"``.
+        controller: ``"pid"``, ``"smc"``, ``"npid"``, ``"gpi"`` or an extended name (e.g.
+            ``"npid+pva+spline64"``: its gain vectors are searched as :mod:`tuning.space` says).
         trajectories: Trajectory names (default: the thesis' six).
         mode: ``"per_trajectory"``, ``"shared"`` or ``"both"`` (computed together).
         config: :class:`TuneConfig` (default: ``tuning.preset(controller)``, what ``pneujax
@@ -406,7 +448,7 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
     probe = initial_theta(final, config.seed, config.start_spread)
     reserve = 2.0 * final.time_report(probe, config.report_substeps) + 0.1
     end = t_call + config.time_budget - reserve
-    if config.method != "hybrid":
+    if len(phases) == 1 or config.method != "hybrid":
         return [end] * len(phases)
     search = min(end, t_call + config.hybrid_fraction * config.time_budget)
     return [search] * (len(phases) - 1) + [end]
@@ -426,10 +468,7 @@ def _widen(history: list, layout) -> list:
 
 
 def _gains(problem: Problem, traj_index: int, theta_row: np.ndarray):
-    base = reference_gains(problem.ctrl.name, problem.trajectories[traj_index])
-    return base._replace(
-        **{f: float(np.exp(v)) for f, v in zip(problem.space.fields, theta_row, strict=True)}
-    )
+    return problem.space.gains_with(problem.base_gains[traj_index], theta_row)
 
 
 def _result(problem: Problem, best_theta, state: TuneState, status, t_call, substeps: int):
@@ -456,10 +495,10 @@ def _result(problem: Problem, best_theta, state: TuneState, status, t_call, subs
             if report_loss[m] <= 1.0 + w:
                 per[tr], rmse_per[tr] = _gains(problem, j, best_theta[m]), float(rmse_best[sim])
                 du_per[tr] = float(du_best[sim])
-                edges[tr] = problem.space.at_edge(np.exp(best_theta[m]))
+                edges[tr] = problem.space.at_edge(problem.space.from_theta(best_theta[m]))
             else:
                 per[tr], rmse_per[tr] = (
-                    reference_gains(problem.ctrl.name, tr),
+                    problem.base_gains[j],
                     float(rmse_thesis[j]),
                 )
                 du_per[tr] = float(du_thesis[j])
@@ -470,7 +509,7 @@ def _result(problem: Problem, best_theta, state: TuneState, status, t_call, subs
         shared = _gains(problem, 0, best_theta[m])
         rmse_shared = {trajs[layout.sim_traj[s]]: float(rmse_best[s]) for s in layout.sims_of(m)}
         du_shared = {trajs[layout.sim_traj[s]]: float(du_best[s]) for s in layout.sims_of(m)}
-        edges["shared"] = problem.space.at_edge(np.exp(best_theta[m]))
+        edges["shared"] = problem.space.at_edge(problem.space.from_theta(best_theta[m]))
     history = _widen(state.history, layout)
     return TuneResult(
         controller=problem.ctrl.name,

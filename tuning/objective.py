@@ -32,6 +32,7 @@ identical :func:`tuning.autotune` call in one process compiles nothing.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from functools import lru_cache, partial
 
@@ -40,7 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from pneujax import TS, stack_references, tracking_rmse
-from pneujax.controllers import get_controller, reference_gains
+from pneujax.controllers import (
+    extension_of,
+    get_controller,
+    leaf_paths,
+    reference_gains,
+    replace_leaves,
+)
 from pneujax.params import PlantParams
 from pneujax.references import get_reference
 
@@ -156,13 +163,26 @@ def normalised_loss(rmse, du, rmse_thesis, du_thesis, weight: float):
     return loss
 
 
+def start_gains(controller, trajectory: str, run_duration: float | None = None):
+    """The gains a tuning of ``controller`` on ``trajectory`` starts from:
+    :func:`pneujax.controllers.reference_gains`, with a learned feedforward's span ``t_end`` set
+    to the run length ``run_duration`` (s) when one is given: a spline over a longer span than
+    the run would have coefficients that no sample sees (zero gradient, never tuned)."""
+    gains = reference_gains(controller, trajectory)
+    if run_duration is None or extension_of(controller) is None:
+        return gains
+    if "ff.t_end" not in leaf_paths(gains):
+        return gains
+    return replace_leaves(gains, {"ff.t_end": float(run_duration)})
+
+
 @dataclasses.dataclass(frozen=True)
 class Spec:
     """The static structure of a :class:`Problem`: the cache key of its compiled functions.
 
     Attributes:
         controller: Controller name.
-        field_index: Indices of the tuned fields in the controller's gains.
+        field_index: Leaf indices of the tuned leaves in the controller's gains pytree.
         n_traj, n_per, n_shared: Layout sizes (:func:`make_layout`).
         substeps: Integrator substeps per sample of the tuning loss.
         grad_method: ``"reverse"`` or ``"forward"``.
@@ -171,6 +191,9 @@ class Spec:
         risk: ``(measure, alpha, temperature)`` over an ensemble, or None (one plant).
         uncertain: The ensemble's batched plant fields (vmap axis 0), or None (one plant).
         replicated: ``out_shardings`` of every jitted call (a sharded ensemble), or None.
+        shapes: Shape of each tuned leaf, or None (a plain space: scalar log leaves).
+        factors: Per tuned leaf, ``s`` of ``value = s·θ`` (linear leaf) or 0.0 (log leaf,
+            ``value = exp(θ)``), or None (a plain space); :class:`tuning.space.GainSpace`.
     """
 
     controller: str
@@ -185,6 +208,8 @@ class Spec:
     risk: tuple | None
     uncertain: tuple | None
     replicated: object = None
+    shapes: tuple | None = None
+    factors: tuple | None = None
 
     @property
     def layout(self) -> Layout:
@@ -214,14 +239,24 @@ def _jit(spec: Spec, fn):
 # data = (refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis (T,))
 
 
-def _gains_at(spec: Spec, base, log_values, traj):
-    """Full gains: the base gains of trajectory index ``traj`` with the tuned fields set to
-    ``exp(log_values)`` (``(..., P)``, matching ``traj``'s shape)."""
-    values = jnp.exp(log_values)
-    leaves = list(jax.tree_util.tree_map(lambda b: b[traj], base))
-    for k, i in enumerate(spec.field_index):
-        leaves[i] = values[..., k]
-    return get_controller(spec.controller).gains_type(*leaves)
+def _gains_at(spec: Spec, base, theta, traj):
+    """Full gains: the base gains of trajectory index ``traj`` with the tuned leaves set from
+    ``θ`` (``(..., P)``, matching ``traj``'s shape): ``exp(θ)`` for log leaves, ``s·θ`` for
+    linear ones, each leaf's entries reshaped to its shape (:mod:`tuning.space`)."""
+    leaves, treedef = jax.tree_util.tree_flatten(jax.tree_util.tree_map(lambda b: b[traj], base))
+    if spec.shapes is None:  # a plain space: scalar log-gains
+        values = jnp.exp(theta)
+        for k, i in enumerate(spec.field_index):
+            leaves[i] = values[..., k]
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+    o = 0
+    for i, shape, factor in zip(spec.field_index, spec.shapes, spec.factors, strict=True):
+        n = math.prod(shape)
+        seg = theta[..., o : o + n]
+        value = jnp.exp(seg) if factor == 0.0 else seg * factor
+        leaves[i] = value.reshape(value.shape[:-1] + tuple(shape))
+        o += n
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse"):
@@ -440,13 +475,17 @@ class Problem:
             None if ensemble is None else (risk_measure, float(alpha), float(temperature)),
             None if ensemble is None else tuple(sorted(ensemble.factors)),
             None if ensemble is None else ensemble.replicated,
+            None if space.plain else tuple(space.shapes),
+            None if space.plain else space.factors,
         )
         self.replicated = self.spec.replicated
         plants = self.params if ensemble is None else ensemble.params
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
         # them, and the normalisation of the loss is the thesis' RMSE.
-        base = [reference_gains(self.ctrl.name, t) for t in self.trajectories]
-        base = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *base)
+        run = report_duration if report_duration is not None else duration
+        self.base_gains = tuple(start_gains(self.ctrl.name, t, run) for t in self.trajectories)
+        """The start (thesis) gains of each trajectory, as simulated (:func:`start_gains`)."""
+        base = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *self.base_gains)
         refs, y0 = stack_references(self.trajectories, dt, duration)
         n_t = len(self.trajectories)
         ones = np.ones(n_t)
@@ -583,14 +622,15 @@ class Problem:
 
     # -- gains ---------------------------------------------------------------------------
     def thesis_theta(self) -> np.ndarray:
-        """log of the thesis gains' tuned fields per trajectory, ``(n_traj, P)``."""
-        return np.log(
+        """``θ`` of the thesis gains' tuned leaves per trajectory, ``(n_traj, P)`` (log of the
+        gains for log leaves; an extension's feedforward starts at 0)."""
+        return self.space.to_theta(
             np.stack(
                 [self.space.values(reference_gains(self.ctrl.name, t)) for t in self.trajectories]
             )
         )
 
-    def gains_at(self, log_values, traj):
+    def gains_at(self, theta, traj):
         """Full gains: the thesis' gains of trajectory index ``traj`` (an int or an array) with
-        the tuned fields set to ``exp(log_values)``."""
-        return _gains_at(self.spec, self.data[3], log_values, traj)
+        the tuned leaves set from ``θ`` (``exp(θ)`` for log leaves)."""
+        return _gains_at(self.spec, self.data[3], theta, traj)

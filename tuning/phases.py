@@ -91,7 +91,7 @@ class Explore:
         self.rows = member_rows(pop.layout, n_members)
 
     def template(self) -> ExploreState:
-        p = len(self.pop.space.fields)
+        p = self.pop.space.size
         return ExploreState(_count(0), np.zeros((self.n_members, p)), np.zeros(self.n_members))
 
     def init(self, prev) -> ExploreState:
@@ -106,7 +106,7 @@ class Explore:
         lay, sp = self.pop.layout, self.pop.space
         b = int(s.done)
         rng = np.random.default_rng([self.seed, b])
-        theta = rng.uniform(sp.log_lo, sp.log_hi, (lay.n_members, len(sp.fields)))
+        theta = rng.uniform(sp.log_lo, sp.log_hi, (lay.n_members, sp.size))
         if b == 0:
             theta[lay.member_start == 0] = s.best_theta
         loss = np.asarray(self.pop.exact_loss(theta))
@@ -154,19 +154,28 @@ class CMAES:
     replaying ``ask``/``tell`` over the logged generations, in the order of the run (pycma
     seeds numpy's global generator, so the order matters), which gives the same strategies bit
     for bit. Member ``m`` uses pycma seed ``seed + m + 1``.
+
+    ``diagonal``: separable CMA-ES (pycma's ``CMA_diagonal``: a diagonal covariance, learnt
+    about ``n/3`` times faster than a full one, at ``O(n)`` cost per sample instead of
+    ``O(n²)``); what :func:`tuning.autotune.build_phases` picks above
+    ``TuneConfig.cma_full_max`` parameters.
     """
 
     name = "cmaes"
 
-    def __init__(self, pop: Problem, generations: int, sigma0: float, seed: int, n_members: int):
+    def __init__(
+        self, pop: Problem, generations: int, sigma0: float, seed: int, n_members: int,
+        diagonal: bool = False,
+    ):  # fmt: skip
         self.pop, self.count, self.sigma0 = pop, int(generations), float(sigma0)
+        self.diagonal = bool(diagonal)
         self.seed, self.n_members = int(seed), n_members
         self.popsize = max(pop.layout.n_per, pop.layout.n_shared)
         self.rows = member_rows(pop.layout, n_members)
         self._es, self._at = None, -1  # the cached strategies and the generation they are at
 
     def template(self) -> CMAState:
-        m, p = self.n_members, len(self.pop.space.fields)
+        m, p = self.n_members, self.pop.space.size
         n, g, z = self.pop.layout.n_members, self.count, np.zeros
         return CMAState(_count(0), z((m, p)), z((g, n, p)), z((g, n)), z((m, p)), z(m))
 
@@ -189,6 +198,8 @@ class CMAES:
 
         lo, hi = self.pop.space.log_lo, self.pop.space.log_hi
         opts = {"bounds": [list(lo), list(hi)], "popsize": self.popsize, "verbose": -9}
+        if self.diagonal:
+            opts["CMA_diagonal"] = True
         es = [
             cma.CMAEvolutionStrategy(
                 np.clip(s.center[m], lo, hi), self.sigma0, {**opts, "seed": self.seed + m + 1}
@@ -358,7 +369,7 @@ class Gradient:
 
     def template(self) -> GradState:
         lay = self.problem.layout
-        theta = np.zeros((lay.n_members, len(self.problem.space.fields)))
+        theta = np.zeros((lay.n_members, self.problem.space.size))
         return GradState(_count(0), jax.device_get(init_carry(self.tx, theta)))
 
     def init(self, prev) -> GradState:

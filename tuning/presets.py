@@ -68,15 +68,59 @@ _PRESETS = {
     "pid": TuneConfig(**_COMMON),
     "smc": TuneConfig(**_COMMON, chatter_weight=0.1, explore_samples=21),
     "npid": TuneConfig(**_COMMON, chatter_weight=1.0, hybrid_fraction=0.75),
+    # GPI (ch. 6's future work; pneujax.controllers.gpi): 3 bandwidth-type gains like the PID,
+    # observer-based like the NPID, so the NPID's chatter penalty: without one a tuner is free
+    # to raise the observer bandwidth ω_o until the command chatters through the valve's noise
+    # and delay (the GPI default's own note: ω_o above ~400 1/s oscillates on the test bed).
+    # Not measured yet at these counts (the lead's bench run, issue 18 item 4).
+    "gpi": TuneConfig(**_COMMON, chatter_weight=1.0),
 }
+_PRESETS["gpi_full"] = _PRESETS["gpi"]
+
+# Extended controllers (pneujax.controllers.extend: "<base>[@y<K>[s]][+pva][+coulomb]
+# [+spline<N>]"): the base's preset, with
+# * the whole run as the tuning loss when there is a learned feedforward (tune_duration None):
+#   the spline spans the trajectory's 20 s, and a 10 s loss would leave the coefficients of its
+#   second half untouched (zero gradient) and untuned in the reported run;
+# * no random exploration: random points in a box of tens to hundreds of entries (the spline's
+#   ±5 V per coefficient) are almost all worse than the start, and at n >= 64 the hybrid is the
+#   gradient phase alone anyway (TuneConfig.hybrid_gradient_min, tuning.autotune.search_plan).
+# The step size 0.2 is in θ units: 0.2 in log-gain, and 0.2 V for a spline coefficient (its box
+# of ±5 V is 10 wide in θ, tuning.space).
+
+
+def _extended(base: TuneConfig, ext) -> TuneConfig:
+    changes = {"explore_samples": 0}
+    if ext.spline:
+        changes["tune_duration"] = None
+    return dataclasses.replace(base, **changes)
 
 
 def preset(controller: str, robust: bool = True) -> TuneConfig:
     """A copy of the default :class:`TuneConfig` of ``controller``: robust (an ensemble of
     :data:`tuning.robust.DEFAULT_ENSEMBLE` plants around ``PlantParams.test_bed()``), or on the
-    nominal plant alone with ``robust=False`` (``ensemble = 0``, the rest unchanged)."""
-    if controller not in _PRESETS:
-        raise ValueError(f"no tuning preset for {controller!r}; valid: {list(_PRESETS)}")
-    return dataclasses.replace(
-        _PRESETS[controller], ensemble=_PRESETS[controller].ensemble * robust
-    )
+    nominal plant alone with ``robust=False`` (``ensemble = 0``, the rest unchanged).
+
+    ``controller``: ``"pid"``, ``"smc"``, ``"npid"``, ``"gpi"``, ``"gpi_full"`` or an extended
+    name of one of them (``"npid@y8+pva+spline64"``: the base's preset, adapted as the comment
+    above this function says).
+
+    Raises:
+        ValueError: no preset for that name (the message lists the valid bases).
+    """
+    cfg = _PRESETS.get(controller)
+    if cfg is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
+        from pneujax.controllers import extension_of
+
+        try:
+            ext = extension_of(controller)
+        except ValueError as err:
+            raise ValueError(f"no tuning preset for {controller!r}: {err}") from None
+        if ext.base in _PRESETS:
+            cfg = _extended(_PRESETS[ext.base], ext)
+    if cfg is None:
+        raise ValueError(
+            f"no tuning preset for {controller!r}; valid: {list(_PRESETS)} and their extended "
+            "names (base[@y<K>[s]][+pva][+coulomb][+spline<N>])"
+        )
+    return dataclasses.replace(cfg, ensemble=cfg.ensemble * robust)

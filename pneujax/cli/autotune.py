@@ -144,7 +144,26 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--controllers",
         default="pid,smc,npid",
-        help="comma-separated controllers, or 'all' (default: pid,smc,npid)",
+        help="comma-separated controllers, or 'all' (default: pid,smc,npid); pid, smc, npid, "
+        "gpi, gpi_full, or an extended name base[@y<K>[s]][+pva][+coulomb][+spline<N>|+pwl<N>], "
+        "e.g. npid@y8+pva+spline64",
+    )
+    p.add_argument(
+        "--feedforward",
+        default=None,
+        metavar="TERMS",
+        help="add feedforward to every controller: comma-separated pva (velocity, acceleration, "
+        "jerk of y_d), coulomb (Fc_ff tanh(dy_d/eps)), spline:N (a learned u_ff(t), cubic "
+        "B-spline of N coefficients over the run) or pwl:N (piecewise linear), e.g. "
+        "pva,coulomb,spline:64 (same as the name npid+pva+coulomb+spline64)",
+    )
+    p.add_argument(
+        "--schedule",
+        default=None,
+        metavar="y:K[s]",
+        help="schedule every controller's tunable gains piecewise linearly on the piston "
+        "position over K knots along the stroke, e.g. y:8; y:8s keeps two tables by the sign "
+        "of dy_d (same as the name npid@y8s)",
     )
     p.add_argument(
         "--trajectories",
@@ -413,10 +432,49 @@ def run(args) -> int:
     return exit_code(status)
 
 
+def extended_names(controllers, feedforward: str | None, schedule: str | None) -> list[str]:
+    """``--controllers`` with ``--feedforward`` (``pva,coulomb,spline:N|pwl:N``) and
+    ``--schedule`` (``y:K[s]``) applied to each: canonical extended names (CLIError for a bad
+    spelling, or a controller that already has an extension)."""
+    if feedforward is None and schedule is None:
+        return list(controllers)
+    suffix, sched = "", ""
+    if schedule is not None:
+        kind, _, rest = schedule.strip().partition(":")
+        if kind != "y" or not rest:
+            raise CLIError(f"--schedule {schedule!r}: expected y:K or y:Ks (K knots), e.g. y:8")
+        sched = f"@y{rest}"
+    if feedforward is not None:
+        terms = [t.strip() for t in feedforward.split(",") if t.strip()]
+        if not terms:
+            raise CLIError("--feedforward: no term given; valid: pva, coulomb, spline:N, pwl:N")
+        for t in terms:
+            kind, colon, n = t.partition(":")
+            if kind in ("spline", "pwl") and colon and n:
+                suffix += f"+{kind}{n}"
+            elif t in ("pva", "coulomb"):
+                suffix += f"+{t}"
+            else:
+                raise CLIError(
+                    f"--feedforward: unknown term {t!r}; valid: pva, coulomb, spline:N, pwl:N"
+                )
+    out = []
+    for c in controllers:
+        if "+" in c or "@" in c:
+            raise CLIError(
+                f"--feedforward/--schedule extend a plain controller, not {c!r}; spell the "
+                "whole name in --controllers instead"
+            )
+        out.append(f"{c}{sched}{suffix}")
+    return parse_controllers(",".join(out))
+
+
 def _parse_inputs(args) -> _Setup:
     """Controllers, plant, trajectories (thesis names and ``--trajectory-file``), the tuning
     configuration of each controller and ``--nominal-gains``; CLIError for bad input."""
-    controllers = parse_controllers(args.controllers)
+    controllers = extended_names(
+        parse_controllers(args.controllers), args.feedforward, args.schedule
+    )
     params = load_plant_arg(args)
     files = load_trajectory_file_arg(args, params)
     text = args.trajectories if args.trajectories is not None else (None if files else "all")
@@ -690,7 +748,7 @@ def rmse_tables(results: dict, trajectories) -> tuple[str, str]:
                     "thesis_gains_sim_mm": r.rmse_thesis[t] * 1e3,
                     "tuned_per_trajectory_mm": r.rmse_per_trajectory.get(t, np.nan) * 1e3,
                     "tuned_shared_mm": r.rmse_shared.get(t, np.nan) * 1e3,
-                    "thesis_experiment_mm": THESIS_RMSE_MM[c].get(t, np.nan),
+                    "thesis_experiment_mm": THESIS_RMSE_MM.get(c, {}).get(t, np.nan),
                     "chatter_thesis_mV": r.chatter_thesis.get(t, np.nan) * 1e3,
                     "chatter_per_trajectory_mV": r.chatter_per_trajectory.get(t, np.nan) * 1e3,
                     "chatter_shared_mV": r.chatter_shared.get(t, np.nan) * 1e3,

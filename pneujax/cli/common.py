@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, get_controller
 from ..references import REFERENCES, THESIS_TRAJECTORIES
 
 
@@ -34,7 +34,23 @@ def parse_names(text: str, valid, what: str) -> list[str]:
 
 
 def parse_controllers(text: str) -> list[str]:
-    return parse_names(text, CONTROLLERS, "controller")
+    """Comma-separated controller names (``"all"``: the registry), each a registry name or an
+    extended one (``"npid@y8+pva+spline64"``, :mod:`pneujax.controllers.extend`), checked with
+    :func:`pneujax.controllers.get_controller` and returned in canonical spelling."""
+    if text.strip() == "all":
+        return list(CONTROLLERS)
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise CLIError(f"no controller given; valid: {', '.join(CONTROLLERS)}")
+    out = []
+    for n in names:
+        try:
+            out.append(get_controller(n).name)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    if len(set(out)) != len(out):
+        raise CLIError(f"controller listed twice in {text!r}")
+    return out
 
 
 def parse_trajectories(text: str, thesis_only: bool = False) -> list[str]:

@@ -27,7 +27,7 @@ run once on the same shapes, seed 10000) and, with ``--long``, for ``--long`` s:
   start, the preset's counts times ``--hybrid-scale`` (10) so that its smoothing anneals over
   its own steps, ``time_budget`` = the budget as a cap; it may end earlier): what the default
   tuner chooses at this ``n`` (:func:`tuning.autotune.search_plan`: full CMA-ES then gradient
-  below ``hybrid_gradient_min`` = 64, the gradient phase alone from there).
+  up to n = 32, separable CMA-ES then gradient below 64, the gradient phase alone from 64).
 
 Reported per base and ``n`` (median over seeds, min–max in brackets): the best loss at the
 budget (and at ``--long``), the ratio gradient / full CMA-ES and gradient / separable CMA-ES of
@@ -146,17 +146,17 @@ def run_cma(p: Problem, budget, seed, diagonal):
     return curve
 
 
-def run_hybrid(name, fields, traj, duration, budget, seed, scale):
+def run_hybrid(name, fields, traj, duration, budget, seed, scale, warmup=False):
     """The default tuner on this problem: the preset's counts times ``scale`` (its smoothing
-    anneals over its steps), capped by ``time_budget``."""
+    anneals over its steps), capped by ``time_budget``. ``warmup``: 2 generations and 2 steps,
+    no budget (every program of the run compiled, whatever the budget would have allowed)."""
     base = preset(name, robust=False)
+    steps, gens = (2, 2) if warmup else (base.steps * scale, base.cma_generations * scale)
     cfg = dataclasses.replace(
         base, seed=seed, duration=duration, tune_duration=None, report_substeps=1, n_starts=1,
-        steps=base.steps * scale, cma_generations=base.cma_generations * scale,
+        steps=steps, cma_generations=gens, time_budget=None if warmup else budget,
     )  # fmt: skip
-    res = autotune(
-        name, (traj,), mode="per_trajectory", config=cfg, fields=fields, time_budget=budget
-    )
+    res = autotune(name, (traj,), mode="per_trajectory", config=cfg, fields=fields)
     # The final choice at the report's accuracy; a budgeted run ends within about its budget
     # (its clock starts at the call, problem set-up included), so the result counts as at it.
     final = res.rmse_per_trajectory[traj] / res.rmse_thesis[traj]
@@ -187,13 +187,16 @@ def run_cell(base, n, args, seeds):
         "gradient": lambda b, s: run_gradient(grad_p, b, s, args.lr, args.smoothing),
         "cma_full": lambda b, s: run_cma(pop_p, b, s, False),
         "cma_sep": lambda b, s: run_cma(pop_p, b, s, True),
-        "hybrid": lambda b, s: run_hybrid(
-            name, fields, args.trajectory, args.duration, b, s, args.hybrid_scale
+        "hybrid": lambda b, s, w=False: run_hybrid(
+            name, fields, args.trajectory, args.duration, b, s, args.hybrid_scale, w
         ),
     }
     out = {}
     for m in args.methods:
-        runners[m](min(2.0, args.budget), WARMUP_SEED)  # compile (warm-up)
+        if m == "hybrid":  # compile every program of the run (warm-up)
+            runners[m](args.budget, WARMUP_SEED, True)
+        else:
+            runners[m](min(2.0, args.budget), WARMUP_SEED)
         curves = []
         for s in seeds:
             if m == "hybrid":  # a budget changes the hybrid's plan: one run per budget

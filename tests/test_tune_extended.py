@@ -99,7 +99,8 @@ def test_search_plan_by_dimension():
     assert search_plan(3, cfg) == {"method": "hybrid", "cma": "full", "steps": 4}
     assert search_plan(64, cfg) == {"method": "gradient", "cma": None, "steps": 7}
     sep = dataclasses.replace(cfg, method="cmaes")
-    assert search_plan(65, sep)["cma"] == "separable" and search_plan(64, sep)["cma"] == "full"
+    assert search_plan(33, sep)["cma"] == "separable" and search_plan(32, sep)["cma"] == "full"
+    assert search_plan(33, cfg) == {"method": "hybrid", "cma": "separable", "steps": 4}
     # a hybrid of 64+ parameters is the gradient phase alone (no problem is simulated here)
     space = make_space("pid+spline61", TRAJ, band=100.0)
     phases, _ = build_phases(space, TRAJ, "per_trajectory", cfg, shapes_only=True)

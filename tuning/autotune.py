@@ -114,13 +114,18 @@ class TuneConfig:
             above it, separable CMA-ES (diagonal covariance, pycma's ``CMA_diagonal``). Full
             CMA-ES's rank-one rate is ``c1 ≈ 2/n²``: it needs ``O(n²)`` evaluations to learn a
             covariance, the separable one ``O(n)`` (its rates are about ``(n + 2)/3`` times
-            larger). See :func:`build_phases`.
+            larger). 32: measured on the NPID with a 60-knot feedforward (n = 64, 1 s runs of
+            y_d1, 6 s warm, one seed, a loaded 2-core CPU; experiments/dimension_scaling.py)
+            separable CMA-ES reached 0.18 of the start's loss and full CMA-ES 0.54 (the
+            gradient 0.15); the issue's harness had them equal at n = 64 over 15 s. See
+            :func:`build_phases`.
         hybrid_gradient_min: From this ``n`` on, ``"hybrid"`` is the gradient phase alone: no
             random exploration or CMA-ES, and their work goes to gradient steps
             (``cma_generations // 2`` more steps: a generation costs about half a step,
             :mod:`tuning.presets`; with a ``time_budget``, the whole budget). A reverse-mode
             gradient costs the same at any ``n`` (4–6 forward runs), a CMA-ES generation
-            improves by ``O(1/n)`` (experiments/dimension_scaling.py).
+            improves by ``O(1/n)``; at n = 64 above, the gradient was ahead of both CMA-ES
+            (and at n = 256 the issue's harness found it 0.2x CMA-ES's loss).
     """
 
     steps: int = 60
@@ -151,7 +156,7 @@ class TuneConfig:
     risk_temperature: float = 0.1
     ensemble_seed: int = 0
     uncertainty: dict | None = None
-    cma_full_max: int = 64
+    cma_full_max: int = 32
     hybrid_gradient_min: int = 64
 
     def validate(self) -> None:

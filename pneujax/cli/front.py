@@ -6,32 +6,25 @@ same preset). The candidates of each trajectory are the thesis' gains, each weig
 gains, and points on the log-gain segment from the thesis' gains to the ``w = 1`` gains
 (:data:`SEGMENT`): the issue's probe found points there that beat the robust end on both counts.
 All are judged on a validation ensemble (:data:`tuning.front.VALIDATION_SEED_OFFSET`) and the
-pick (:func:`tuning.front.pick`) goes into ``gains.json``.
+pick (:func:`tuning.front.pick`) goes into ``gains.json``. The weights' tunings are jobs of
+:func:`pneujax.cli.autotune._tune_all` (each checkpointed and resumable).
 """
 
 from __future__ import annotations
-
-import dataclasses
-
-import numpy as np
 
 SEGMENT = (0.25, 0.5, 0.75)
 """Fractions along the log-gain segment from the thesis' gains to the robust (w = 1) gains."""
 
 
-def _along(base, tuned, fields, frac: float):
-    """Gains at ``frac`` of the log-gain segment from ``base`` to ``tuned`` (tuned fields only)."""
-    return base._replace(
-        **{
-            f: float(
-                np.exp((1 - frac) * np.log(getattr(base, f)) + frac * np.log(getattr(tuned, f)))
-            )
-            for f in fields
-        }
-    )
+def _along(space, thesis, tuned, frac: float):
+    """Gains at ``frac`` of the segment from ``thesis`` to ``tuned`` in the search coordinates
+    ``θ`` of ``space`` (log-gain for positive gains, scaled value for signed ones); the
+    untuned leaves are ``tuned``'s."""
+    theta = (1 - frac) * space.theta_of(thesis) + frac * space.theta_of(tuned)
+    return space.gains_with(tuned, theta)
 
 
-def candidates(controller: str, trajectory: str, robust, extra: dict) -> list:
+def candidates(controller: str, trajectory: str, robust, extra: dict, space) -> list:
     """``[(label, weight, gains)]`` of one trajectory: the thesis' gains first, then each
     weight's tuned gains (``extra``: ``{w: TuneResult}``, and ``robust`` for ``w = 1``), then the
     segment points."""
@@ -44,17 +37,7 @@ def candidates(controller: str, trajectory: str, robust, extra: dict) -> list:
     tuned = robust.per_trajectory[trajectory]
     out.append(("w=1", 1.0, tuned))
     for a in SEGMENT:
-        out.append((f"{a:g} of thesis→w=1", None, _along(thesis, tuned, robust.fields, a)))
-    return out
-
-
-def tune_extra_weights(autotune_one, controller: str, cfg, weights) -> dict:
-    """``{w: TuneResult}`` for the weights other than 1, tuned per trajectory by
-    ``autotune_one(config)`` (the caller's autotune with its progress and checkpoints)."""
-    out = {}
-    for w in weights:
-        if w < 1.0:
-            out[w] = autotune_one(dataclasses.replace(cfg, front_weight=w))
+        out.append((f"{a:g} of thesis→w=1", None, _along(space, thesis, tuned, a)))
     return out
 
 
@@ -65,6 +48,7 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
     gains}}``."""
     from tuning.front import VALIDATION_SEED_OFFSET, evaluate_candidates, pick
     from tuning.robust import draw_ensemble
+    from tuning.space import make_space
 
     rows, picks = [], {}
     for c, res in results.items():
@@ -73,9 +57,10 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
             n_validation, cfg.ensemble_seed + VALIDATION_SEED_OFFSET, cfg.uncertainty, nominal
         )
         picks[c] = {}
+        space = make_space(c, trajectories, cfg.band, res.fields)
         for t in trajectories:
             cands = evaluate_candidates(
-                c, candidates(c, t, res, extra.get(c, {})), t, val, nominal, substeps,
+                c, candidates(c, t, res, extra.get(c, {}), space), t, val, nominal, substeps,
                 cfg.duration,
             )  # fmt: skip
             p = pick(cands)

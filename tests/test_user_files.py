@@ -51,11 +51,23 @@ def test_autotune_robust_with_trajectory_and_plant_files_writes_gains_and_plots(
     out = tmp_path / "tune"
     argv = ["autotune", "--controllers", "pid", "--trajectory-file", str(wave), "--plant",
             str(bench), "--method", "gradient", "--steps", "1", "--starts", "1", "--duration",
-            "0.3", "--ensemble", "2", "--heldout", "2", "--out", str(out)]  # fmt: skip
+            "0.3", "--ensemble", "2", "--heldout", "2", "--validation", "3",
+            "--out", str(out)]  # fmt: skip
     assert main(argv) == 0, capsys.readouterr().err
     _registry_untouched()
     names = {p.name for p in out.iterdir()}
     assert {"gains.json", "rmse.md", "tracking_pid.png", "loss_curves.png"} <= names
+    assert {"pareto.md", "pareto.csv", "pareto.png"} <= names
+    # The front's pick is what gains.json holds: its nominal RMSE in pareto.csv (the validation
+    # evaluation) equals the held-out report's for the "pick (gains.json)" row (another path).
+    import csv
+
+    front = list(csv.DictReader(open(out / "pareto.csv")))
+    assert [r["gains"] for r in front][:2] == ["thesis", "w=1"] and len(front) == 5
+    (picked,) = [r for r in front if r["pick"] in ("pick", "flag")]
+    held = list(csv.DictReader(open(out / "robust_heldout.csv")))
+    (row,) = [r for r in held if r["gains"] == "pick (gains.json)"]
+    assert float(row["nominal"]) * 1e3 == pytest.approx(float(picked["nominal_mm"]), rel=1e-5)
     assert pj.gains_io.load_gains(out / "gains.json", "pid", "wave").kp > 0
     rmse_md = (out / "rmse.md").read_text()
     # The header says what the columns are and names the plant.

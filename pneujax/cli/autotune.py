@@ -398,8 +398,12 @@ def _key(controller, trajectories, mode, cfg, plant=None) -> dict:
     }
 
 
-DEFAULT_FRONT = (0.5, 1.0)
-"""Front weights of a robust ``pneujax autotune`` (``--front-weights``)."""
+DEFAULT_FRONT = (1.0,)
+"""Front weights of a robust ``pneujax autotune`` (``--front-weights``). By default only the
+risk-only search runs (w = 1), and the front is its gains, the thesis' gains and the points
+between them (:data:`pneujax.cli.front.SEGMENT`): each extra weight is one more whole tuning
+of every controller, which would take the default command past its 3 minutes on a 2-core CPU.
+``--front-weights 0.25,0.5,1`` tunes a fuller front."""
 
 
 def _front_weights(args, robust) -> tuple:

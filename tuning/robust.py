@@ -39,6 +39,7 @@ naming both numbers) and, with one process, leaves the plants unsharded on the d
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -185,7 +186,11 @@ class Ensemble:
 
 
 def draw_ensemble(
-    n: int, seed: int = 0, ranges: dict | None = None, nominal: PlantParams | None = None
+    n: int,
+    seed: int = 0,
+    ranges: dict | None = None,
+    nominal: PlantParams | None = None,
+    shard: bool = True,
 ) -> Ensemble:
     """``n`` plants by Latin hypercube sampling, log-uniform in each factor range, sharded over
     ``jax.devices()`` when their count divides ``n`` (module docstring).
@@ -210,7 +215,7 @@ def draw_ensemble(
     fields = sorted(factors)
     values = {f: float(getattr(nominal, f)) * factors[f] for f in fields}
     params = nominal.replace(**{f: jnp.asarray(v) for f, v in values.items()})  # checked here
-    mesh = ensemble_mesh(n)
+    mesh = ensemble_mesh(n) if shard else None  # unsharded: every process holds all plants
     if mesh is not None:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plants"))
 
@@ -296,18 +301,11 @@ def heldout_table(
     Returns:
         ``[{"controller", "trajectory", "gains", "nominal", "mean", "p90", "worst"}]`` (m).
     """
-    from pneujax import reference_arrays, tracking_rmse
+    from pneujax import reference_arrays
 
     nominal = nominal_plant() if nominal is None else nominal
-    each = jax.vmap(
-        lambda g, ref, y0, prm: tracking_rmse(controller, g, ref, y0, prm, substeps=substeps),
-        (None, None, None, ensemble.axes),
-    )
-    rep = ensemble.replicated  # every process reads the whole (n,) result
-    run = jax.jit(each) if rep is None else jax.jit(each, out_shardings=rep)
-    nom = jax.jit(
-        lambda g, ref, y0: tracking_rmse(controller, g, ref, y0, nominal, substeps=substeps)
-    )
+    run, nom = _heldout_fns(controller, substeps, tuple(sorted(ensemble.factors)),
+                            ensemble.replicated)  # fmt: skip
     rows = []
     for t in trajectories:
         ref, y0 = reference_arrays(t, duration=duration)
@@ -315,15 +313,31 @@ def heldout_table(
             if t not in sets:
                 continue
             r = np.asarray(run(sets[t], ref, y0, ensemble.params))
+            r_nom = float(nom(sets[t], ref, y0, nominal))
             rows.append(
                 {
                     "controller": controller,
                     "trajectory": t,
                     "gains": label,
-                    "nominal": float(nom(sets[t], ref, y0)),
+                    "nominal": r_nom,
                     "mean": float(np.mean(r)),
                     "p90": float(np.percentile(r, 90)),
                     "worst": float(np.max(r)),
                 }
             )
     return rows
+
+
+@functools.lru_cache(maxsize=32)
+def _heldout_fns(controller: str, substeps: int, uncertain: tuple, replicated):
+    """Jitted ``(gains, ref, y0, plants) -> RMSE (n,)`` over an ensemble and ``(gains, ref, y0,
+    plant) -> RMSE`` on one plant, cached on their static structure: one compilation per
+    controller and process, not one per call (every array is an argument)."""
+    from pneujax import tracking_rmse
+
+    def one(g, ref, y0, prm):
+        return tracking_rmse(controller, g, ref, y0, prm, substeps=substeps)
+
+    each = jax.vmap(one, (None, None, None, PlantParams.axes(None, **{f: 0 for f in uncertain})))
+    run = jax.jit(each) if replicated is None else jax.jit(each, out_shardings=replicated)
+    return run, jax.jit(one)

@@ -53,8 +53,14 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
     rows, picks = [], {}
     for c, res in results.items():
         cfg = configs[c]
+        # Unsharded (every process evaluates all of it, and picks alike): the nominal plant is
+        # joined to it, which global arrays split over processes would not allow.
         val = draw_ensemble(
-            n_validation, cfg.ensemble_seed + VALIDATION_SEED_OFFSET, cfg.uncertainty, nominal
+            n_validation,
+            cfg.ensemble_seed + VALIDATION_SEED_OFFSET,
+            cfg.uncertainty,
+            nominal,
+            shard=False,
         )
         picks[c] = {}
         space = make_space(c, trajectories, cfg.band, res.fields)

@@ -170,6 +170,8 @@ TUNE = [
     "2",  # one plant per process
     "--heldout",
     "2",
+    "--validation",
+    "2",
     "--time-budget",
     "3600",  # never reached, but every step's stop decision is then broadcast
     "--no-plots",
@@ -187,20 +189,22 @@ def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch):
 
     port, port_bad = free_port(), free_port()
     two, one = tmp_path / "two", tmp_path / "one"
-    procs = [start(two, *dist(port, str(i))) for i in (0, 1)]
-    reference = start(one)  # one process, one device: the ensemble is not sharded
     # Process 0 cannot write its output folder, process 1 could: both exit 2, neither hangs.
+    # They run first, alone: five processes compiling at once on a 2-core CI machine made the
+    # hang detection (a timeout, not a measurement) fire.
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     outs = [blocker / "sub", tmp_path / "never"]
     refused = [start(outs[i], *dist(port_bad, str(i))) for i in (0, 1)]
-    refusals = [finish(p, timeout=120) for p in refused]
+    refusals = [finish(p, timeout=600) for p in refused]
     for code, _, err in refusals:
         lines = [x for x in err.splitlines() if x.startswith("pneujax autotune:")]
         assert code == 2 and len(lines) == 1, err[-2000:]
     assert "cannot write output folder" in refusals[0][2]
     assert "process 0 refused the input" in refusals[1][2]
-    results = [finish(p, timeout=400) for p in (*procs, reference)]
+    procs = [start(two, *dist(port, str(i))) for i in (0, 1)]
+    reference = start(one)  # one process, one device: the ensemble is not sharded
+    results = [finish(p, timeout=900) for p in (*procs, reference)]
     for code, _, err in results:
         assert code == 0, err[-2000:]
     own = [[x for x in out.splitlines() if not x.startswith("[Gloo]")] for _, out, _ in results]

@@ -157,10 +157,12 @@ def test_sharded_ensemble_gives_the_losses_of_an_unsharded_one():
 
     root = Path(__file__).resolve().parents[1]
     flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
-    env = dict(os.environ, XLA_FLAGS=flags)  # LLVM -O0: a third less compile time
+    # LLVM -O0: a third less compile time. Merged, not replaced: the compiled-loop option of
+    # tests/conftest.py stays on.
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip())
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run(
-        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=300
+    out = subprocess.run(  # the timeout only detects a hang (a loaded 2-core CI machine is slow)
+        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=900
     )
     assert out.returncode == 0, out.stderr[-3000:]
     sharded, single = json.loads(out.stdout.strip().splitlines()[-1])

@@ -51,17 +51,17 @@ def synthetic_log(duration: float, seed: int = 0):
     return Log.from_arrays(np.asarray(res.t), np.asarray(res.u), y, p1, p2, source="synthetic")
 
 
-def timed_fit(log, method: str, repeats: int, **kw):
+def timed_fit(log, solver: str, repeats: int, **kw):
     import pneujax as pj
     from pneujax.fit import fit_plant
 
     t0 = time.perf_counter()
-    res = fit_plant(log, FIELDS, pj.PlantParams(), method=method, **kw)
+    res = fit_plant(log, FIELDS, pj.PlantParams(), solver=solver, **kw)
     first = time.perf_counter() - t0
     warm = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = fit_plant(log, FIELDS, pj.PlantParams(), method=method, **kw)
+        res = fit_plant(log, FIELDS, pj.PlantParams(), solver=solver, **kw)
         warm = min(warm, time.perf_counter() - t0)
     return res, first, warm
 
@@ -104,10 +104,10 @@ def main(argv=None) -> int:
     if args.compare:
         log = synthetic_log(args.compare_duration)
         print(f"optimisers on a {args.compare_duration:g} s log, same start, same problem:")
-        for method in ("lm", "optimistix", "lbfgs"):
-            res, first, warm = timed_fit(log, method, 1, max_steps=args.compare_steps)
+        for solver in ("lm", "optimistix", "lbfgs"):
+            res, first, warm = timed_fit(log, solver, 1, max_steps=args.compare_steps)
             print(
-                f"  {method:10s}: {res.iterations:4d} steps, first {first:6.1f} s, warm "
+                f"  {solver:10s}: {res.iterations:4d} steps, first {first:6.1f} s, warm "
                 f"{warm:6.2f} s, s² = {res.cost:.6f}, {res.status.name}"
             )
             print("    " + recovery(res))

@@ -42,7 +42,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--settings",
         default=",".join(f"{m}:{s}" for m, s in SETTINGS),
-        help="comma-separated method:substeps",
+        help="comma-separated integrator:substeps",
     )
     args = ap.parse_args(argv)
 
@@ -65,14 +65,14 @@ def main(argv=None) -> None:
         f"{jax.devices()[0].platform} ({jax.device_count()} device), best of {args.repeats}"
     )
     print(
-        f"{'method':<7}{'substeps':>9}{'batch 1 samples/s':>19}"
+        f"{'integrator':<11}{'substeps':>9}{'batch 1 samples/s':>19}"
         f"{f'batch {args.batch} samples/s':>24}{'ratio':>8}"
     )
     base = None
-    for method, substeps in settings:
+    for integrator, substeps in settings:
 
-        def final_y(uu, method=method, substeps=substeps):
-            return open_loop(uu, x0, params, substeps=substeps, method=method).x_final
+        def final_y(uu, integrator=integrator, substeps=substeps):
+            return open_loop(uu, x0, params, substeps=substeps, integrator=integrator).x_final
 
         single = jax.jit(final_y)
         batched = jax.jit(jax.vmap(final_y))
@@ -80,7 +80,7 @@ def main(argv=None) -> None:
         tb = best_time(batched, u, repeats=args.repeats)
         r1, rb = args.samples / t1, args.batch * args.samples / tb
         base = base or (r1, rb)
-        print(f"{method:<7}{substeps:>9}{r1:>19.3g}{rb:>24.3g}{rb / r1:>8.1f}")
+        print(f"{integrator:<11}{substeps:>9}{r1:>19.3g}{rb:>24.3g}{rb / r1:>8.1f}")
     print(
         f"# first row is the default; batch {args.batch} is {base[1] / base[0]:.1f}x "
         "batch 1 in samples/s"

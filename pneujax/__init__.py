@@ -57,7 +57,7 @@ from .controllers import (
 from .dynamics import b_coefficient, chamber_volumes, dynamics, gamma_bar, piston_force
 from .fit import FitResult, fit_plant
 from .grid import GridResult, GridSpec, evaluate_grid, grid_points, parse_grid_spec
-from .integrator import METHODS, advance, rk4_step, ros2_step
+from .integrator import INTEGRATORS, advance, rk4_step, ros2_step
 from .logs import Log, load_log
 from .params import MAX_DELAY, P_ATM, PlantParams
 from .plant import PlantState, measure, plant_init, plant_step, valve_opening
@@ -82,10 +82,10 @@ __all__ = [
     "FitResult",
     "GridResult",
     "GridSpec",
+    "INTEGRATORS",
     "Log",
     "LoopOptions",
     "MAX_DELAY",
-    "METHODS",
     "Metrics",
     "NPIDGains",
     "OBSERVABILITY_CASES",

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from ._select import clip
 from ._timing import TS
 from .dynamics import leak_flows, piston_force
-from .integrator import check_method
+from .integrator import check_integrator
 from .params import PlantParams
 from .plant import opening_now, plant_init, plant_step, spool_discretisation
 from .valve import mass_flows
@@ -69,8 +69,8 @@ def rest_state(y0, params: PlantParams, p2=None):
     return jnp.stack([y0, jnp.zeros_like(y0), p1 + 0 * y0, p2 + 0 * y0])
 
 
-@partial(jax.jit, static_argnames=("substeps", "method"))
-def _open_loop(u, x0, params, dt, substeps, method):
+@partial(jax.jit, static_argnames=("substeps", "integrator"))
+def _open_loop(u, x0, params, dt, substeps, integrator):
     u = clip(u, -params.u_max, params.u_max)
     spool = spool_discretisation(params, dt / substeps)
 
@@ -78,7 +78,7 @@ def _open_loop(u, x0, params, dt, substeps, method):
         o = opening_now(state, uk, params)
         m1, m2 = mass_flows(state.p1, state.p2, o, params)
         l1, l2, _ = leak_flows(state.p1, state.p2, params)
-        new = plant_step(state, uk, params, dt, substeps, method, spool)
+        new = plant_step(state, uk, params, dt, substeps, integrator, spool)
         return new, (jnp.stack(state.x), jnp.stack([m1 + l1, m2 + l2]))
 
     final, (xs, mdot) = jax.lax.scan(body, plant_init(x0), u)
@@ -87,7 +87,7 @@ def _open_loop(u, x0, params, dt, substeps, method):
 
 
 def open_loop(
-    u, x0, params: PlantParams | None = None, *, dt=TS, substeps: int = 2, method: str = "ros2"
+    u, x0, params: PlantParams | None = None, *, dt=TS, substeps: int = 2, integrator: str = "ros2"
 ) -> OpenLoopResult:
     """Simulate the plant for a sequence of valve commands held one sample each.
 
@@ -102,13 +102,13 @@ def open_loop(
         dt: Sample time, s.
         substeps: Integrator steps per sample (2 keeps position within ~0.02 mm and pressures
             within ~0.5 kPa of a Radau solution on App. A's signals; see the tests).
-        method: Integrator, ``"ros2"`` or ``"rk4"``.
+        integrator: ``"ros2"`` or ``"rk4"`` (:data:`pneujax.INTEGRATORS`).
 
     Returns:
         :class:`OpenLoopResult`. Jit-compiled (one ``lax.scan``); differentiable in ``u``,
         ``x0`` and ``params``; ``vmap`` it for batches.
     """
-    check_method(method, substeps)
+    check_integrator(integrator, substeps)
     params = PlantParams() if params is None else params
     u = jnp.asarray(u, dtype=jnp.result_type(float))
     if u.ndim != 1:
@@ -116,7 +116,7 @@ def open_loop(
     x0 = jnp.asarray(x0, dtype=u.dtype)
     if x0.shape != (4,):
         raise ValueError(f"x0 must have shape (4,) = [y, v, p1, p2], got {x0.shape}")
-    return _open_loop(u, x0, params, dt, substeps, method)
+    return _open_loop(u, x0, params, dt, substeps, integrator)
 
 
 def force(result: OpenLoopResult, params: PlantParams):

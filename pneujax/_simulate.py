@@ -8,7 +8,7 @@ The run starts at rest at the reference's start position with the chamber pressu
 balance (:func:`pneujax.rest_state`). The RMSE (5.7) is over the ``n`` samples
 ``e_k = y_k − y_d,k``.
 
-Three entry points, all pure and jit-compiled (controller name, ``substeps``, ``method`` and
+Three entry points, all pure and jit-compiled (controller name, ``substeps``, ``integrator`` and
 ``unroll`` are static), vmappable over gains, reference samples + start positions and plant
 parameters, and differentiable in the gains (and the plant parameters). :func:`rollout` and
 :func:`tracking_rmse` are ``jax.jit`` functions wrapped to count runs for the one-time
@@ -68,7 +68,7 @@ from ._timing import TS
 from ._xla import counts_runs
 from .controllers import Controller, get_controller
 from .dynamics import VALVE_PARTIALS, piston_force
-from .integrator import check_method
+from .integrator import check_integrator
 from .params import PlantParams
 from .plant import (
     default_key,
@@ -96,7 +96,7 @@ class LoopOptions(NamedTuple):
 
     Attributes:
         substeps: Integrator steps per sample (>= 1).
-        method: Integrator, ``"ros2"`` or ``"rk4"`` (:data:`pneujax.METHODS`).
+        integrator: ``"ros2"`` or ``"rk4"`` (:data:`pneujax.INTEGRATORS`).
         unroll: ``lax.scan`` unroll factor (speed only).
         record: True stores the traces of every sample (and freezes a failed run at its last
             finite state, :func:`rollout`); False accumulates only the squared error
@@ -112,7 +112,7 @@ class LoopOptions(NamedTuple):
     """
 
     substeps: int = 2
-    method: str = "ros2"
+    integrator: str = "ros2"
     unroll: int = 1
     record: bool = False
     checkpoint: bool = True
@@ -199,7 +199,7 @@ def _loop(
     Returns ``(rmse, du_rms, bad, status, out)``: ``out`` holds the per-sample traces when
     ``options.record``, else None.
     """
-    substeps, method, unroll = options.substeps, options.method, options.unroll
+    substeps, integrator, unroll = options.substeps, options.integrator, options.unroll
     dtype = ref_samples.dtype
     n = ref_samples.shape[0]
     # The plant state is a PlantState of scalars: no stacking or indexing per sample, which
@@ -220,7 +220,7 @@ def _loop(
         meas = measure(x, params, xi_k, extra_k)
         y_hat = x.y if ctrl.y_hat is None else ctrl.y_hat(cs)
         u, cs_new = ctrl.step(gains, cs, meas, ref_k, dt, smoothing)
-        x_new = plant_step(x, u, params, dt, substeps, method, spool)
+        x_new = plant_step(x, u, params, dt, substeps, integrator, spool)
         e = x.y - ref_k[0]
         du = jnp.where(started, u - u_prev, 0.0)  # no change before the first command
         now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
@@ -285,7 +285,7 @@ def _prepare(controller, gains, ref_samples, options: LoopOptions):
         ``(ctrl, ref_samples)``: the :class:`Controller` and the samples as an array.
     """
     ctrl = get_controller(controller)
-    check_method(options.method, options.substeps)
+    check_integrator(options.integrator, options.substeps)
     check_guard(options.grad_guard)
     ref_samples = jnp.asarray(ref_samples)
     _check_inputs(ctrl, gains, ref_samples)
@@ -315,7 +315,7 @@ def _check_values(smoothing, dt):
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=("controller", "substeps", "method", "unroll", "grad_guard"))
+@partial(jax.jit, static_argnames=("controller", "substeps", "integrator", "unroll", "grad_guard"))
 def rollout(
     controller: str | Controller,
     gains,
@@ -325,7 +325,7 @@ def rollout(
     dt=TS,
     substeps: int = 2,
     smoothing=0.0,
-    method: str = "ros2",
+    integrator: str = "ros2",
     meas_noise=None,
     unroll: int = 1,
     key=None,
@@ -344,7 +344,7 @@ def rollout(
         substeps: Integrator steps per sample (static).
         smoothing: ≥ 0; 0 is the exact controller (see :mod:`pneujax.controllers._base`).
             Traced, so changing it does not recompile (values are checked by :func:`simulate`).
-        method: Integrator, ``"ros2"`` or ``"rk4"`` (static).
+        integrator: ``"ros2"`` or ``"rk4"`` (static).
         meas_noise: Optional additive measurement noise ``[y, p1, p2]`` per sample (m, Pa, Pa),
             shape ``(n, 3)``, before the sensors' quantisation; ``None`` for none.
         unroll: ``lax.scan`` unroll factor (static; speed only).
@@ -359,7 +359,7 @@ def rollout(
         finite values from the failing sample on.
     """
     options = LoopOptions(
-        substeps=substeps, method=method, unroll=unroll, record=True, grad_guard=grad_guard
+        substeps=substeps, integrator=integrator, unroll=unroll, record=True, grad_guard=grad_guard
     )
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, _, _, status, (xs, u, y_hat, bad_k) = _loop(
@@ -401,16 +401,16 @@ class Metrics(NamedTuple):
     status: jax.Array
 
 
-_METRIC_STATICS = ("controller", "substeps", "method", "unroll", "checkpoint", "grad_guard")
+_METRIC_STATICS = ("controller", "substeps", "integrator", "unroll", "checkpoint", "grad_guard")
 
 
-def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method,
+def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator,
              meas_noise, unroll, checkpoint, key, grad_guard) -> Metrics:  # fmt: skip
     """The traceless run behind :func:`tracking_metrics` and :func:`tracking_rmse` (whatever a
     caller does not use, XLA drops)."""
     options = LoopOptions(
-        substeps=substeps, method=method, unroll=unroll, record=False, checkpoint=checkpoint,
-        grad_guard=grad_guard,
+        substeps=substeps, integrator=integrator, unroll=unroll, record=False,
+        checkpoint=checkpoint, grad_guard=grad_guard,
     )  # fmt: skip
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, du_rms, _, status, _ = _loop(
@@ -430,7 +430,7 @@ def tracking_metrics(
     dt=TS,
     substeps: int = 2,
     smoothing=0.0,
-    method: str = "ros2",
+    integrator: str = "ros2",
     meas_noise=None,
     unroll: int = 1,
     checkpoint: bool = True,
@@ -440,7 +440,7 @@ def tracking_metrics(
     """RMSE and command chatter of a closed-loop run without storing traces (:class:`Metrics`;
     arguments as :func:`tracking_rmse`)."""
     return _metrics(
-        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method, meas_noise,
+        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
         unroll, checkpoint, key, grad_guard,
     )  # fmt: skip
 
@@ -456,7 +456,7 @@ def tracking_rmse(
     dt=TS,
     substeps: int = 2,
     smoothing=0.0,
-    method: str = "ros2",
+    integrator: str = "ros2",
     meas_noise=None,
     unroll: int = 1,
     checkpoint: bool = True,
@@ -474,7 +474,7 @@ def tracking_rmse(
     size in forward mode. NaN if the run became non-finite.
     """
     return _metrics(
-        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, method, meas_noise,
+        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
         unroll, checkpoint, key, grad_guard,
     ).rmse  # fmt: skip
 
@@ -507,7 +507,7 @@ def simulate(
     substeps: int = 2,
     duration: float | None = None,
     smoothing=0.0,
-    method: str = "ros2",
+    integrator: str = "ros2",
     noise_std=None,
     key=None,
     unroll: int = 1,
@@ -526,7 +526,7 @@ def simulate(
         duration: Length of the run, s (default: the reference's, 20 s); for an array pair, the
             samples are cut to ``round(duration/dt)``.
         smoothing: ≥ 0; 0 is the exact controller, > 0 the smooth surrogate for tuning.
-        method: Integrator, ``"ros2"`` or ``"rk4"``.
+        integrator: ``"ros2"`` or ``"rk4"``.
         noise_std: Optional extra measurement-noise standard deviations ``(σ_y, σ_p1, σ_p2)``
             in (m, Pa, Pa), white Gaussian per sample, added before the sensors' quantisation;
             needs ``key``. The plant's own sensor model (``params.y_quantum``,
@@ -544,11 +544,11 @@ def simulate(
         :class:`SimResult` (``rmse`` in m, ``rmse_mm`` in mm).
 
     Raises:
-        ValueError: unknown controller / reference / method, gains of the wrong type, bad shapes,
-            ``smoothing < 0``, ``dt <= 0``, or ``noise_std`` without ``key``.
+        ValueError: unknown controller / reference / integrator, gains of the wrong type, bad
+            shapes, ``smoothing < 0``, ``dt <= 0``, or ``noise_std`` without ``key``.
     """
     get_controller(controller)
-    check_method(method, substeps)
+    check_integrator(integrator, substeps)
     check_guard(grad_guard)
     _check_values(smoothing, dt)
     params = PlantParams() if params is None else params
@@ -584,7 +584,7 @@ def simulate(
         dt=dt,
         substeps=substeps,
         smoothing=smoothing,
-        method=method,
+        integrator=integrator,
         meas_noise=meas_noise,
         unroll=unroll,
         key=key,

@@ -31,7 +31,7 @@ Problem (thesis App. A names parameter estimation as the model's missing step). 
   0 (or below) needs ``scales={field: s}`` and is fitted linearly, ``value = start + s·θ``.
   Segment states are fitted as ``x0 = guess + σ_x·δ``. The fitted fields' indices are data, not
   structure: fits of any ``k`` fields with one log shape share one compilation.
-* **Optimiser** (``method``): ``"lm"`` (default) is Levenberg–Marquardt as MINPACK implements
+* **Solver** (``solver``): ``"lm"`` (default) is Levenberg–Marquardt as MINPACK implements
   it (``scipy.optimize.least_squares(method="lm", x_scale="jac")``), fed with the JAX residuals
   and a block Jacobian: each segment's Jacobian comes from ``jax.jacfwd`` over only the fields
   and its own 4 initial states (``k + 4`` tangent lanes per segment) instead of all ``k + 4S``
@@ -91,7 +91,7 @@ IDENTIFIABILITY = {"zero_tol": 1e-6, "rcond": 1e-6, "null_component": 0.1, "max_
 whitened Jacobian column norm per unit of θ (log-space: per factor e), ``rcond`` on the singular
 values, ``null_component`` on the null vectors, ``max_rel_stderr`` on stderr/|value|."""
 
-METHODS = ("lm", "trf", "optimistix", "lbfgs")
+SOLVERS = ("lm", "trf", "optimistix", "lbfgs")
 _COLUMN = {"y": 0, "p1": 2, "p2": 3}
 """Column of each measured signal in the state ``[y, ẏ, p1, p2]``."""
 UNMEASURED_PRESSURE_SCALE = 1e3
@@ -119,7 +119,7 @@ class FitResult:
         status: How the fit ended (:class:`pneujax.status.RESULTS`): ``successful`` (the last
             solve met its tolerance), ``max_steps`` (it used all of ``max_steps``),
             ``nonfinite`` (a residual became NaN/inf) or ``interrupted`` (Ctrl-C).
-        method: The solver, one of :data:`METHODS`.
+        solver: The solver, one of :data:`SOLVERS`.
         t: Sample instants of the log, s, shape ``(n,)``.
         measured: ``{signal: samples}`` of the log.
         simulated: ``{"y","v","p1","p2": samples}``: the segments' simulations, side by side.
@@ -140,7 +140,7 @@ class FitResult:
     iterations: int
     wall_s: float
     status: RESULTS
-    method: str
+    solver: str
     t: np.ndarray
     measured: dict
     simulated: dict
@@ -312,8 +312,8 @@ def _assemble_sparse(blocks, free, wc):
     return sparse.csr_matrix(data, shape=shape)
 
 
-def _scipy_lm(theta, args, free, problem, rtol, atol, max_steps, method="lm"):
-    """MINPACK Levenberg–Marquardt (``method="lm"``, dense) or the trust-region reflective
+def _scipy_lm(theta, args, free, problem, rtol, atol, max_steps, solver="lm"):
+    """MINPACK Levenberg–Marquardt (``solver="lm"``, dense) or the trust-region reflective
     method on the sparse Jacobian (``"trf"``, LSMR steps) of scipy, with the JAX residuals and
     block Jacobian.
 
@@ -345,11 +345,11 @@ def _scipy_lm(theta, args, free, problem, rtol, atol, max_steps, method="lm"):
         sol = least_squares(
             fun,
             x0,
-            jac=lambda x: (_assemble if method == "lm" else _assemble_sparse)(
+            jac=lambda x: (_assemble if solver == "lm" else _assemble_sparse)(
                 block_jacobian(unpack(x), args), free, wc
             ),
-            method=method,
-            **({"tr_solver": "lsmr"} if method == "trf" else {}),
+            method=solver,
+            **({"tr_solver": "lsmr"} if solver == "trf" else {}),
             x_scale="jac",
             ftol=rtol,
             xtol=rtol,
@@ -477,7 +477,7 @@ def fit_plant(
     segment_s: float = DEFAULT_SEGMENT_S,
     noise: dict | None = None,
     continuity_weight: float = 1.0,
-    method: str = "lm",
+    solver: str = "lm",
     max_steps: int = 200,
     rtol: float = 1e-6,
     atol: float = 1e-6,
@@ -503,7 +503,7 @@ def fit_plant(
         noise: ``{signal: std}`` (m, Pa) to override the estimate of some signals' noise.
         continuity_weight: Weight ``w_c`` of the continuity defects (≥ 0; 0 = independent
             segments).
-        method: ``"lm"`` (MINPACK Levenberg–Marquardt, JAX block Jacobian), ``"trf"``,
+        solver: ``"lm"`` (MINPACK Levenberg–Marquardt, JAX block Jacobian), ``"trf"``,
             ``"optimistix"`` (optimistix' Levenberg–Marquardt) or ``"lbfgs"`` (optax); see the
             module docstring.
         max_steps: Most optimiser steps per (re)fit (``"lm"``: residual evaluations).
@@ -529,25 +529,25 @@ def fit_plant(
     """
     t_start = time.perf_counter()
     start, fields, scales, opts, seg, sigma = _settings(
-        log, fields, params, scales, method, identifiability, continuity_weight, segment_s, noise
+        log, fields, params, scales, solver, identifiability, continuity_weight, segment_s, noise
     )
     layout = _segments(log, seg, start, substeps, velocity_window, sigma)
     args, lin = _problem_args(log, fields, start, scales, layout, sigma, continuity_weight)
     sol = _solve_with_refits(
-        args, lin, fields, layout, substeps, method, rtol, atol, max_steps, max_refits, opts
+        args, lin, fields, layout, substeps, solver, rtol, atol, max_steps, max_refits, opts
     )
-    return _result(log, fields, start, lin, layout, sigma, args, sol, substeps, method, t_start)
+    return _result(log, fields, start, lin, layout, sigma, args, sol, substeps, solver, t_start)
 
 
-def _settings(log, fields, params, scales, method, identifiability, wc, segment_s, noise):
+def _settings(log, fields, params, scales, solver, identifiability, wc, segment_s, noise):
     """Checked settings: ``(start plant, fields, scales, identifiability options, samples per
     segment, {signal: noise std})``; ``ValueError`` naming the first bad one."""
     if not isinstance(log, Log):
         raise ValueError(f"log must be a pneujax.logs.Log, got {type(log).__name__}")
     start = default_start() if params is None else params
     fields, scales = _check_fields(fields, start, scales)
-    if method not in METHODS:
-        raise ValueError(f"unknown fit method {method!r}; valid: {list(METHODS)}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown fit solver {solver!r}; valid: {list(SOLVERS)}")
     unknown = sorted(set(identifiability) - set(IDENTIFIABILITY))
     if unknown:
         raise ValueError(f"unknown identifiability option(s) {unknown}")
@@ -678,15 +678,15 @@ class _Solution(NamedTuple):
 
 
 def _solve_with_refits(
-    args, lin, fields, layout, substeps, method, rtol, atol, max_steps, max_refits, opts
+    args, lin, fields, layout, substeps, solver, rtol, atol, max_steps, max_refits, opts
 ) -> _Solution:
     """Solve; test identifiability (:func:`_analyse`); drop the fields that fail and solve
     again, at most ``max_refits`` times. ``args["free"]`` is updated in place."""
     signals = layout.signals
     problem = _problem(len(fields), signals, substeps)
     _, evaluate, block_jacobian = problem
-    if method not in ("lm", "trf"):
-        make = _optimistix_solver if method == "optimistix" else _lbfgs_solver
+    if solver not in ("lm", "trf"):
+        make = _optimistix_solver if solver == "optimistix" else _lbfgs_solver
         solve = make(len(fields), signals, substeps, float(rtol), float(atol), int(max_steps))
     theta = (jnp.zeros(len(fields)), jnp.zeros((layout.n_seg, N_STATES)))
     free = np.ones(len(fields), bool)
@@ -696,9 +696,9 @@ def _solve_with_refits(
     for _ in range(max_refits + 1):
         args["free"] = jnp.asarray(free.astype(float))
         theta = (theta[0] * args["free"], theta[1])
-        if method in ("lm", "trf"):
+        if solver in ("lm", "trf"):
             theta, steps, status = _scipy_lm(
-                theta, args, free, problem, rtol, atol, max_steps, method
+                theta, args, free, problem, rtol, atol, max_steps, solver
             )
         else:
             theta, steps, converged = solve(theta, args)
@@ -719,7 +719,7 @@ def _solve_with_refits(
     return _Solution(theta, free, reasons, iterations, status, se_theta, dof, r)
 
 
-def _result(log, fields, start, lin, layout, sigma, args, sol: _Solution, substeps, method, t0):
+def _result(log, fields, start, lin, layout, sigma, args, sol: _Solution, substeps, solver, t0):
     """The :class:`FitResult` of a solution: fitted values, stderr, simulated signals."""
     values = lin.values(np.asarray(sol.theta[0]) * sol.free)
     params = start.replace(**{f: float(values[i]) for i, f in enumerate(fields)})
@@ -750,7 +750,7 @@ def _result(log, fields, start, lin, layout, sigma, args, sol: _Solution, subste
         iterations=sol.iterations,
         wall_s=time.perf_counter() - t0,
         status=sol.status,
-        method=method,
+        solver=solver,
         t=log.t,
         measured=measured,
         simulated=sim,

@@ -398,7 +398,7 @@ def _as_points(ctrl: Controller, points, base, trajectories):
 
 
 @lru_cache(maxsize=32)
-def _chunk_fn(ctrl: Controller, names: tuple, substeps: int, method: str, mesh: Mesh):
+def _chunk_fn(ctrl: Controller, names: tuple, substeps: int, integrator: str, mesh: Mesh):
     """Jitted ``(varied, base, samples, y0s, params, dt) -> rmse (n_traj, chunk)``, sharded.
 
     Trajectories are the outer ``vmap`` and points the inner one, so every array of the scan
@@ -409,7 +409,7 @@ def _chunk_fn(ctrl: Controller, names: tuple, substeps: int, method: str, mesh: 
 
     def one(varied, base, samples, y0, params, dt):
         gains = base._replace(**varied)
-        return tracking_rmse(ctrl, gains, samples, y0, params, dt, substeps, 0.0, method)
+        return tracking_rmse(ctrl, gains, samples, y0, params, dt, substeps, 0.0, integrator)
 
     per_point = jax.vmap(one, in_axes=(0, None, None, None, None, None))
     per_traj = jax.vmap(per_point, in_axes=(None, 0, 0, 0, None, None))
@@ -449,7 +449,7 @@ def evaluate_grid(
     dt: float = TS,
     duration: float | None = None,
     substeps: int = 2,
-    method: str = "ros2",
+    integrator: str = "ros2",
     memory_budget: float = 4 * 2**30,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
@@ -470,7 +470,7 @@ def evaluate_grid(
         dt: Sample time, s.
         duration: Run length, s (default: the references', 20 s).
         substeps: Integrator steps per sample.
-        method: ``"ros2"`` or ``"rk4"``.
+        integrator: ``"ros2"`` or ``"rk4"``.
         memory_budget: Bytes for one chunk (default 4 GiB); see :func:`choose_chunk_size`.
         chunk_size: Points per chunk (default: chosen from the budget and a cache-friendly cap).
         devices: Devices to shard over (default ``jax.devices()``, all processes').
@@ -512,7 +512,7 @@ def evaluate_grid(
     )
     trace_idx = _check_trace_points(trace_points, n_points, n_traj, n_samples, dtype, memory_budget)
 
-    fn = _chunk_fn(ctrl, tuple(values), substeps, method, mesh)
+    fn = _chunk_fn(ctrl, tuple(values), substeps, integrator, mesh)
     inputs = _place_inputs(mesh, rows, samples, y0s, params, dt, dtype)
     clock = _Clock(t_start, n_points, size, n_traj * n_samples)
     rmse, done, interrupted = _run_chunks(fn, inputs, values, mesh, size, dtype, clock, callback)
@@ -520,7 +520,7 @@ def evaluate_grid(
     traces = None
     if trace_idx is not None and not interrupted:
         traces = _traces(
-            ctrl, values, trace_idx, rows, samples, y0s, params, dt, substeps, method, dtype
+            ctrl, values, trace_idx, rows, samples, y0s, params, dt, substeps, integrator, dtype
         )
     return GridResult(
         controller=ctrl.name,
@@ -662,12 +662,12 @@ def _run_chunks(fn, inputs: _Inputs, values, mesh, size, dtype, clock: _Clock, c
     return rmse, done, False
 
 
-def _traces(ctrl, values, idx, rows, samples, y0s, params, dt, substeps, method, dtype):
+def _traces(ctrl, values, idx, rows, samples, y0s, params, dt, substeps, integrator, dtype):
     """Traces of the points ``idx`` × all trajectories (small; one device)."""
 
     def one(varied, base, s, y0, params):
         gains = base._replace(**varied)
-        return rollout(ctrl, gains, s, y0, params, dt, substeps, 0.0, method)
+        return rollout(ctrl, gains, s, y0, params, dt, substeps, 0.0, integrator)
 
     per_traj = jax.vmap(one, in_axes=(None, 0, 0, 0, None))
     fn = jax.jit(jax.vmap(per_traj, in_axes=(0, None, None, None, None)))

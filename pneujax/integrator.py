@@ -54,7 +54,7 @@ from .params import PlantParams
 from .valve import valve_ports
 
 ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
-METHODS = ("ros2", "rk4")
+INTEGRATORS = ("ros2", "rk4")
 
 
 def _apply_end_stops(x, params: PlantParams):
@@ -248,15 +248,15 @@ def rk4_step(x, u, params: PlantParams, h, u_end=None):
 _STEPS = {"ros2": ros2_step, "rk4": rk4_step}
 
 
-def check_method(method: str, substeps: int) -> None:
-    """Raise ``ValueError`` for an unknown method or a non-positive substep count."""
-    if method not in _STEPS:
-        raise ValueError(f"unknown integrator method {method!r}; valid: {list(METHODS)}")
+def check_integrator(integrator: str, substeps: int) -> None:
+    """Raise ``ValueError`` for an unknown integrator or a non-positive substep count."""
+    if integrator not in _STEPS:
+        raise ValueError(f"unknown integrator {integrator!r}; valid: {list(INTEGRATORS)}")
     if not isinstance(substeps, int) or isinstance(substeps, bool) or substeps < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
 
 
-def advance(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros2"):
+def advance(x, u, params: PlantParams, dt, substeps: int = 2, integrator: str = "ros2"):
     """Advance the state over one sample of length ``dt`` (s) with the valve opening ``u`` held.
 
     This is the plant's state equation integrator only: ``u`` is the valve opening (the command
@@ -270,27 +270,27 @@ def advance(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros
         params: Plant parameters.
         dt: Sample time, s (the thesis' ``Ts = 1.5e-3``).
         substeps: Number of equal integrator steps per sample (static).
-        method: ``"ros2"`` (default, see module doc) or ``"rk4"``.
+        integrator: ``"ros2"`` (default, see module doc) or ``"rk4"``.
 
     Returns:
         The state at the end of the sample, the shape of ``x``.
     """
     return jnp.stack(
-        advance_tuple(tuple(x[i] for i in range(x.shape[0])), u, params, dt, substeps, method)
+        advance_tuple(tuple(x[i] for i in range(x.shape[0])), u, params, dt, substeps, integrator)
     )
 
 
-def advance_tuple(x, u, params: PlantParams, dt, substeps: int = 2, method: str = "ros2"):
+def advance_tuple(x, u, params: PlantParams, dt, substeps: int = 2, integrator: str = "ros2"):
     """:func:`advance` on a ``(y, v, p1, p2[, z])`` tuple (the form the simulation loops carry)."""
-    return advance_openings(x, [u] * (substeps + 1), params, dt, substeps, method)
+    return advance_openings(x, [u] * (substeps + 1), params, dt, substeps, integrator)
 
 
-def advance_openings(x, openings, params: PlantParams, dt, substeps: int, method: str = "ros2"):
+def advance_openings(x, openings, params: PlantParams, dt, substeps: int, integrator: str = "ros2"):
     """Advance a state tuple over one sample whose valve opening moves: ``openings`` (V) are the
     ``substeps + 1`` openings at the substep nodes ``t + j dt/substeps`` (see
     :func:`ros2_step`'s ``u_end``)."""
-    check_method(method, substeps)
-    step = _STEPS[method]
+    check_integrator(integrator, substeps)
+    step = _STEPS[integrator]
     h = dt / substeps
     for j in range(substeps):
         x = step(x, openings[j], params, h, openings[j + 1])

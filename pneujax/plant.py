@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from ._select import clip, maximum, minimum
-from .integrator import advance_openings, check_method
+from .integrator import advance_openings, check_integrator
 from .params import MAX_DELAY, PlantParams
 
 
@@ -116,7 +116,7 @@ def plant_step(
     params: PlantParams,
     dt,
     substeps: int = 2,
-    method: str = "ros2",
+    integrator: str = "ros2",
     spool=None,
 ) -> PlantState:
     """Advance the plant over one sample of length ``dt`` (s) with the command ``u`` (V) held.
@@ -127,14 +127,14 @@ def plant_step(
         params: Plant parameters.
         dt: Sample time, s.
         substeps: Integrator steps per sample (static).
-        method: ``"ros2"`` or ``"rk4"`` (static).
+        integrator: ``"ros2"`` or ``"rk4"`` (static).
         spool: ``spool_discretisation(params, dt / substeps)``, if already computed (loops pass
             it, so that the matrix exponential is evaluated once per run, not per sample).
 
     Returns:
         The :class:`PlantState` at the end of the sample.
     """
-    check_method(method, substeps)
+    check_integrator(integrator, substeps)
     h = dt / substeps
     u_valve, hist = delay_line(clip(u, -params.u_max, params.u_max), state.u_hist, params)
     phi, gam = spool_discretisation(params, h) if spool is None else spool
@@ -148,7 +148,7 @@ def plant_step(
         )
         openings.append(valve_opening(jnp.where(dynamic, s, u_valve), params))
     x = (state.y, state.v, state.p1, state.p2, state.z)
-    y, v, p1, p2, z = advance_openings(x, openings, params, dt, substeps, method)
+    y, v, p1, p2, z = advance_openings(x, openings, params, dt, substeps, integrator)
     s = jnp.where(dynamic, s, u_valve)
     sd = jnp.where(dynamic, sd, 0.0)
     return PlantState(y, v, p1, p2, z, s, sd, hist)

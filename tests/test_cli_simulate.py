@@ -75,6 +75,22 @@ def test_gains_json_shared_and_per_trajectory(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_integrator_flag_selects_the_integrator(tmp_path, capsys):
+    out = tmp_path / "sim"
+    argv = ["simulate", "--trajectories", "yd1", "--duration", DUR, "--no-plots"]
+    assert main([*argv, "--integrator", "rk4", "--substeps", "16", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "; RK4, 16 substeps;" in text
+    row = next(line for line in text.splitlines() if line.startswith("| yd1 |"))
+    g, plant = pj.thesis_gains("pid", "yd1"), pj.PlantParams.test_bed()
+    rk4 = pj.simulate("pid", g, "yd1", plant, duration=float(DUR), substeps=16, integrator="rk4")
+    assert float(row.split("|")[2]) == pytest.approx(1e3 * float(rk4.rmse), abs=1e-3)
+    with pytest.raises(SystemExit) as exc:  # argparse: exit code 2, before any output
+        main([*argv, "--integrator", "euler", "--out", str(tmp_path / "bad")])
+    assert exc.value.code == 2 and "invalid choice: 'euler'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 BAD = [
     ["--grid", "kx=1:2:3"],
     ["--grid", "kp=3:1:4"],

@@ -125,8 +125,8 @@ def test_bad_arguments(log):
         fit_plant(log, ["M", "M"], pj.PlantParams())
     with pytest.raises(ValueError, match="segment_s=10"):
         fit_plant(log, ["M"], pj.PlantParams(), segment_s=10.0)
-    with pytest.raises(ValueError, match="unknown fit method"):
-        fit_plant(log, ["M"], pj.PlantParams(), method="newton")
+    with pytest.raises(ValueError, match="unknown fit solver 'newton'"):
+        fit_plant(log, ["M"], pj.PlantParams(), solver="newton")
     with pytest.raises(ValueError, match="noise given for 'p3'"):
         fit_plant(log, ["M"], pj.PlantParams(), noise={"p3": 1.0})
 
@@ -147,6 +147,7 @@ def test_cli_fit_writes_plant_file_plot_summary(tmp_path, log, fitted, capsys):
         assert v == pytest.approx(fitted.value(f), rel=1e-4)  # CSV rounding only
         assert abs(v - true) < 3 * se
     assert doc["stderr"]["u_max"] is None and doc["meta"]["identifiable"]["u_max"] is False
+    assert doc["meta"]["solver"] == "lm" and "method" not in doc["meta"]
     summary = (out / "summary.md").read_text()
     assert summary in text
     assert "| u_max | 5 | — | — | **no**: no effect" in summary
@@ -154,6 +155,22 @@ def test_cli_fit_writes_plant_file_plot_summary(tmp_path, log, fitted, capsys):
     assert float(row.split("|")[3]) == pytest.approx(float(plant.M), rel=1e-4)
     assert (out / "fit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize(
+    "flag, match",
+    [
+        (["--solver", "newton"], "argument --solver: invalid choice: 'newton'"),
+        (["--method", "lm"], "unrecognized arguments: --method"),  # the tuner's flag only
+    ],
+)
+def test_cli_fit_bad_solver_flag(tmp_path, capsys, flag, match):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", str(tmp_path / "log.csv"), "--fit", "M", "--out", str(out), *flag])
+    assert exc.value.code == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
 
 
 def _write(path, header, rows):

@@ -198,8 +198,8 @@ STIFF = np.array([0.0, 0.0, 3.012e5, 1.5e5])  # chamber 1 at its dead volume, in
 
 @jax.jit
 def _amplifications(x):
-    def amp(substeps, method):
-        return jax.jacfwd(lambda z: advance(z, 5.0, P, TS, substeps, method))(x)[2, 2]
+    def amp(substeps, integrator):
+        return jax.jacfwd(lambda z: advance(z, 5.0, P, TS, substeps, integrator))(x)[2, 2]
 
     return amp(2, "ros2"), amp(1, "rk4")
 
@@ -212,9 +212,9 @@ def test_stiff_corner_ros2_contracts_rk4_amplifies():
     assert abs(rk4) > 2.0  # |R(hλ)| > 1: a perturbation grows every sample
 
 
-def _run(x0, u, n, substeps, method):
+def _run(x0, u, n, substeps, integrator):
     def body(x, _):
-        x = advance(x, u, P, TS, substeps, method)
+        x = advance(x, u, P, TS, substeps, integrator)
         return x, x
 
     return np.asarray(jax.lax.scan(body, jnp.asarray(x0), None, length=n)[1])

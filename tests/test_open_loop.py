@@ -140,8 +140,8 @@ def test_default_params_and_input_validation():
         open_loop(np.zeros((2, 5)), X0, P)
     with pytest.raises(ValueError, match="shape"):
         open_loop(u, X0[:3], P)
-    with pytest.raises(ValueError, match="rk5"):
-        open_loop(u, X0, P, method="rk5")
+    with pytest.raises(ValueError, match="unknown integrator 'rk5'"):
+        open_loop(u, X0, P, integrator="rk5")
     with pytest.raises(ValueError, match="substeps"):
         open_loop(u, X0, P, substeps=0)
 

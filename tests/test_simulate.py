@@ -86,6 +86,24 @@ def test_tracking_rmse_equals_rollout_and_no_recompile():
     )  # new smoothing values: no recompile
 
 
+def test_integrator_keyword_reaches_every_entry_point():
+    # ``integrator`` is a static argument of each jitted entry point: a misspelt static name
+    # would make the string a traced argument (an error), and a dropped one would run ROS2.
+    assert pj.INTEGRATORS == ("ros2", "rk4") and not hasattr(pj, "METHODS")
+    samples, y0 = reference_arrays("yd1", DT, 0.3)
+    g = as_f64(pj.thesis_gains("pid", "yd1"))
+    kw = {"substeps": 4, "integrator": "rk4"}
+    r = rollout("pid", g, samples, y0, P, **kw)
+    assert float(tracking_rmse("pid", g, samples, y0, P, **kw)) == pytest.approx(float(r.rmse))
+    assert float(pj.tracking_metrics("pid", g, samples, y0, P, **kw).rmse) == pytest.approx(
+        float(r.rmse)
+    )
+    s = pj.simulate("pid", g, (samples, y0), P, **kw)
+    np.testing.assert_array_equal(np.asarray(s.y), np.asarray(r.y))
+    ros2 = rollout("pid", g, samples, y0, P, substeps=4)
+    assert not np.array_equal(np.asarray(ros2.p1), np.asarray(r.p1))  # another integrator ran
+
+
 def test_public_names_are_functions_of_pneujax_not_module_attributes():
     # diffrax's layout: a private module, public names re-exported; ``pneujax.simulate`` is only
     # the function (no attributes glued on), the module is ``pneujax._simulate``.
@@ -217,8 +235,8 @@ def test_validation_errors():
         pj.simulate("pid", g, (jnp.zeros((10, 3)), 0.3))
     with pytest.raises(ValueError, match="key"):
         pj.simulate("pid", g, "yd1", duration=0.1, noise_std=(1e-6, 0.0, 0.0))
-    with pytest.raises(ValueError, match="method"):
-        pj.simulate("pid", g, "yd1", duration=0.1, method="euler")
+    with pytest.raises(ValueError, match="unknown integrator 'euler'"):
+        pj.simulate("pid", g, "yd1", duration=0.1, integrator="euler")
     with pytest.raises(ValueError, match="different lengths"):
         stack_references(("yd1", pj.Reference("short", pj.REFERENCES["yd1"].fn, duration=1.0)))
 

@@ -64,10 +64,10 @@ def add_parser(sub) -> None:
         help="weight of the segment continuity penalty (default 1)",
     )
     p.add_argument(
-        "--method",
+        "--solver",
         default="lm",
-        choices=["lm", "trf", "optimistix", "lbfgs"],
-        help="optimiser (default lm: MINPACK Levenberg-Marquardt; see pneujax.fit)",
+        choices=["lm", "trf", "optimistix", "lbfgs"],  # pneujax.fit.SOLVERS (not imported here)
+        help="least-squares solver (default lm: MINPACK Levenberg-Marquardt; see pneujax.fit)",
     )
     p.add_argument(
         "--max-steps", type=positive_int, default=200, help="most optimiser steps (default 200)"
@@ -133,7 +133,7 @@ def run(args) -> int:
             start,
             noise=noise,
             continuity_weight=args.continuity_weight,
-            method=args.method,
+            solver=args.solver,
             max_steps=args.max_steps,
             substeps=args.substeps,
             **kw,
@@ -151,7 +151,7 @@ def run(args) -> int:
             "iterations": res.iterations,
             "status": res.status.name,
             "wall_s": res.wall_s,
-            "method": res.method,
+            "solver": res.solver,
             "segments": int(res.segment_starts.size),
             "segment_s": float(res.segment_starts[1] * log.dt)
             if res.segment_starts.size > 1
@@ -185,7 +185,7 @@ def summary_markdown(res, source, start_label: str = "the start plant") -> str:
         "",
         f"Start values and fields not fitted: {start_label}.",
         "",
-        f"{res.method}, {res.iterations} steps: {message(res.status)} ({res.status.name}), "
+        f"{res.solver}, {res.iterations} steps: {message(res.status)} ({res.status.name}), "
         f"{res.wall_s:.1f} s; {res.segment_starts.size} segments; "
         f"s² = {res.cost:.3g} (≈ 1 when the model fits to the noise)",
         "",

@@ -117,7 +117,14 @@ def add_parser(sub) -> None:
         "--substeps",
         type=positive_int,
         default=2,
-        help="ROS2 integrator steps per 1.5 ms sample (default 2)",
+        help="integrator steps per 1.5 ms sample (default 2)",
+    )
+    p.add_argument(
+        "--integrator",
+        default="ros2",
+        choices=["ros2", "rk4"],  # pneujax.INTEGRATORS (not imported here)
+        help="ros2 (default: L-stable Rosenbrock) or rk4 (needs ~14+ substeps in the stiff "
+        "corner; docs/thesis_reading.md, Measured facts)",
     )
     p.add_argument(
         "--grid",
@@ -251,12 +258,18 @@ def _run_single(args, ctrl, trajectories, gains, label, dtype, out) -> int:
     results = {}
     for t in trajectories:
         results[t] = simulate(
-            ctrl.name, gains[t], t, args.params, duration=args.duration, substeps=args.substeps
+            ctrl.name,
+            gains[t],
+            t,
+            args.params,
+            duration=args.duration,
+            substeps=args.substeps,
+            integrator=args.integrator,
         )
     n = int(next(iter(results.values())).t.shape[0])
     head = (
-        f"{ctrl.name}: gains {label}; plant {plant_label(args)}; ROS2, {args.substeps} "
-        f"substeps; {dtype}; {n} samples ({n * TS:g} s)"
+        f"{ctrl.name}: gains {label}; plant {plant_label(args)}; {args.integrator.upper()}, "
+        f"{args.substeps} substeps; {dtype}; {n} samples ({n * TS:g} s)"
     )
     text = rmse_table(ctrl, results, gains, head)
     print(text, end="")
@@ -300,6 +313,7 @@ def _run_grid(args, ctrl, trajectories, gains, label, dtype, specs, heat, out) -
                     args.params,
                     duration=args.duration,
                     substeps=args.substeps,
+                    integrator=args.integrator,
                 ).rmse
             )
             for t in trajectories
@@ -326,6 +340,7 @@ def _run_grid(args, ctrl, trajectories, gains, label, dtype, specs, heat, out) -
         params=args.params,
         duration=args.duration,
         substeps=args.substeps,
+        integrator=args.integrator,
         memory_budget=budget,
         chunk_size=args.chunk_size,
         callback=report if out is not None else None,

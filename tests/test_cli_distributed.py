@@ -94,6 +94,9 @@ def test_two_processes_equal_one_process_bitwise(tmp_path, capsys):
     a, b = np.load(out2 / "rmse.npz"), np.load(out1 / "rmse.npz")
     assert sorted(a.files) == sorted(b.files)
     for k in a.files:
+        if k == "wall_s":  # the run's wall time: a measurement, not a result
+            assert a[k].dtype == b[k].dtype and float(a[k]) > 0
+            continue
         assert a[k].dtype == b[k].dtype and a[k].tobytes() == b[k].tobytes(), k
     assert bool(a["done"].all()) and np.isfinite(a["rmse"]).all()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["one", "two"]  # no staging left

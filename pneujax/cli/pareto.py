@@ -20,11 +20,14 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
 
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     trajs = list(dict.fromkeys(r["trajectory"] for r in rows))
+    from matplotlib.ticker import LogLocator, NullFormatter
+
     fig, axes = plt.subplots(
         len(controllers),
         len(trajs),
-        figsize=(2.6 * len(trajs), 2.5 * len(controllers)),
+        figsize=(2.9 * len(trajs), 2.7 * len(controllers)),
         squeeze=False,
+        constrained_layout=True,
     )
     for ax in axes.flat:
         ax.set_visible(False)
@@ -39,11 +42,14 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
         ax.axvspan(0, th.nominal * 1e3, ymin=0, ymax=1, color="0.93", zorder=0)
         ax.axvline(th.nominal * 1e3, color="0.6", lw=0.8, ls="--")
         ax.axhline(th.val_p90 * 1e3, color="0.6", lw=0.8, ls="--")
-        tuned = [i for i in range(1, len(cands)) if good[i]]
+        tuned = [i for i in range(1, len(cands)) if good[i] and cands[i].weight is not None]
+        between = [i for i in range(1, len(cands)) if good[i] and cands[i].weight is None]
+        ax.plot(x[between], y[between], "D", color="0.55", ms=4, zorder=2,
+                label="thesis→w=1 segment")  # fmt: skip
         sc = ax.scatter(
             x[tuned],
             y[tuned],
-            c=[cands[i].weight if cands[i].weight is not None else 1.0 for i in tuned],
+            c=[cands[i].weight for i in tuned],
             cmap="viridis",
             vmin=0,
             vmax=1,
@@ -55,6 +61,9 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
             ax.plot(x[p.index], y[p.index], "o", mfc="none", mec="r", ms=13, mew=1.6, zorder=5)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        for axis in (ax.xaxis, ax.yaxis):  # decade ticks only: minor labels overlap
+            axis.set_major_locator(LogLocator(numticks=4))
+            axis.set_minor_formatter(NullFormatter())
         ax.set_title(f"{row['controller']} {row['trajectory']}" + (" (flag)" if p.flagged else ""),
                      fontsize=9)  # fmt: skip
         ax.tick_params(labelsize=7)
@@ -64,7 +73,8 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
         ax.set_ylabel(f"p90 over {n_validation}\nvalidation plants, mm", fontsize=8)
     fig.colorbar(sc, ax=axes, shrink=0.6, label="front weight w (0: nominal, 1: risk)")
     fig.suptitle(
-        f"Robust trade on {plant_label}: ★ thesis' gains, ○ the pick; grey: no worse nominally",
+        f"Robust trade on {plant_label}: ★ thesis' gains, ○ the pick, ◆ points between the "
+        "thesis' and the w = 1 gains; shaded: no worse nominally",
         fontsize=10,
     )
     fig.savefig(path, dpi=110)

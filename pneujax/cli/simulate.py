@@ -251,21 +251,26 @@ def run(args) -> int:
 # ----------------------------------------------------------------------------- single runs
 
 
-def _run_single(args, ctrl, trajectories, gains, label, dtype, out) -> int:
+def _simulate_one(args, ctrl, gains, trajectory):
+    """One run of the base gains on ``trajectory`` with the command's plant, duration, integrator
+    and substeps (a single run's result, and a grid's base RMSE)."""
     from .. import simulate
+
+    return simulate(
+        ctrl.name,
+        gains[trajectory],
+        trajectory,
+        args.params,
+        duration=args.duration,
+        substeps=args.substeps,
+        integrator=args.integrator,
+    )
+
+
+def _run_single(args, ctrl, trajectories, gains, label, dtype, out) -> int:
     from ..report import rmse_table, rmse_table_csv
 
-    results = {}
-    for t in trajectories:
-        results[t] = simulate(
-            ctrl.name,
-            gains[t],
-            t,
-            args.params,
-            duration=args.duration,
-            substeps=args.substeps,
-            integrator=args.integrator,
-        )
+    results = {t: _simulate_one(args, ctrl, gains, t) for t in trajectories}
     n = int(next(iter(results.values())).t.shape[0])
     head = (
         f"{ctrl.name}: gains {label}; plant {plant_label(args)}; {args.integrator.upper()}, "
@@ -296,29 +301,13 @@ def _fmt_time(s: float) -> str:
 def _run_grid(args, ctrl, trajectories, gains, label, dtype, specs, heat, out) -> int:
     """Evaluate the grid; write it into ``out`` (None: a process other than 0, which only
     computes its shard and writes nothing)."""
-    from .. import simulate
     from ..grid import evaluate_grid, grid_points
     from ..report import grid_arrays, grid_csv, grid_summary
 
     points = grid_points(specs, ctrl.name)
     n_points = int(next(iter(points.values())).shape[0])
     budget = args.memory_budget * 2**30
-    base_rmse = np.array(
-        [
-            float(
-                simulate(
-                    ctrl.name,
-                    gains[t],
-                    t,
-                    args.params,
-                    duration=args.duration,
-                    substeps=args.substeps,
-                    integrator=args.integrator,
-                ).rmse
-            )
-            for t in trajectories
-        ]
-    )
+    base_rmse = np.array([float(_simulate_one(args, ctrl, gains, t).rmse) for t in trajectories])
     t0 = time.perf_counter()
     if out is not None:
         progress(f"grid: {n_points} points x {len(trajectories)} trajectories, {dtype}; compiling")

@@ -1,5 +1,6 @@
 """The robust front's pick rule and its validation evaluation (tuning.front)."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -111,3 +112,170 @@ def test_front_weight_mixes_nominal_and_risk():
         np.testing.assert_allclose(got, (1 - w) * r_nom + w * cvar, rtol=1e-10)
     with pytest.raises(ValueError, match="needs an ensemble"):
         Problem(space, ("yd1",), make_layout(1, 1, 0), nominal, 0.4, 1, front_weight=0.5)
+
+
+# -- the constrained search (tuning.objective.constrained_rmse) --------------------------------
+
+
+def test_constraint_penalty_is_zero_inside_the_caps_and_positive_outside():
+    from tuning.objective import constrained_rmse, constraint_excess, constraint_limits
+
+    # caps: RMSE 2 mm, Δu 20 mV; numbers by hand
+    assert float(constraint_excess(1.5e-3, 0.010, 2e-3, 0.02)) == 0.0
+    assert float(constraint_excess(2e-3, 0.02, 2e-3, 0.02)) == 0.0  # on the caps
+    assert float(constraint_excess(3e-3, 0.010, 2e-3, 0.02)) == pytest.approx(0.5)
+    assert float(constraint_excess(1e-3, 0.05, 2e-3, 0.02)) == pytest.approx(1.5)
+    assert float(constraint_excess(3e-3, 0.05, 2e-3, 0.02)) == pytest.approx(2.0)
+    # r = mix + μ·ref·excess: 4 mm + 10·5 mm·0.5 = 29 mm
+    lim = np.array([5e-3, 2e-3, 0.02])
+    assert float(constrained_rmse(4e-3, 3e-3, 0.01, lim, 10.0)) == pytest.approx(29e-3)
+    assert float(constrained_rmse(4e-3, 1e-3, 0.01, lim, 10.0)) == 4e-3
+    # caps: (1 − margin)·thesis, the chatter cap floored at CHATTER_FLOOR (20 mV) first
+    got = constraint_limits([5e-3, 6e-3], [2e-3, 3e-3], [0.001, 0.05], 0.1)
+    np.testing.assert_allclose(got, [[5e-3, 1.8e-3, 0.018], [6e-3, 2.7e-3, 0.045]])
+
+
+def _constrained_pid(margin=0.0, mu=10.0):
+    """The shapes of test_front_weight_mixes_nominal_and_risk (one compiled front program):
+    PID, y_d1, 0.4 s, 1 substep, 4 plants; w = 1 and μ as data."""
+    from tuning.objective import Problem, make_layout
+    from tuning.space import make_space
+
+    nominal = PlantParams()
+    ens = draw_ensemble(4, seed=3, nominal=nominal)
+    space = make_space("pid", ("yd1",), 10.0)
+    prob = Problem(space, ("yd1",), make_layout(1, 1, 0), nominal, 0.4, 1, ensemble=ens,
+                   constraint_weight=mu, constraint_margin=margin)  # fmt: skip
+    return prob, nominal, ens, space
+
+
+def _direct(g, nominal, ens):
+    """(nominal RMSE, nominal Δu RMS, CVaR_0.75 of 4 plants = the worst), one run at a time."""
+    ref, y0 = reference_arrays("yd1", duration=0.4)
+    m = pneujax.tracking_metrics("pid", g, ref, y0, nominal, substeps=1)
+    r = [
+        float(
+            pneujax.tracking_rmse(
+                "pid", g, ref, y0,
+                nominal.replace(
+                    **{f: float(np.asarray(getattr(ens.params, f))[e]) for f in ens.factors}
+                ),
+                substeps=1,
+            )
+        )
+        for e in range(ens.n)
+    ]  # fmt: skip
+    return float(m.rmse), float(m.du_rms), max(r)
+
+
+def _gains(space, th):
+    return thesis_gains("pid", "yd1")._replace(**dict(zip(space.fields, np.exp(th), strict=True)))
+
+
+def test_constrained_rmse_is_risk_plus_penalty_of_separate_runs():
+    """A constrained problem's RMSE-equivalent is CVaR + μ·CVaR(thesis)·excess, the caps the
+    thesis' nominal numbers times (1 − margin), all computed here from single runs."""
+    from tuning.front import CHATTER_FLOOR
+
+    mu, margin = 10.0, 0.2
+    prob, nominal, ens, space = _constrained_pid(margin, mu)
+    th0 = prob.thesis_theta()
+    nom_th, du_th, cvar_th = _direct(thesis_gains("pid", "yd1"), nominal, ens)
+    caps = ((1 - margin) * nom_th, (1 - margin) * max(du_th, CHATTER_FLOOR))
+    np.testing.assert_allclose(prob.limits[0], [cvar_th, *caps], rtol=1e-10)
+    theta = th0.copy()
+    theta[0, space.fields.index("kp")] += np.log(0.5)  # worse on the nominal plant
+    rmse, _, rmse_th, _ = prob.report_metrics(theta, 1)
+    for th, got in ((theta[0], rmse[0]), (th0[0], rmse_th[0])):
+        nom, du, cvar = _direct(_gains(space, th), nominal, ens)
+        excess = max(nom / caps[0] - 1, 0) + max(du / caps[1] - 1, 0)
+        assert excess > 0.2  # the thesis' own: 1/0.8 − 1 = 0.25 on its RMSE
+        np.testing.assert_allclose(got, cvar + mu * cvar_th * excess, rtol=1e-10)
+
+
+def test_constrained_gradient_agrees_with_central_differences():
+    prob, *_ = _constrained_pid()
+    theta = prob.thesis_theta().copy()
+    theta[0, 0] += np.log(0.5)  # kp halved: the nominal RMSE cap is active
+    free = prob.data[:2] + (prob.data[2]._replace(constraint_weight=np.float64(0)),)
+    free = free + prob.data[3:]
+    smoothing = 0.5  # smooth surrogate: differentiable, FD is meaningful
+    loss, g, _ = prob.value_and_grad(jnp.asarray(theta), smoothing)
+    loss_free = prob.value_and_grad(jnp.asarray(theta), smoothing, free)[0]
+    assert float(loss[0] - loss_free[0]) > 0.5  # the penalty is on
+    h = 1e-5
+    for k in range(theta.shape[1]):
+        tp, tm = theta.copy(), theta.copy()
+        tp[0, k] += h
+        tm[0, k] -= h
+        fd = (
+            float(prob.value_and_grad(jnp.asarray(tp), smoothing)[0][0])
+            - float(prob.value_and_grad(jnp.asarray(tm), smoothing)[0][0])
+        ) / (2 * h)
+        assert float(g[0, k]) == pytest.approx(fd, rel=2e-4, abs=1e-8), (k, g[0, k], fd)
+
+
+def test_constrained_search_holds_the_nominal_cap_where_the_risk_alone_does_not():
+    """A tiny tuning (the best of a fixed candidate set by the exact loss, one program, μ as
+    data): with μ = 0 the risk alone picks a point worse than the thesis' gains on the nominal
+    plant; with μ = 10 the pick is at or below the cap. Nominal RMSEs from separate runs."""
+    prob, nominal, ens, space = _constrained_pid()
+    th0 = prob.thesis_theta()
+    cands = [th0[0]]
+    for name, factor in (("kp", 0.5), ("kp", 0.7), ("kd", 3.0), ("kd", 5.0)):
+        t = th0[0].copy()
+        t[space.fields.index(name)] += np.log(factor)
+        cands.append(t)
+    free = prob.data[:2] + (prob.data[2]._replace(constraint_weight=np.float64(0)),)
+    free = free + prob.data[3:]
+
+    def best(data):
+        losses = [float(prob.value_and_grad(jnp.asarray(t[None]), 0.0, data)[0][0]) for t in cands]
+        return cands[int(np.argmin(losses))]
+
+    cap = prob.limits[0, 1]
+    nom_free = _direct(_gains(space, best(free)), nominal, ens)[0]
+    nom_held = _direct(_gains(space, best(prob.data)), nominal, ens)[0]
+    assert nom_free > 1.1 * cap
+    assert nom_held <= cap
+
+
+def test_constraint_config_is_validated():
+    from tuning.autotune import TuneConfig
+    from tuning.objective import Problem, make_layout
+    from tuning.space import make_space
+
+    for bad in (dict(constraint_weight=-1.0, ensemble=4), dict(constraint_weight=float("nan")),
+                dict(constraint_weight=5.0, ensemble=0), dict(constraint_margin=1.0)):  # fmt: skip
+        with pytest.raises(ValueError, match="constraint_"):
+            TuneConfig(**bad).validate()
+    space = make_space("pid", ("yd1",), 10.0)
+    with pytest.raises(ValueError, match="constraint_weight 5.0 > 0 needs an ensemble"):
+        Problem(space, ("yd1",), make_layout(1, 1, 0), PlantParams(), 0.4, 1, constraint_weight=5.0)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--constraint-weight", "-1"], "--constraint-weight"),
+        (["--constraint-weight", "nan"], "--constraint-weight"),
+        (["--nominal", "--constraint-weight", "3"], "--constraint-weight needs a robust run"),
+        (["--nominal", "--constraint-margin", "0.1"], "--constraint-margin needs a robust run"),
+        (["--constraint-margin", "1.5"], "--constraint-margin must be in [0, 1)"),
+    ],
+)
+def test_constraint_flags_exit_2_with_one_line(tmp_path, capsys, monkeypatch, args, needle):
+    from pneujax.cli import main
+
+    monkeypatch.setenv("PNEUJAX_NO_COMPILE_CACHE", "1")
+    out = tmp_path / "out"
+    usage = False
+    try:
+        code = main(["autotune", "--controllers", "pid", *args, "--out", str(out)])
+    except SystemExit as exc:  # argparse's own usage error (usage line + error line)
+        code, usage = exc.code, True
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "Traceback" not in err
+    assert usage or len(err.splitlines()) == 1
+    assert not out.exists()

@@ -111,6 +111,19 @@ class TuneConfig:
             :data:`tuning.robust.DEFAULT_RANGES`).
         front_weight: Robust runs: ``w`` of the front's objective ``(1 − w)·RMSE_nominal +
             w·risk`` (:mod:`tuning.front`; 1, the default: the risk alone).
+        constraint_weight: Robust runs: ``μ`` of the constrained search (0, the default: none).
+            With ``μ > 0`` each simulation's loss is ``risk/risk(thesis) + μ·(relu(RMSE_nom/
+            RMSE_cap − 1) + relu(Δu_nom/Δu_cap − 1))`` (+ the chatter term): the ensemble risk
+            the search minimises, and an exact penalty on the nominal plant's RMSE (m) above
+            ``RMSE_cap`` and its chatter (Δu RMS, V) above ``Δu_cap``, the thesis' gains'
+            nominal RMSE and ``max(their Δu RMS, tuning.front.CHATTER_FLOOR)`` (the rule of
+            :func:`tuning.front.pick`: do no harm on the nominal bench, no bang-bang valve);
+            :func:`tuning.objective.constrained_rmse`. With ``front_weight < 1`` the risk is
+            that front's mix. ``μ`` and the caps are data: one compiled program for all.
+        constraint_margin: The caps of ``constraint_weight`` at ``1 − margin`` of the thesis'
+            numbers, in ``[0, 1)``: the search tunes ``tune_duration`` s at ``substeps``, the
+            pick judges the whole run at ``report_substeps``, and a point tuned onto a cap
+            could land just above it there. 0.05: a guess, not measured.
         cma_full_max: Largest number of tuned parameters ``n`` (entries of ``θ``,
             :attr:`tuning.space.GainSpace.size`) for which CMA-ES learns a full covariance;
             above it, separable CMA-ES (diagonal covariance, pycma's ``CMA_diagonal``). Full
@@ -159,6 +172,8 @@ class TuneConfig:
     ensemble_seed: int = 0
     uncertainty: dict | None = None
     front_weight: float = 1.0
+    constraint_weight: float = 0.0
+    constraint_margin: float = 0.05
     cma_full_max: int = 32
     hybrid_gradient_min: int = 64
 
@@ -202,6 +217,12 @@ class TuneConfig:
             bad("ensemble", self.ensemble, "an integer >= 0 (0: nominal plant only)")
         if not (np.isfinite(self.front_weight) and 0.0 <= self.front_weight <= 1.0):
             bad("front_weight", self.front_weight, "in [0, 1]")
+        if not (np.isfinite(self.constraint_weight) and self.constraint_weight >= 0):
+            bad("constraint_weight", self.constraint_weight, "a finite number >= 0")
+        if self.constraint_weight > 0 and not self.ensemble:
+            bad("constraint_weight", self.constraint_weight, "0 without an ensemble")
+        if not (np.isfinite(self.constraint_margin) and 0.0 <= self.constraint_margin < 1.0):
+            bad("constraint_margin", self.constraint_margin, "in [0, 1)")
         if self.ensemble:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:

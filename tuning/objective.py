@@ -35,6 +35,7 @@ import dataclasses
 import math
 import time
 from functools import lru_cache, partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -191,9 +192,11 @@ class Spec:
         risk: ``(measure, alpha, temperature)`` over an ensemble, or None (one plant).
         uncertain: The ensemble's batched plant fields (vmap axis 0), or None (one plant).
         replicated: ``out_shardings`` of every jitted call (a sharded ensemble), or None.
-        front: The simulation's RMSE is ``(1 − w)·RMSE_nominal + w·risk`` (a point of the
-            robust front, :mod:`tuning.front`); ``w`` and the nominal plant are data (the
-            plants slot of :attr:`Problem.data` is ``(ensemble plants, nominal plant, w)``).
+        front: The simulation's RMSE is ``(1 − w)·RMSE_nominal + w·risk``, plus the
+            constraint penalty of :func:`constrained_rmse` (a point of the robust front,
+            :mod:`tuning.front`); ``w``, ``μ``, the caps and the nominal plant are data (the
+            plants slot of :attr:`Problem.data` is :class:`FrontData`), so every weight and
+            constraint shares one program.
         shapes: Shape of each tuned leaf, or None (a plain space: scalar log leaves).
         factors: Per tuned leaf, ``s`` of ``value = s·θ`` (linear leaf) or 0.0 (log leaf,
             ``value = exp(θ)``), or None (a plain space); :class:`tuning.space.GainSpace`.
@@ -242,6 +245,67 @@ def _jit(spec: Spec, fn):
     return out
 
 
+class FrontData(NamedTuple):
+    """The plants slot of a front problem's :attr:`Problem.data` (all data, none static).
+
+    Attributes:
+        ensemble: The ensemble's plants (batched fields, :class:`tuning.robust.Ensemble`).
+        nominal: The nominal plant.
+        weight: ``w`` of ``(1 − w)·RMSE_nominal + w·risk``, ``()``.
+        constraint_weight: ``μ`` of the constraint penalty, ``()`` (0: none).
+        limits: Per trajectory ``(RMSE_ref m, RMSE cap m, Δu_RMS cap V)``, ``(T, 3)``
+            (:func:`constrained_rmse`; caps ``inf`` when ``μ = 0``).
+    """
+
+    ensemble: object
+    nominal: object
+    weight: object
+    constraint_weight: object
+    limits: object
+
+
+def constraint_excess(rmse_nominal, du_nominal, rmse_cap, du_cap):
+    """``relu(RMSE_nom/RMSE_cap − 1) + relu(Δu_nom/Δu_cap − 1)``: the relative excess of the
+    nominal plant's RMSE (m) and chatter (Δu RMS, V) over their caps; exactly 0 inside the caps
+    (jnp; works on numpy too)."""
+    over_r = rmse_nominal / rmse_cap - 1.0
+    over_du = du_nominal / du_cap - 1.0
+    return jnp.where(over_r > 0, over_r, 0.0) + jnp.where(over_du > 0, over_du, 0.0)
+
+
+def constrained_rmse(rmse_mix, rmse_nominal, du_nominal, limits, constraint_weight):
+    """A front simulation's RMSE-equivalent (m), with the nominal constraints as an exact
+    penalty:
+
+        r = RMSE_mix + μ · RMSE_ref · (relu(RMSE_nom/RMSE_cap − 1) + relu(Δu_nom/Δu_cap − 1))
+
+    ``RMSE_mix = (1 − w)·RMSE_nominal + w·risk``; ``limits = (RMSE_ref, RMSE_cap, Δu_cap)``
+    with ``RMSE_ref`` the thesis' gains' ``RMSE_mix``, so that the normalised loss
+    (:func:`normalised_loss`) is ``RMSE_mix/RMSE_mix(thesis) + μ·excess`` (+ the chatter
+    term): the risk ratio the search minimises plus ``μ`` times the relative excess of the
+    nominal plant's RMSE and Δu RMS over their caps (:func:`constraint_excess`). For ``μ``
+    above the constraints' Lagrange multipliers the penalty is exact: the constrained optimum
+    minimises it. ``μ = 0`` is the plain front."""
+    ref, cap_r, cap_du = limits[..., 0], limits[..., 1], limits[..., 2]
+    excess = constraint_excess(rmse_nominal, du_nominal, cap_r, cap_du)
+    return rmse_mix + constraint_weight * ref * excess
+
+
+def constraint_limits(rmse_ref, rmse_nominal, du_nominal, margin: float) -> np.ndarray:
+    """``limits`` of :func:`constrained_rmse` ``(T, 3)`` from the thesis' gains' numbers per
+    trajectory: ``RMSE_ref`` (m), and caps ``(1 − margin)·RMSE_nom`` (m) and ``(1 − margin)·
+    max(Δu_nom, CHATTER_FLOOR)`` (V), the rule of :func:`tuning.front.pick`: a point the
+    search keeps inside the caps can pass the pick. ``margin`` in ``[0, 1)`` keeps the search
+    that much inside: it tunes a shorter run at fewer substeps than the pick judges."""
+    from .front import CHATTER_FLOOR
+
+    keep = 1.0 - float(margin)
+    cap_du = keep * np.maximum(np.asarray(du_nominal, float), CHATTER_FLOOR)
+    return np.stack(
+        [np.asarray(rmse_ref, float), keep * np.asarray(rmse_nominal, float), cap_du], axis=-1
+    )
+
+
 # -- traceable pieces: pure functions of (spec, arrays) --------------------------------------
 # data = (refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis (T,))
 
@@ -266,12 +330,15 @@ def _gains_at(spec: Spec, base, theta, traj):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse"):
+def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse",
+         traj=0):  # fmt: skip
     """``(RMSE m, Δu_RMS V)`` of one simulation (Δu 0 unless ``chatter``); on an ensemble, the
-    risk of the RMSEs over its plants and their mean chatter. ``grad_guard``: the loop's
-    derivative guard (:mod:`pneujax._guard`), ``"forward"`` under ``jax.jacfwd``."""
+    risk of the RMSEs over its plants and their mean chatter; on a front, the RMSE-equivalent
+    of :func:`constrained_rmse` (``traj``: the simulation's trajectory index, for its limits).
+    ``grad_guard``: the loop's derivative guard (:mod:`pneujax._guard`), ``"forward"`` under
+    ``jax.jacfwd``."""
 
-    def run(params):
+    def run(params, chatter=chatter):
         if chatter:
             return loss_terms(
                 spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing, grad_guard
@@ -284,14 +351,16 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
 
     if spec.uncertain is None:
         return run(plants)
-    if spec.front:  # (1 − w)·nominal + w·risk (tuning.front), w traced: one program for all w
-        plants, nominal, w = plants
+    if spec.front:  # (1 − w)·nominal + w·risk (tuning.front), w, μ traced: one program
+        plants, nominal, w, mu, limits = plants
     axes = PlantParams.axes(None, **{f: 0 for f in spec.uncertain})
     r, du = jax.vmap(run, in_axes=(axes,))(plants)
     measure, alpha, temperature = spec.risk
     r_risk, du_mean = risk(r, measure, alpha, temperature), jnp.mean(du)
     if spec.front:
-        return (1.0 - w) * run(nominal)[0] + w * r_risk, du_mean
+        r_nom, du_nom = run(nominal, chatter=True)
+        mix = (1.0 - w) * r_nom + w * r_risk
+        return constrained_rmse(mix, r_nom, du_nom, limits[traj], mu), du_mean
     return r_risk, du_mean
 
 
@@ -299,8 +368,12 @@ def _runs(spec: Spec, data, gains, traj, smoothing):
     """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``, at the
     tuning's substeps (chatter computed only when it is penalised)."""
     refs, y0, plants = data[:3]
-    one = partial(_one, spec, plants, substeps=spec.substeps, chatter=spec.chatter_weight > 0)
-    return jax.vmap(one, (0, 0, 0, None))(gains, refs[traj], y0[traj], smoothing)
+
+    def one(g, ref, y, t):
+        return _one(spec, plants, g, ref, y, smoothing, spec.substeps, spec.chatter_weight > 0,
+                    traj=t)  # fmt: skip
+
+    return jax.vmap(one)(gains, refs[traj], y0[traj], jnp.asarray(traj))
 
 
 def _sim_metrics(spec: Spec, theta, smoothing, data):
@@ -334,7 +407,7 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
         j = jnp.asarray(lay.sim_traj)[s_idx]
         r, du = _one(
             spec, plants, _gains_at(spec, base, th_s, j), refs[j], y0[j], smoothing,
-            spec.substeps, spec.chatter_weight > 0, grad_guard="forward",
+            spec.substeps, spec.chatter_weight > 0, grad_guard="forward", traj=j,
         )  # fmt: skip
         loss = normalised_loss(r, du, rmse_thesis[j], du_thesis[j], spec.chatter_weight)
         return loss, (r, du)
@@ -347,10 +420,14 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
     return _member_loss(spec, data, r, du), g, r
 
 
-def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int):
-    """Exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)``."""
-    one = partial(_one, spec, plants, smoothing=0.0, substeps=substeps, chatter=True)
-    return jax.vmap(one)(gains, refs, y0)
+def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj):
+    """Exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)`` of
+    trajectory indices ``traj`` ``(B,)``."""
+
+    def one(g, ref, y, t):
+        return _one(spec, plants, g, ref, y, 0.0, substeps, True, traj=t)
+
+    return jax.vmap(one)(gains, refs, y0, jnp.asarray(traj))
 
 
 # -- the compiled functions, one per spec (and substep count) --------------------------------
@@ -391,8 +468,8 @@ def _report_fn(spec: Spec, substeps: int):
         lay = spec.layout
         sims = lay.sim_traj
         gains = _gains_at(spec, base, theta[lay.sim_member], sims)
-        tuned = _exact_batch(spec, plants, gains, refs[sims], y0[sims], substeps)
-        thesis = _exact_batch(spec, plants, base, refs, y0, substeps)
+        tuned = _exact_batch(spec, plants, gains, refs[sims], y0[sims], substeps, sims)
+        thesis = _exact_batch(spec, plants, base, refs, y0, substeps, np.arange(lay.n_traj))
         return (*tuned, *thesis)
 
     return _jit(spec, report)
@@ -401,7 +478,26 @@ def _report_fn(spec: Spec, substeps: int):
 @lru_cache(maxsize=64)
 def _thesis_fn(spec: Spec, substeps: int):
     """Jitted ``(data) -> (rmse_thesis (T,), du_thesis (T,))`` of the base gains."""
-    return _jit(spec, lambda data: _exact_batch(spec, data[2], data[3], data[0], data[1], substeps))
+    traj = np.arange(spec.n_traj)
+    return _jit(
+        spec, lambda data: _exact_batch(spec, data[2], data[3], data[0], data[1], substeps, traj)
+    )
+
+
+@lru_cache(maxsize=64)
+def _nominal_fn(spec: Spec, substeps: int):
+    """Jitted ``(data) -> (RMSE (T,) m, Δu_RMS (T,) V)`` of the base gains on a front's nominal
+    plant alone (:class:`FrontData`): the thesis' gains' numbers the caps are made of."""
+
+    def nominal(data):
+        refs, y0, plants, base = data[:4]
+
+        def one(g, ref, y):
+            return loss_terms(spec.controller, g, ref, y, plants.nominal, spec.dt, substeps)
+
+        return jax.vmap(one)(base, refs, y0)
+
+    return _jit(spec, nominal)
 
 
 def compiled_programs() -> int:
@@ -436,6 +532,14 @@ class Problem:
             ``(1 − w)·RMSE on params + w·risk over the ensemble`` (m), a point of the robust
             front (:mod:`tuning.front`), normalised by the same mix of the thesis' gains. 1
             (the default) is the plain risk; every ``w < 1`` shares one compiled program.
+        constraint_weight: ``μ >= 0`` (needs an ensemble): the nominal constraints of
+            :func:`constrained_rmse` as an exact penalty, ``RMSE_mix/RMSE_mix(thesis) +
+            μ·(relu(RMSE_nom/RMSE_cap − 1) + relu(Δu_nom/Δu_cap − 1))`` per simulation, the
+            caps the thesis' gains' nominal RMSE and ``max(Δu RMS, CHATTER_FLOOR)``
+            (:func:`constraint_limits`) over this problem's run. 0 (the default): no
+            constraint. A front problem (``w < 1`` or ``μ > 0``) has ``w``, ``μ`` and the caps
+            as data: every weight and constraint shares one compiled program.
+        constraint_margin: Caps at ``1 − margin`` of the thesis' numbers, in ``[0, 1)``.
 
     Compilation: the jitted functions are the module's cached ones for :attr:`spec`; every
     array is in :attr:`data` (module docstring).
@@ -464,12 +568,25 @@ class Problem:
         temperature: float = 0.1,
         report_duration: float | None = None,
         front_weight: float = 1.0,
+        constraint_weight: float = 0.0,
+        constraint_margin: float = 0.0,
     ):
         if not (np.isfinite(front_weight) and 0.0 <= front_weight <= 1.0):
             raise ValueError(f"front_weight must be in [0, 1], got {front_weight!r}")
-        front = front_weight < 1.0
+        if not (np.isfinite(constraint_weight) and constraint_weight >= 0):
+            raise ValueError(
+                f"constraint_weight must be a finite number >= 0, got {constraint_weight!r}"
+            )
+        if not (np.isfinite(constraint_margin) and 0.0 <= constraint_margin < 1.0):
+            raise ValueError(f"constraint_margin must be in [0, 1), got {constraint_margin!r}")
+        front = front_weight < 1.0 or constraint_weight > 0
         if front and ensemble is None:
-            raise ValueError(f"front_weight {front_weight} < 1 needs an ensemble")
+            what = (
+                f"front_weight {front_weight} < 1"
+                if front_weight < 1.0
+                else f"constraint_weight {constraint_weight} > 0"
+            )
+            raise ValueError(f"{what} needs an ensemble")
         if not (np.isfinite(chatter_weight) and chatter_weight >= 0):
             raise ValueError(f"chatter_weight must be a finite number >= 0, got {chatter_weight!r}")
         if grad_method not in GRAD_METHODS:
@@ -503,9 +620,13 @@ class Problem:
         )
         self.replicated = self.spec.replicated
         self.front_weight = float(front_weight)
+        self.constraint_weight = float(constraint_weight)
+        self.constraint_margin = float(constraint_margin)
         plants = self.params if ensemble is None else ensemble.params
-        if front:
-            plants = (plants, self.params, np.float64(front_weight))
+        n_t = len(self.trajectories)
+        if front:  # the thesis' own numbers first: no constraint (μ = 0, no caps)
+            free = np.tile(np.array([1.0, np.inf, np.inf]), (n_t, 1))
+            plants = FrontData(plants, self.params, np.float64(front_weight), np.float64(0), free)
         # Thesis gains of each trajectory: the non-tuned fields of every simulation come from
         # them, and the normalisation of the loss is the thesis' RMSE.
         run = report_duration if report_duration is not None else duration
@@ -513,7 +634,6 @@ class Problem:
         """The start (thesis) gains of each trajectory, as simulated (:func:`start_gains`)."""
         base = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *self.base_gains)
         refs, y0 = stack_references(self.trajectories, dt, duration)
-        n_t = len(self.trajectories)
         ones = np.ones(n_t)
         # The thesis' batch does not depend on the layout: one program for every layout.
         no_layout = dataclasses.replace(self.spec, n_per=0, n_shared=0)
@@ -528,6 +648,18 @@ class Problem:
                 if not np.isfinite(r)
             ]
             raise ValueError(f"the thesis gains give a non-finite RMSE on {bad}")
+        self.limits = None
+        """Constrained problems: :func:`constraint_limits` ``(T, 3)`` (RMSE_ref m, RMSE cap m,
+        Δu_RMS cap V per trajectory), else None."""
+        if front and constraint_weight > 0:
+            nominal = _nominal_fn(no_layout, int(substeps))(
+                self._place((refs, y0, plants, base, ones, ones))
+            )
+            self.limits = constraint_limits(
+                self.thesis_rmse, *(np.asarray(x) for x in nominal), constraint_margin
+            )
+            plants = plants._replace(constraint_weight=np.float64(constraint_weight),
+                                     limits=self.limits)  # fmt: skip
         norm = (self.thesis_rmse, self.thesis_chatter)
         self.data = self._place((refs, y0, plants, base, *norm))
         """``(refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis
@@ -542,8 +674,9 @@ class Problem:
     def from_config(cls, space, trajectories, layout, config, params=None, ensemble=None):
         """The problem a :class:`tuning.autotune.TuneConfig` describes (the one place that
         reads its fields): tuning run length ``tune_duration`` (or ``duration``), reports over
-        the whole run, ``substeps``, ``grad_method``, ``chatter_weight`` and the risk settings
-        (``risk``, ``cvar_alpha``, ``risk_temperature``) over ``ensemble``.
+        the whole run, ``substeps``, ``grad_method``, ``chatter_weight``, the risk settings
+        (``risk``, ``cvar_alpha``, ``risk_temperature``) over ``ensemble``, and the front's
+        ``front_weight``, ``constraint_weight`` and ``constraint_margin``.
 
         Raises:
             ValueError: ``tune_duration`` with trajectories of different lengths and no
@@ -579,6 +712,8 @@ class Problem:
             temperature=config.risk_temperature,
             report_duration=report,
             front_weight=config.front_weight if ensemble is not None else 1.0,
+            constraint_weight=config.constraint_weight if ensemble is not None else 0.0,
+            constraint_margin=config.constraint_margin,
         )
 
     def _place(self, tree):

@@ -296,6 +296,25 @@ def add_parser(sub) -> None:
         "thesis' gains on the nominal plant (RMSE, chatter) and at that p90 (pareto.md)",
     )
     p.add_argument(
+        "--constraint-weight",
+        type=nonnegative_float,
+        default=None,
+        metavar="MU",
+        help="robust runs: weight of the constrained search, one more tuning per controller "
+        "and a candidate of the front: minimise risk/risk_thesis + MU * (relu(nominal RMSE / "
+        "cap - 1) + relu(nominal RMS(du) / cap - 1)), the caps the thesis' gains' nominal RMSE "
+        "and max(their nominal RMS(du), 20 mV) (tuning.objective.constrained_rmse). 0: no "
+        "constrained search. Default "
+        f"{DEFAULT_CONSTRAINT_WEIGHT:g}",
+    )
+    p.add_argument(
+        "--constraint-margin",
+        type=float,
+        default=None,
+        help="caps of --constraint-weight at (1 - this) of the thesis' numbers, in [0, 1) "
+        "(default 0.05: the search's runs are shorter and coarser than the pick's)",
+    )
+    p.add_argument(
         "--validation",
         type=positive_int,
         default=32,
@@ -398,6 +417,15 @@ def _key(controller, trajectories, mode, cfg, plant=None) -> dict:
     }
 
 
+DEFAULT_CONSTRAINT_WEIGHT = 10.0
+"""``--constraint-weight`` of a robust ``pneujax autotune``: ``μ`` of the constrained search
+(:attr:`tuning.autotune.TuneConfig.constraint_weight`). An exact penalty needs ``μ`` above the
+constraints' Lagrange multipliers, the risk ratio gained per unit of relative nominal excess;
+the w = 1 search traded 1.2-4x the thesis' nominal RMSE for its risk, well under 1 per unit.
+Not tuned by a measurement."""
+CONSTRAINED = "constrained"
+"""The job kind (in place of a front weight) of the constrained search."""
+
 DEFAULT_FRONT = (1.0,)
 """Front weights of a robust ``pneujax autotune`` (``--front-weights``). By default only the
 risk-only search runs (w = 1), and the front is its gains, the thesis' gains and the points
@@ -424,24 +452,54 @@ def _front_weights(args, robust) -> tuple:
 
 
 def _jobs(setup) -> list:
-    """``[(controller, w)]``: each controller's plain run (w = 1), then its other weights."""
-    return [(c, 1.0) for c in setup.controllers] + [
-        (c, w) for c in setup.controllers for w in setup.front if w < 1.0
-    ]
+    """``[(controller, w)]``: each controller's plain run (w = 1), then its other weights, then
+    its constrained search (``w`` :data:`CONSTRAINED`) when ``--constraint-weight`` > 0."""
+    extra = [(c, w) for c in setup.controllers for w in setup.front if w < 1.0]
+    if setup.robust and setup.constraint[0] > 0:
+        extra += [(c, CONSTRAINED) for c in setup.controllers]
+    return [(c, 1.0) for c in setup.controllers] + extra
 
 
-def _job_config(setup, c: str, w: float):
+def _job_config(setup, c: str, w):
     cfg = setup.configs[c]
+    if w == CONSTRAINED:
+        mu, margin = setup.constraint
+        return dataclasses.replace(cfg, constraint_weight=mu, constraint_margin=margin)
     return cfg if w == 1.0 else dataclasses.replace(cfg, front_weight=w)
 
 
-def _job_mode(args, w: float) -> str:
-    """A front point (w < 1) is picked per trajectory: its run tunes that mode only."""
+def _job_mode(args, w) -> str:
+    """A front point (w < 1, or the constrained search) is picked per trajectory: its run tunes
+    that mode only."""
     return args.mode if w == 1.0 else "per_trajectory"
 
 
-def _job_name(c: str, w: float) -> str:
+def _job_name(c: str, w) -> str:
+    """The job's checkpoint name (each kind its own file, and its own key: the config)."""
+    if w == CONSTRAINED:
+        return f"{c}_{CONSTRAINED}"
     return c if w == 1.0 else f"{c}_w{w:g}"
+
+
+def _constraint(args, robust) -> tuple:
+    """``(μ, margin)`` of the constrained search (robust runs; μ = 0: none), CLIError for a bad
+    value or a nominal run that names one."""
+    from tuning.autotune import TuneConfig
+
+    asked = args.constraint_weight is not None or args.constraint_margin is not None
+    if not robust:
+        if asked:
+            flag = "--constraint-weight" if args.constraint_weight is not None else (
+                "--constraint-margin")  # fmt: skip
+            raise CLIError(f"{flag} needs a robust run (it cannot be used with --nominal)")
+        return (0.0, TuneConfig.constraint_margin)
+    mu = DEFAULT_CONSTRAINT_WEIGHT if args.constraint_weight is None else args.constraint_weight
+    margin = args.constraint_margin
+    if margin is None:
+        margin = TuneConfig.constraint_margin
+    elif not (np.isfinite(margin) and 0.0 <= margin < 1.0):
+        raise CLIError(f"--constraint-margin must be in [0, 1), got {margin:g}")
+    return (float(mu), float(margin))
 
 
 @dataclasses.dataclass
@@ -456,6 +514,8 @@ class _Setup:
     nominal_gains: dict | None
     front: tuple = (1.0,)
     plant: str = ""
+    constraint: tuple = (0.0, 0.05)
+    """``(μ, margin)`` of the constrained search (μ = 0: none)."""
     """How outputs name the nominal plant (:func:`pneujax.cli.inputs.plant_label`)."""
 
 
@@ -560,7 +620,7 @@ def _parse_inputs(args) -> _Setup:
     front = _front_weights(args, robust)
     return _Setup(
         controllers, trajectories, params, robust, configs, nominal_gains, front,
-        plant_label(args),
+        plant_label(args), _constraint(args, robust),
     )  # fmt: skip
 
 
@@ -652,7 +712,7 @@ def _progress_and_checkpoint(args, setup: _Setup, c: str, w: float, cfg, mode: s
     n_traj, t0 = len(setup.trajectories), time.perf_counter()
     path = Path(args.out) / "checkpoint" / f"{_job_name(c, w)}{CHECKPOINT_SUFFIX}"
     key = _key(c, setup.trajectories, mode, cfg, setup.params)
-    label = c if w == 1.0 else f"{c} front w={w:g}"
+    label = c if w == 1.0 else (f"{c} {w}" if w == CONSTRAINED else f"{c} front w={w:g}")
 
     def show(rec):
         if dist.is_writer:
@@ -677,10 +737,15 @@ def _pick_from_front(args, setup: _Setup, jobs: dict, results: dict):
     whose front weights did not all finish (Ctrl-C) is picked from what did."""
     from .front import pick_all
 
-    extra = {c: {w: r for (c2, w), r in jobs.items() if c2 == c and w < 1.0} for c in results}
+    extra = {
+        c: {w: r for (c2, w), r in jobs.items() if c2 == c and w != CONSTRAINED and w < 1.0}
+        for c in results
+    }
+    constrained = {c: jobs[c, CONSTRAINED] for c in results if (c, CONSTRAINED) in jobs}
     return pick_all(
-        results, extra, setup.trajectories, setup.configs, setup.params, args.validation
-    )
+        results, extra, setup.trajectories, setup.configs, setup.params, args.validation,
+        constrained=constrained,
+    )  # fmt: skip
 
 
 def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) -> str:

@@ -5,8 +5,12 @@ For each controller of a robust run: the plain robust tuning (``w = 1``) has run
 same preset). The candidates of each trajectory are the thesis' gains, each weight's tuned
 gains, and points on the log-gain segment from the thesis' gains to the ``w = 1`` gains
 (:data:`SEGMENT`): the issue's probe found points there that beat the robust end on both counts.
-All are judged on a validation ensemble (:data:`tuning.front.VALIDATION_SEED_OFFSET`) and the
-pick (:func:`tuning.front.pick`) goes into ``gains.json``. The weights' tunings are jobs of
+With ``--constraint-weight`` > 0 (the default) the constrained search's gains are one more
+candidate (label ``constrained``): the risk minimised with the nominal plant's RMSE and chatter
+held at the thesis' gains' (:func:`tuning.objective.constrained_rmse`), the point the pick looks
+for, searched for directly instead of found on the way. All are judged on a validation ensemble
+(:data:`tuning.front.VALIDATION_SEED_OFFSET`) and the pick (:func:`tuning.front.pick`) goes into
+``gains.json``. The weights' and the constrained tunings are jobs of
 :func:`pneujax.cli.autotune._tune_all` (each checkpointed and resumable).
 """
 
@@ -24,10 +28,16 @@ def _along(space, thesis, tuned, frac: float):
     return space.gains_with(tuned, theta)
 
 
-def candidates(controller: str, trajectory: str, robust, extra: dict, space) -> list:
+CONSTRAINED_LABEL = "constrained"
+"""Label of the constrained search's candidate (its weight is None: not a front weight)."""
+
+
+def candidates(controller: str, trajectory: str, robust, extra: dict, space,
+               constrained=None) -> list:  # fmt: skip
     """``[(label, weight, gains)]`` of one trajectory: the thesis' gains first, then each
     weight's tuned gains (``extra``: ``{w: TuneResult}``, and ``robust`` for ``w = 1``), then the
-    segment points."""
+    segment points, then the constrained search's gains (``constrained``: a TuneResult, or
+    None)."""
     from pneujax.controllers import reference_gains
 
     thesis = reference_gains(controller, trajectory)
@@ -38,14 +48,18 @@ def candidates(controller: str, trajectory: str, robust, extra: dict, space) -> 
     out.append(("w=1", 1.0, tuned))
     for a in SEGMENT:
         out.append((f"{a:g} of thesis→w=1", None, _along(space, thesis, tuned, a)))
+    if constrained is not None:
+        out.append((CONSTRAINED_LABEL, None, constrained.per_trajectory[trajectory]))
     return out
 
 
 def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_validation: int,
-             substeps: int = 2):  # fmt: skip
+             substeps: int = 2, constrained: dict | None = None):  # fmt: skip
     """Judge every candidate on the validation ensemble and pick. Returns ``(rows, picks)``:
     ``rows`` for :func:`tuning.front.front_tables`, ``picks`` ``{controller: {trajectory:
-    gains}}``."""
+    gains}}``. ``constrained``: ``{controller: TuneResult}`` of the constrained searches that
+    ran."""
+    constrained = constrained or {}
     from tuning.front import VALIDATION_SEED_OFFSET, evaluate_candidates, pick
     from tuning.robust import draw_ensemble
     from tuning.space import make_space
@@ -66,8 +80,8 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
         space = make_space(c, trajectories, cfg.band, res.fields)
         for t in trajectories:
             cands = evaluate_candidates(
-                c, candidates(c, t, res, extra.get(c, {}), space), t, val, nominal, substeps,
-                cfg.duration,
+                c, candidates(c, t, res, extra.get(c, {}), space, constrained.get(c)), t, val,
+                nominal, substeps, cfg.duration,
             )  # fmt: skip
             p = pick(cands)
             rows.append({"controller": c, "trajectory": t, "candidates": cands, "pick": p})

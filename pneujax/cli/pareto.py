@@ -18,6 +18,8 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from .front import CONSTRAINED_LABEL
+
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     trajs = list(dict.fromkeys(r["trajectory"] for r in rows))
     from matplotlib.ticker import LogLocator, NullFormatter
@@ -43,9 +45,13 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
         ax.axvline(th.nominal * 1e3, color="0.6", lw=0.8, ls="--")
         ax.axhline(th.val_p90 * 1e3, color="0.6", lw=0.8, ls="--")
         tuned = [i for i in range(1, len(cands)) if good[i] and cands[i].weight is not None]
-        between = [i for i in range(1, len(cands)) if good[i] and cands[i].weight is None]
+        held = [i for i in range(1, len(cands)) if good[i] and cands[i].label == CONSTRAINED_LABEL]
+        between = [i for i in range(1, len(cands))
+                   if good[i] and cands[i].weight is None and i not in held]  # fmt: skip
         ax.plot(x[between], y[between], "D", color="0.55", ms=4, zorder=2,
                 label="thesis→w=1 segment")  # fmt: skip
+        ax.plot(x[held], y[held], "s", color="tab:orange", ms=6, zorder=3,
+                label="constrained")  # fmt: skip
         sc = ax.scatter(
             x[tuned],
             y[tuned],
@@ -74,7 +80,8 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
     fig.colorbar(sc, ax=axes, shrink=0.6, label="front weight w (0: nominal, 1: risk)")
     fig.suptitle(
         f"Robust trade on {plant_label}: ★ thesis' gains, ○ the pick, ◆ points between the "
-        "thesis' and the w = 1 gains; shaded: no worse nominally",
+        "thesis' and the w = 1 gains, ■ the constrained search (risk with the nominal RMSE "
+        "and chatter held); shaded: no worse nominally",
         fontsize=10,
     )
     fig.savefig(path, dpi=110)

@@ -63,7 +63,10 @@ def test_autotune_robust_with_trajectory_and_plant_files_writes_gains_and_plots(
     import csv
 
     front = list(csv.DictReader(open(out / "pareto.csv")))
-    assert [r["gains"] for r in front][:2] == ["thesis", "w=1"] and len(front) == 5
+    # thesis, w=1, three segment points, and the constrained search (the default front)
+    assert [r["gains"] for r in front][:2] == ["thesis", "w=1"] and len(front) == 6
+    assert front[-1]["gains"] == "constrained"
+    assert (out / "checkpoint" / "pid_constrained.npz").is_file()
     (picked,) = [r for r in front if r["pick"] in ("pick", "flag")]
     held = list(csv.DictReader(open(out / "robust_heldout.csv")))
     (row,) = [r for r in held if r["gains"] == "pick (gains.json)"]

@@ -11,6 +11,14 @@ the suite short (most of its time is XLA compilation, not simulation):
   ``PNEUJAX_TEST_COMPILE_CACHE=0`` turns it off. A cache hit gives the executable a cold compile
   gives (the cache key is the program, the XLA flags and the JAX version), so no result depends
   on it. The session summary says how many compilations it saved.
+* **XLA's optimiser mostly off** (``JAX_DISABLE_MOST_OPTIMIZATIONS=1``: LLVM at -O0, no
+  expensive passes). A gradient program of the tuner then compiles in about half the time
+  (measured on one core: 15 s against 8 s for a PID ``value_and_grad``), while the suite's short
+  runs take a few milliseconds longer. The suite checks what the programs compute, not how fast
+  XLA makes them: IEEE arithmetic is the same at every level (XLA's CPU backend does not use fast
+  math), and every comparison the suite makes is between programs compiled the same way.
+  Benchmarks, experiments and the CLI run at XLA's default level.
+  ``PNEUJAX_TEST_FULL_OPTIMIZATION=1`` runs the suite at the default level instead.
 * **The longest files first** (:data:`FIRST`): with ``--dist worksteal`` (the default options in
   pyproject.toml) each worker starts on one contiguous half of the suite and an idle worker takes
   tests from the end of the other's queue, so the long multi-process tests start at once and the
@@ -45,6 +53,12 @@ def _compile_cache_dir() -> Path | None:
         return None  # an unwritable folder costs compile time, nothing else
     return path
 
+
+OPT_ENV = "PNEUJAX_TEST_FULL_OPTIMIZATION"
+if os.environ.get(OPT_ENV, "") in ("", "0"):
+    # XLA at its lowest optimisation (module doc); environment first, so that the xdist workers and
+    # every CLI subprocess inherit it (JAX reads it when it is imported).
+    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 _CACHE = _compile_cache_dir()
 if _CACHE is not None:
@@ -102,8 +116,17 @@ def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: files stay whole
 
 
-# Compilation-cache statistics of each process, summed over the xdist workers in the summary.
-_STATS = {"hits": 0, "misses": 0, "saved_s": 0.0}
+# Compilation statistics of each process, summed over the xdist workers in the summary: cache
+# hits and misses, and the seconds spent tracing (Python: jaxprs), lowering (to MLIR) and
+# compiling (XLA, or loading from the cache). Nested traces (a jitted function called inside
+# another's trace) are counted once: only the outermost span adds.
+_STATS = {"hits": 0, "misses": 0, "saved_s": 0.0, "trace_s": 0.0, "lower_s": 0.0, "xla_s": 0.0}
+_SPANS: list = []
+_TRACE, _LOWER, _XLA = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
 
 
 def _on_event(event, **kwargs):
@@ -116,16 +139,36 @@ def _on_event(event, **kwargs):
 def _on_duration(event, duration, **kwargs):
     if event == "/jax/compilation_cache/compile_time_saved_sec":
         _STATS["saved_s"] += duration
+    elif event == _LOWER:
+        _STATS["lower_s"] += duration
+    elif event == _XLA:
+        _STATS["xla_s"] += duration
 
 
-if _CACHE is not None:
-    jax.monitoring.register_event_listener(_on_event)
-    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+def _on_span(event, start, end, **kwargs):
+    if event == _TRACE:
+        _SPANS.append((start, end))
+
+
+def _union_seconds(spans) -> float:
+    """Length of the union of ``[start, end]`` spans (nested traces counted once)."""
+    total, reach = 0.0, -float("inf")
+    for start, end in sorted(spans):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
+
+
+jax.monitoring.register_event_listener(_on_event)
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+jax.monitoring.register_event_time_span_listener(_on_span)
 
 _WORKER_STATS = []
 
 
 def pytest_sessionfinish(session):
+    _STATS["trace_s"] = _union_seconds(_SPANS)
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:  # an xdist worker: report to the controller
         workeroutput["pneujax_compile_cache"] = json.dumps(_STATS)
@@ -139,13 +182,15 @@ def pytest_testnodedown(node, error):
 
 
 def pytest_terminal_summary(terminalreporter):
-    if _CACHE is None:
-        return
     runs = _WORKER_STATS or [_STATS]
-    hits = sum(s["hits"] for s in runs)
-    misses = sum(s["misses"] for s in runs)
-    saved = sum(s["saved_s"] for s in runs)
+    total = {k: sum(s[k] for s in runs) for k in _STATS}
     terminalreporter.write_line(
-        f"JAX compilation cache ({_CACHE}): {hits} hits, {misses} misses in the test processes "
-        f"(subprocesses not counted), {max(saved, 0.0):.0f} s of compilation saved"
+        f"JAX in the test processes (subprocesses not counted), summed over {len(runs)} "
+        f"process(es): tracing {total['trace_s']:.0f} s, lowering {total['lower_s']:.0f} s, XLA "
+        f"compilation or cache loads {total['xla_s']:.0f} s"
     )
+    if _CACHE is not None:
+        terminalreporter.write_line(
+            f"JAX compilation cache ({_CACHE}): {total['hits']} hits, {total['misses']} misses, "
+            f"{max(total['saved_s'], 0.0):.0f} s of compilation saved"
+        )

@@ -175,6 +175,8 @@ TUNE = [
     "2",
     "--validation",
     "2",
+    "--constraint-weight",
+    "0",  # no constrained search: what is checked is the equality of 1 and 2 processes
     "--time-budget",
     "3600",  # never reached, but every step's stop decision is then broadcast
     "--no-plots",

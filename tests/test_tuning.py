@@ -296,8 +296,10 @@ def test_cmaes_and_hybrid_methods_and_time_budget():
 
 
 def test_tune_duration_searches_a_prefix_and_reports_the_whole_run():
-    kw = dict(mode="per_trajectory", steps=2, n_starts=1, seed=1, duration=0.6)
-    res = autotune("pid", ("yd3",), config=TuneConfig(), tune_duration=0.3, **kw)
+    # The search's shapes are those of the other autotune calls here (TRAJS, 0.3 s, 2 starts,
+    # both modes): only the 0.6 s report is a program of its own.
+    kw = dict(mode="both", steps=2, n_starts=2, seed=1, duration=0.6)
+    res = autotune("pid", TRAJS, config=TuneConfig(), tune_duration=0.3, **kw)
     # Reported numbers are over the whole 0.6 s run, computed here independently by simulate.
     for gains, reported in (
         (res.per_trajectory["yd3"], res.rmse_per_trajectory["yd3"]),

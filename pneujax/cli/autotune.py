@@ -461,10 +461,16 @@ def _jobs(setup) -> list:
 
 
 def _job_config(setup, c: str, w):
+    """The job's tuning config. The constrained search tunes the whole run (``tune_duration``
+    None), not the preset's 10 s prefix: its caps are judged by the pick on the whole run, and
+    on a prefix a point inside them was measured 7–9 % over them on the whole run (NPID y_d1,
+    y_d2 of a default run), which the pick then rejected."""
     cfg = setup.configs[c]
     if w == CONSTRAINED:
         mu, margin = setup.constraint
-        return dataclasses.replace(cfg, constraint_weight=mu, constraint_margin=margin)
+        return dataclasses.replace(
+            cfg, constraint_weight=mu, constraint_margin=margin, tune_duration=None
+        )
     return cfg if w == 1.0 else dataclasses.replace(cfg, front_weight=w)
 
 

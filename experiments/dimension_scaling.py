@@ -152,9 +152,12 @@ def run_hybrid(name, fields, traj, duration, budget, seed, scale, warmup=False):
     no budget (every program of the run compiled, whatever the budget would have allowed)."""
     base = preset(name, robust=False)
     steps, gens = (2, 2) if warmup else (base.steps * scale, base.cma_generations * scale)
+    # chatter_weight 0: the other methods minimise the RMSE alone (the NPID preset's chatter
+    # term would make the hybrid minimise another loss).
     cfg = dataclasses.replace(
         base, seed=seed, duration=duration, tune_duration=None, report_substeps=1, n_starts=1,
         steps=steps, cma_generations=gens, time_budget=None if warmup else budget,
+        chatter_weight=0.0,
     )  # fmt: skip
     res = autotune(name, (traj,), mode="per_trajectory", config=cfg, fields=fields)
     # The final choice at the report's accuracy; a budgeted run ends within about its budget

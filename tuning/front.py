@@ -8,9 +8,11 @@ So a robust run tunes a small **front** per controller and trajectory: gain sets
 
     J_w = (1 − w) · RMSE_nominal / RMSE_nominal(thesis) + w · risk / risk(thesis)  (+ chatter)
 
-for a few weights ``w`` in ``[0, 1]`` (:data:`DEFAULT_WEIGHTS`), all members of one vmapped batch
-(:class:`tuning.objective.Problem` with ``front_weights``). ``w = 0`` is a nominal tuning, ``w =
-1`` the plain robust tuning.
+for a few weights ``w`` in ``[0, 1]`` (:data:`DEFAULT_WEIGHTS`): one tuning per weight
+(:class:`tuning.objective.Problem` with ``front_weight``), ``w`` being data, so that every
+``w < 1`` runs the same compiled program. ``w = 0`` is a nominal tuning, ``w = 1`` the plain
+robust tuning. A front also holds the constrained search (``constraint_weight``: the risk with
+the nominal RMSE and chatter held at the thesis' gains', :func:`tuning.objective.constrained_rmse`).
 
 Every point of the front, and the thesis' gains, is then judged on a **validation ensemble**,
 drawn apart from the tuning ensemble and from the held-out report's (seed offset

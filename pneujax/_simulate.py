@@ -520,7 +520,9 @@ def simulate(
         gains: The controller's gains pytree, e.g. ``pneujax.thesis_gains("pid", "yd1")``.
         reference: A registry name (``"yd1"``), a :class:`Reference`, or a pair
             ``(ref_samples (n, 4), y0)`` of arrays (what ``vmap`` over references batches).
-        params: Plant parameters (default :class:`PlantParams`); batched leaves under ``vmap``.
+        params: Plant parameters (default :class:`PlantParams`, the chapter-2 plant; the
+            commands default to ``PlantParams.test_bed()``, ``--preset``); batched leaves
+            under ``vmap``.
         dt: Sample time, s (the thesis' ``Ts = 1.5e-3``).
         substeps: Integrator steps per sample.
         duration: Length of the run, s (default: the reference's, 20 s); for an array pair, the

@@ -15,9 +15,12 @@ the suite short (most of its time is XLA compilation, not simulation):
   expensive passes). A gradient program of the tuner then compiles in about half the time
   (measured on one core: 15 s against 8 s for a PID ``value_and_grad``), while the suite's short
   runs take a few milliseconds longer. The suite checks what the programs compute, not how fast
-  XLA makes them: IEEE arithmetic is the same at every level (XLA's CPU backend does not use fast
-  math), and every comparison the suite makes is between programs compiled the same way.
-  Benchmarks, experiments and the CLI run at XLA's default level.
+  XLA makes them: XLA's CPU backend does not use fast math at any level, so a program gives the
+  same numbers run after run, and bit-identity checks (resume, 1 or 2 processes, cold or warm)
+  compare programs built the same way. Two *different* programs of the same computation (a
+  controller and its extension with every term at zero) may be fused differently at any level
+  and differ by an ulp; those comparisons carry an ulp-level tolerance. Benchmarks, experiments
+  and the CLI run at XLA's default level.
   ``PNEUJAX_TEST_FULL_OPTIMIZATION=1`` runs the suite at the default level instead.
 * **The longest files first** (:data:`FIRST`): with ``--dist worksteal`` (the default options in
   pyproject.toml) each worker starts on one contiguous half of the suite and an idle worker takes

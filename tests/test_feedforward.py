@@ -139,9 +139,13 @@ def test_extended_start_steps_exactly_like_the_base(base, name):
     "base, name", [("npid", "npid+pva+coulomb+pwl6"), ("gpi", "gpi@y3s+pva+coulomb+spline6")]
 )
 def test_extended_start_reproduces_the_base_closed_loop(base, name):
-    # Jitted closed loop: bit for bit with feedforward only. A scheduled gain is computed inside
-    # the loop instead of being a loop invariant, and XLA may then fuse the base's arithmetic
-    # differently: measured 1 ulp (8.9e-16 V) on the NPID's command, so 1e-12 there.
+    # Jitted closed loop. Bit for bit at XLA's default optimisation with feedforward only; the
+    # step-by-step test above checks bit equality of every step. A whole jitted loop is another
+    # program per controller, and XLA may fuse the base's arithmetic differently in each: a
+    # scheduled gain is computed inside the loop instead of being a loop invariant (measured 1
+    # ulp, 8.9e-16 V, on the NPID's command), and with XLA's optimiser mostly off, as the suite
+    # runs it (tests/conftest.py), the feedforward-only loop too (measured 1 ulp, 5.6e-17 m, on
+    # 3 of 200 positions). So 1e-12.
     # Both runs in one jitted program (two separate loops; one compilation instead of two),
     # 1 substep.
     params = pj.PlantParams()
@@ -153,7 +157,7 @@ def test_extended_start_reproduces_the_base_closed_loop(base, name):
         return run(base, ga), run(name, gb)
 
     a, b = both(thesis_gains(base, "yd2"), thesis_gains(name, "yd2"))
-    tol = 1e-12 if "@" in name else 0.0
+    tol = 1e-12
     for f in ("u", "y", "y_hat"):
         np.testing.assert_allclose(
             np.asarray(getattr(b, f)), np.asarray(getattr(a, f)), rtol=tol, atol=tol

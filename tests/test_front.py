@@ -92,23 +92,9 @@ def test_front_weight_mixes_nominal_and_risk():
     )
     theta = prob.thesis_theta() + np.log(1.5)
     rmse, _, rmse_th, _ = prob.report_metrics(theta, 1)
-    ref, y0 = reference_arrays("yd1", duration=0.4)
     for th, got in ((theta[0], rmse[0]), (prob.thesis_theta()[0], rmse_th[0])):
         g = thesis_gains("pid", "yd1")._replace(**dict(zip(space.fields, np.exp(th), strict=True)))
-        r_nom = float(pneujax.tracking_rmse("pid", g, ref, y0, nominal, substeps=1))
-        r = sorted(
-            float(
-                pneujax.tracking_rmse(
-                    "pid", g, ref, y0,
-                    nominal.replace(
-                        **{f: float(np.asarray(getattr(ens.params, f))[e]) for f in ens.factors}
-                    ),
-                    substeps=1,
-                )
-            )
-            for e in range(ens.n)
-        )  # fmt: skip
-        cvar = np.mean(r[-1:])  # CVaR_0.75 of 4 plants: the worst one
+        r_nom, _, cvar = _direct(g, nominal, ens)  # CVaR_0.75 of 4 plants: the worst one
         np.testing.assert_allclose(got, (1 - w) * r_nom + w * cvar, rtol=1e-10)
     with pytest.raises(ValueError, match="needs an ensemble"):
         Problem(space, ("yd1",), make_layout(1, 1, 0), nominal, 0.4, 1, front_weight=0.5)

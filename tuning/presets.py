@@ -3,11 +3,19 @@ what :func:`tuning.autotune` runs without a ``config``.
 
 A preset stops by its counts (explore samples, CMA-ES generations, gradient steps), never by
 the clock: the same seed gives the same gains on every machine, cold or warm cache, idle or
-busy. ``time_budget`` is an option the user asks for."""
+busy. ``time_budget`` is an option the user asks for.
+
+``effort`` (``pneujax autotune --effort X``, :func:`tuning.tune_robust`'s ``effort``) scales
+those counts (:func:`scale_counts`): ``effort=3`` runs three times the CMA-ES generations,
+gradient steps and random explore points of the preset, ``effort=0.5`` half, each rounded to the
+nearest integer and at least 1 (an explore phase that is off stays off). Only counts change,
+never an array's shape (the population, the members, the run lengths): a run at any effort
+compiles the same programs as the default, and spends the extra time searching."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from .autotune import TuneConfig
 from .robust import DEFAULT_ENSEMBLE
@@ -77,6 +85,36 @@ _PRESETS = {
 }
 _PRESETS["gpi_full"] = _PRESETS["gpi"]
 
+DEFAULT_EFFORT = 1.0
+"""The default ``effort``: the preset counts above as they are. The counts are sized for the
+default command's time on a 2-core CPU; they will be resized (this constant stays 1) once the
+number of compiled programs drops (issue 22)."""
+EFFORT_COUNTS = ("cma_generations", "steps", "explore_samples")
+"""The :class:`TuneConfig` fields ``effort`` scales: counts of the search, no shape."""
+
+
+def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
+    """``config`` with its counts (:data:`EFFORT_COUNTS`) times ``effort``, each rounded to
+    the nearest integer and at least 1; an ``explore_samples`` of 0 (no exploration) stays 0.
+    ``effort`` 1 returns ``config`` itself.
+
+    Raises:
+        ValueError: ``effort`` is not a finite number > 0.
+    """
+    if isinstance(effort, bool) or not (
+        isinstance(effort, int | float) and math.isfinite(effort) and effort > 0
+    ):
+        raise ValueError(f"effort must be a finite number > 0, got {effort!r}")
+    if effort == 1:
+        return config
+    changes = {}
+    for name in EFFORT_COUNTS:
+        n = getattr(config, name)
+        if n > 0:
+            changes[name] = max(1, int(math.floor(n * effort + 0.5)))
+    return dataclasses.replace(config, **changes)
+
+
 # Extended controllers (pneujax.controllers.extend: "<base>[@y<K>[s]][+pva][+coulomb]
 # [+spline<N>]"): the base's preset, with
 # * the whole run as the tuning loss when there is a learned feedforward (tune_duration None):
@@ -96,17 +134,24 @@ def _extended(base: TuneConfig, ext) -> TuneConfig:
     return dataclasses.replace(base, **changes)
 
 
-def preset(controller: str, robust: bool = True) -> TuneConfig:
+def preset(controller: str, robust: bool = True, effort: float = DEFAULT_EFFORT) -> TuneConfig:
     """A copy of the default :class:`TuneConfig` of ``controller``: robust (an ensemble of
     :data:`tuning.robust.DEFAULT_ENSEMBLE` plants around ``PlantParams.test_bed()``), or on the
     nominal plant alone with ``robust=False`` (``ensemble = 0``, the rest unchanged).
+
+    ``effort``: a scale on the preset's counts, CMA-ES generations, gradient steps and explore
+    points (:func:`scale_counts`; 1, :data:`DEFAULT_EFFORT`: as they are). It changes no
+    array shape, so every effort compiles the same programs. Default counts (effort 1): 6
+    CMA-ES generations and 4 gradient steps for every controller, plus 21 random points (3
+    batches of the population of 7) for the SMC.
 
     ``controller``: ``"pid"``, ``"smc"``, ``"npid"``, ``"gpi"``, ``"gpi_full"`` or an extended
     name of one of them (``"npid@y8+pva+spline64"``: the base's preset, adapted as the comment
     above this function says).
 
     Raises:
-        ValueError: no preset for that name (the message lists the valid bases).
+        ValueError: no preset for that name (the message lists the valid bases), or an
+            ``effort`` that is not a finite number > 0.
     """
     cfg = _PRESETS.get(controller)
     if cfg is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
@@ -123,4 +168,4 @@ def preset(controller: str, robust: bool = True) -> TuneConfig:
             f"no tuning preset for {controller!r}; valid: {list(_PRESETS)} and their extended "
             "names (base[@y<K>[s]][+pva][+coulomb][+spline<N>])"
         )
-    return dataclasses.replace(cfg, ensemble=cfg.ensemble * robust)
+    return scale_counts(dataclasses.replace(cfg, ensemble=cfg.ensemble * robust), effort)

@@ -8,12 +8,20 @@ per-trajectory RMSE and chatter, ``status`` and ``wall_s``. The search is phases
 by one driver (:mod:`tuning.driver`); ``ensemble=N`` tunes over N plants drawn around the nominal
 one (:mod:`tuning.robust`); ``chatter_weight`` penalises the per-sample change of u
 (:mod:`tuning.metrics`).
+
+``tuning.tune_robust(controllers, trajectories)`` runs what ``pneujax autotune`` runs
+(:mod:`tuning.product`): the jobs of every controller (:mod:`tuning.jobs`: the risk-only search,
+the front weights, the constrained search, each an ``autotune``), the front's candidates and
+the pick on validation plants (:mod:`tuning.candidates`, :mod:`tuning.front`), and the held-out
+report, in one :class:`~tuning.product.RobustResult` with a ``status``; ``effort`` scales the
+presets' counts (:func:`tuning.presets.scale_counts`).
 """
 
 from .autotune import METHODS, MODES, TuneConfig, TuneResult, autotune
 from .driver import TuneState
 from .phases import TuneCarry
-from .presets import preset
+from .presets import preset, scale_counts
+from .product import RobustPlan, RobustResult, plan_robust, run_plan, tune_robust
 from .robust import RISKS, draw_ensemble, heldout_table, risk
 from .space import GainSpace, make_space
 
@@ -22,6 +30,8 @@ __all__ = [
     "METHODS",
     "MODES",
     "RISKS",
+    "RobustPlan",
+    "RobustResult",
     "TuneCarry",
     "TuneConfig",
     "TuneResult",
@@ -30,6 +40,10 @@ __all__ = [
     "draw_ensemble",
     "heldout_table",
     "make_space",
+    "plan_robust",
     "preset",
     "risk",
+    "run_plan",
+    "scale_counts",
+    "tune_robust",
 ]

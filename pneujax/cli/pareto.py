@@ -18,7 +18,7 @@ def pareto_plot(rows: list[dict], path: str | Path, plant_label: str, n_validati
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from .front import CONSTRAINED_LABEL
+    from tuning.candidates import CONSTRAINED_LABEL
 
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     trajs = list(dict.fromkeys(r["trajectory"] for r in rows))

@@ -1,17 +1,18 @@
-"""``pneujax autotune``'s robust front: tune the extra weights, judge, pick (:mod:`tuning.front`).
+"""The robust front's candidates of a run, judged and picked (:mod:`tuning.front`).
 
 For each controller of a robust run: the plain robust tuning (``w = 1``) has run; every other
-``--front-weights`` value is a tuning of ``(1 − w)·nominal + w·risk`` (per-trajectory mode, the
-same preset). The candidates of each trajectory are the thesis' gains, each weight's tuned
-gains, and points on the log-gain segment from the thesis' gains to the ``w = 1`` gains
-(:data:`SEGMENT`): the issue's probe found points there that beat the robust end on both counts.
-With ``--constraint-weight`` > 0 (the default) the constrained search's gains are one more
+``front_weights`` value (``--front-weights``) is a tuning of ``(1 − w)·nominal + w·risk``
+(per-trajectory mode, the same preset). The candidates of each trajectory are the thesis'
+gains, each weight's tuned gains, and points on the log-gain segment from the thesis' gains to
+the ``w = 1`` gains (:data:`SEGMENT`): the issue's probe found points there that beat the
+robust end on both counts.
+With ``constraint_weight`` > 0 (the default) the constrained search's gains are one more
 candidate (label ``constrained``): the risk minimised with the nominal plant's RMSE and chatter
 held at the thesis' gains' (:func:`tuning.objective.constrained_rmse`), the point the pick looks
 for, searched for directly instead of found on the way. All are judged on a validation ensemble
 (:data:`tuning.front.VALIDATION_SEED_OFFSET`) and the pick (:func:`tuning.front.pick`) goes into
 ``gains.json``. The weights' and the constrained tunings are jobs of
-:func:`pneujax.cli.autotune._tune_all` (each checkpointed and resumable).
+:func:`tuning.tune_robust` (:mod:`tuning.jobs`: each checkpointed and resumable).
 """
 
 from __future__ import annotations
@@ -60,9 +61,9 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
     gains}}``. ``constrained``: ``{controller: TuneResult}`` of the constrained searches that
     ran."""
     constrained = constrained or {}
-    from tuning.front import VALIDATION_SEED_OFFSET, evaluate_candidates, pick
-    from tuning.robust import draw_ensemble
-    from tuning.space import make_space
+    from .front import VALIDATION_SEED_OFFSET, evaluate_candidates, pick
+    from .robust import draw_ensemble
+    from .space import make_space
 
     rows, picks = [], {}
     for c, res in results.items():

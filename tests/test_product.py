@@ -1,0 +1,141 @@
+"""The robust product from Python (``tuning.tune_robust``) against the command, and ``effort``.
+
+The runs reuse the shapes of the other CLI tests (PID, yd3, 0.3 s runs, 1 start, a 2-plant
+ensemble; test_user_files.py, test_cli_autotune.py), so they compile no program of their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import numpy as np
+import pytest
+
+import pneujax as pj
+import tuning
+from pneujax.cli import main
+from pneujax.cli.autotune_outputs import write_outputs
+from pneujax.cli.common import OutputDir
+from pneujax.status import RESULTS
+from tuning.presets import EFFORT_COUNTS, preset, scale_counts
+
+
+@pytest.fixture(autouse=True)
+def _no_compile_cache_in_home(monkeypatch):
+    """The CLI turns on JAX's persistent cache in ~/.cache; tests must not write there."""
+    monkeypatch.setenv("PNEUJAX_NO_COMPILE_CACHE", "1")
+
+
+def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys):
+    """The same run through ``pneujax autotune`` and through ``tuning.tune_robust`` plus the
+    command's writers: gains.json and every table, byte for byte. The robust path: the w = 1
+    job, the constrained job, the front's pick on validation plants, the held-out report."""
+    bench = tmp_path / "bench.json"
+    plant = pj.PlantParams.test_bed(M=7.0)
+    plant.save(bench)
+    cli = tmp_path / "cli"
+    argv = ["autotune", "--controllers", "pid", "--trajectories", "yd3", "--plant", str(bench),
+            "--method", "gradient", "--steps", "1", "--starts", "1", "--duration", "0.3",
+            "--ensemble", "2", "--heldout", "2", "--validation", "3", "--no-plots",
+            "--out", str(cli)]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+
+    seen = []
+    res = tuning.tune_robust(
+        ["pid"], ["yd3"], params=pj.PlantParams.load(bench), method="gradient", steps=1,
+        n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
+        checkpoint_dir=tmp_path / "lib_ckpt", progress=lambda job, rec, s: seen.append(
+            (job.name, rec is None)),
+    )  # fmt: skip
+    assert res.status == RESULTS.successful
+    assert [k for k in res.jobs] == [("pid", 1.0), ("pid", "constrained")]
+    assert ("pid", True) in seen and ("pid_constrained", False) in seen  # steps, then the end
+    assert sorted(p.name for p in (tmp_path / "lib_ckpt").iterdir()) == [
+        "pid.npz", "pid_constrained.npz"]  # fmt: skip
+    lib = tmp_path / "lib"
+    out = OutputDir(lib)
+    write_outputs(out, res, f"plant file {bench}", plots=False)
+    out.commit()
+    for name in ("gains.json", "rmse.md", "rmse.csv", "pareto.md", "pareto.csv",
+                 "robust_heldout.md", "robust_heldout.csv"):  # fmt: skip
+        assert (lib / name).read_bytes() == (cli / name).read_bytes(), name
+    # The result's own fields say what the files say: the pick is gains.json's.
+    (row,) = res.front
+    picked = res.picks["pid"]["yd3"]
+    assert picked is row["candidates"][row["pick"].index].gains
+    loaded = pj.gains_io.load_gains(lib / "gains.json", "pid", "yd3")
+    assert [float(x) for x in loaded] == [float(x) for x in picked]
+    assert {r["gains"] for r in res.heldout} >= {"thesis", "tuned robust w=1", "pick (gains.json)"}
+
+
+def test_plan_decides_the_jobs_and_checks_inputs():
+    plan = tuning.plan_robust(["pid", "smc"], ["yd1"], front_weights=[0.5])
+    assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_w0.5", "smc_w0.5",
+                                           "pid_constrained", "smc_constrained"]  # fmt: skip
+    assert [j.mode for j in plan.jobs] == ["both"] * 2 + ["per_trajectory"] * 4
+    cons = plan.jobs[-1].config
+    assert (cons.constraint_weight, cons.tune_duration) == (10.0, None)
+    assert plan.jobs[2].config.front_weight == 0.5
+    nominal = tuning.plan_robust(["pid"], ["yd1"], robust=False)
+    assert [j.name for j in nominal.jobs] == ["pid"] and not nominal.robust
+    assert tuning.plan_robust(["pid"], ["yd1"], constraint_weight=0).jobs[-1].name == "pid"
+    for bad, needle in [
+        (dict(robust=False, front_weights=[0.5]), "front_weights"),
+        (dict(robust=False, constraint_weight=3.0), "constraint_weight 3.0"),
+        (dict(n_validation=0), "n_validation"),
+        (dict(effort=0.0), "effort"),
+        (dict(effort=float("nan")), "effort"),
+        (dict(configs={"pid": preset("pid")}, effort=2.0), "effort"),
+        (dict(time_budget=-1.0), "time_budget"),
+        (dict(steps=0), "steps"),
+        (dict(mode="sometimes"), "sometimes"),
+    ]:
+        with pytest.raises(ValueError, match=needle):
+            tuning.plan_robust(["pid"], ["yd1"], **bad)
+
+
+def test_effort_scales_the_counts_only():
+    base = preset("smc")
+    assert scale_counts(base, 1.0) is base
+    for effort in (0.5, 2.0, 3.3):
+        cfg = preset("smc", effort=effort)
+        for name in EFFORT_COUNTS:
+            assert getattr(cfg, name) == max(1, int(np.floor(getattr(base, name) * effort + 0.5)))
+        same = {f.name for f in dataclasses.fields(cfg)} - set(EFFORT_COUNTS)
+        assert all(getattr(cfg, f) == getattr(base, f) for f in same)
+    tiny = preset("pid", effort=1e-3)
+    assert (tiny.steps, tiny.cma_generations, tiny.explore_samples) == (1, 1, 0)  # off stays off
+    for bad in (0, -1.0, float("inf"), float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="effort must be a finite number > 0"):
+            preset("pid", effort=bad)
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "nan", "x"])
+def test_effort_option_is_checked(tmp_path, bad):
+    with pytest.raises(SystemExit) as exc:
+        main(["autotune", "--controllers", "pid", "--effort", bad, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_effort_compiles_no_program_the_default_does_not(caplog):
+    """A run at another effort builds only programs a run at effort 1 built: the counts change,
+    no shape does (JAX's own compile log, shapes included in each line). The hybrid preset:
+    CMA-ES generations and gradient steps both scaled."""
+    kw = dict(robust=False, duration=0.3)  # test_cli_autotune's Ctrl-C test's shapes
+
+    def compiled(effort):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles():
+            res = tuning.tune_robust(["pid"], ["yd3"], effort=effort, **kw)
+        assert res.status == RESULTS.successful
+        return res, {r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()}
+
+    once, first = compiled(1.0)
+    more, second = compiled(2.5)
+    assert second <= first
+    steps = [h["phase"] for h in more.jobs["pid", 1.0].history]
+    assert steps.count("cmaes") == 15 and len(steps) - steps.count("cmaes") == 10
+    assert len(once.jobs["pid", 1.0].history) == 6 + 4

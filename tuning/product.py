@@ -1,0 +1,448 @@
+"""The whole robust product in one call: what ``pneujax autotune`` runs, from Python.
+
+:func:`tune_robust` tunes several controllers on several trajectories and returns one
+:class:`RobustResult`:
+
+1. **the jobs** (:mod:`tuning.jobs`), each one :func:`tuning.autotune` (the single search):
+   every controller's risk-only search (``w = 1``), its other front weights, and its
+   constrained search; checkpointed per job (``checkpoint_dir``) and resumable (``resume``),
+   ``time_budget`` (optional) shared equally by the jobs still to run;
+2. **the front and the pick** (robust runs, :mod:`tuning.candidates`, :mod:`tuning.front`):
+   the candidates of each trajectory judged on ``n_validation`` validation plants, and the pick
+   per trajectory (what ``gains.json`` holds);
+3. **the held-out report** (robust runs): the thesis', tuned and picked gains on ``n_heldout``
+   fresh plants (:func:`tuning.robust.heldout_table`).
+
+The command (:mod:`pneujax.cli.autotune`) is argument parsing, this call, and writers of its
+result (:mod:`pneujax.cli.autotune_outputs`): the same arguments give the same ``gains.json``,
+bit for bit. :func:`plan_robust` checks the inputs and decides the jobs without computing
+anything; :func:`run_plan` runs a plan (``tune_robust`` is the two in turn).
+
+A run stops by its counts (same seed, same gains, on every machine). Ctrl-C (a
+``KeyboardInterrupt`` inside a search) keeps the jobs done and the best so far of the one in
+progress and runs no more (``status`` ``interrupted``); the pick and the held-out report are
+then made of the ``w = 1`` searches that ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from pneujax.params import PlantParams
+from pneujax.references import THESIS_TRAJECTORIES, get_reference
+from pneujax.status import RESULTS
+
+from .autotune import MODES, TuneConfig
+from .jobs import DEFAULT_CONSTRAINT_WEIGHT, DEFAULT_FRONT, Job, plan_jobs
+from .presets import DEFAULT_EFFORT, preset
+
+DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
+"""The controllers ``pneujax autotune`` tunes by default."""
+DEFAULT_HELDOUT = 32
+"""Plants of the held-out report (fresh draws, ``--heldout``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustPlan:
+    """Everything :func:`run_plan` runs, checked (:func:`plan_robust`); nothing computed yet.
+
+    Attributes:
+        controllers: Controller names, in order.
+        trajectories: Trajectory names, in order.
+        params: The nominal plant (:class:`~pneujax.params.PlantParams`).
+        configs: ``{controller: TuneConfig}`` of the ``w = 1`` searches.
+        mode: Gain sets of the ``w = 1`` searches (``"per_trajectory"``, ``"shared"``,
+            ``"both"``).
+        front_weights: Front weights, sorted, with 1 (robust runs; ``(1.0,)`` otherwise).
+        constraint: ``(μ, margin)`` of the constrained search (μ = 0: none).
+        n_validation: Validation plants of the pick.
+        n_heldout: Plants of the held-out report.
+        nominal_gains: ``{controller: {trajectory: gains}}`` of a nominal run, added to the
+            held-out report, or None.
+        time_budget: Optional wall-clock cap, s, on all the jobs together (None: counts only).
+        effort: The scale on the presets' counts the configs were built with.
+        jobs: The jobs, in order (:func:`tuning.jobs.plan_jobs`).
+    """
+
+    controllers: tuple
+    trajectories: tuple
+    params: PlantParams
+    configs: dict
+    mode: str
+    front_weights: tuple
+    constraint: tuple
+    n_validation: int
+    n_heldout: int
+    nominal_gains: dict | None
+    time_budget: float | None
+    effort: float
+    jobs: tuple
+
+    @property
+    def robust(self) -> bool:
+        """True for a run over a plant ensemble (front, pick and held-out report)."""
+        return bool(next(iter(self.configs.values())).ensemble)
+
+
+@dataclasses.dataclass
+class RobustResult:
+    """Outcome of :func:`tune_robust` (RMSEs in m).
+
+    Attributes:
+        controllers: Controller names, in order.
+        trajectories: Trajectory names, in order.
+        params: The nominal plant.
+        configs: ``{controller: TuneConfig}`` of the ``w = 1`` searches.
+        jobs: ``{(controller, weight): TuneResult}`` of every job that ran, in order (weight 1,
+            a front weight, or :data:`tuning.jobs.CONSTRAINED`).
+        gains: ``{controller: {"per_trajectory": {trajectory: gains}, "shared": gains or
+            None}}``, what ``gains.json`` holds (:func:`pneujax.gains_io.gains_document`): in a
+            robust run the pick per trajectory, else the ``w = 1`` search's gains; the shared
+            gains are the ``w = 1`` search's.
+        front: Robust runs: one row per (controller, trajectory), ``{"controller",
+            "trajectory", "candidates": [tuning.front.Candidate], "pick": tuning.front.Pick}``
+            (:func:`tuning.front.front_tables` formats them); None otherwise.
+        heldout: Robust runs: ``[{"controller", "trajectory", "gains", "nominal", "mean",
+            "p90", "worst"}]`` (m) on :attr:`n_heldout` fresh plants; None otherwise.
+        n_validation: Validation plants of the pick.
+        n_heldout: Plants of the held-out report.
+        effort: The scale on the presets' counts.
+        tune_s: Wall seconds of the jobs (compilation included).
+        wall_s: Wall seconds of the whole call.
+        status: How the run ended (:class:`pneujax.status.RESULTS`): ``interrupted`` after a
+            Ctrl-C, else the last job's status that was not ``successful`` (e.g.
+            ``time_budget``), else ``successful``.
+    """
+
+    controllers: tuple
+    trajectories: tuple
+    params: PlantParams
+    configs: dict
+    jobs: dict
+    gains: dict
+    front: list | None
+    heldout: list | None
+    n_validation: int
+    n_heldout: int
+    effort: float
+    tune_s: float
+    wall_s: float
+    status: RESULTS
+
+    @property
+    def results(self) -> dict:
+        """``{controller: TuneResult}`` of the ``w = 1`` searches that ran (the per-controller
+        tables, histories and plots)."""
+        return {c: r for (c, w), r in self.jobs.items() if w == 1.0}
+
+    @property
+    def picks(self) -> dict:
+        """``{controller: {trajectory: gains}}``: the per-trajectory gains of :attr:`gains`."""
+        return {c: g["per_trajectory"] for c, g in self.gains.items()}
+
+
+def plan_robust(
+    controllers=DEFAULT_CONTROLLERS,
+    trajectories=THESIS_TRAJECTORIES,
+    *,
+    params: PlantParams | None = None,
+    robust: bool = True,
+    mode: str = "both",
+    effort: float = DEFAULT_EFFORT,
+    configs: dict | None = None,
+    front_weights=DEFAULT_FRONT,
+    constraint_weight: float | None = None,
+    constraint_margin: float = TuneConfig.constraint_margin,
+    n_validation: int | None = None,
+    n_heldout: int = DEFAULT_HELDOUT,
+    nominal_gains: dict | None = None,
+    time_budget: float | None = None,
+    **overrides,
+) -> RobustPlan:
+    """Check the inputs of :func:`tune_robust` and decide its jobs (arguments: there).
+
+    Raises:
+        ValueError: a bad input, named (an unknown controller or trajectory, a mode, a count,
+            a front weight, a constraint, an ``effort`` that is not > 0, ...).
+    """
+    from .front import DEFAULT_VALIDATION, check_weights
+    from .robust import nominal_plant
+
+    controllers = tuple(controllers)
+    if not controllers:
+        raise ValueError("at least one controller is needed")
+    if len(set(controllers)) != len(controllers):
+        raise ValueError(f"a controller is listed twice: {list(controllers)}")
+    trajectories = tuple(get_reference(t).name for t in trajectories)
+    if not trajectories:
+        raise ValueError("at least one trajectory is needed")
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
+    if configs is None:
+        configs = {
+            c: dataclasses.replace(preset(c, robust=robust, effort=effort), **overrides)
+            for c in controllers
+        }
+    else:
+        if effort != DEFAULT_EFFORT or overrides:
+            raise ValueError("effort and TuneConfig overrides apply to the presets, not configs=")
+        if set(configs) != set(controllers):
+            raise ValueError(f"configs= must have one TuneConfig per controller {controllers}")
+        configs = {c: configs[c] for c in controllers}
+    for cfg in configs.values():
+        cfg.validate()
+    if len({bool(cfg.ensemble) for cfg in configs.values()}) > 1:
+        raise ValueError("the configs mix robust (ensemble > 0) and nominal (ensemble = 0) runs")
+    is_robust = bool(next(iter(configs.values())).ensemble)
+    front = tuple(sorted(set(check_weights(front_weights)) | {1.0}))
+    if not is_robust:
+        if front != (1.0,):
+            raise ValueError(f"front_weights {list(front_weights)} need a robust run")
+        if constraint_weight:
+            raise ValueError(f"constraint_weight {constraint_weight} needs a robust run")
+        constraint_weight = 0.0
+    elif constraint_weight is None:
+        constraint_weight = DEFAULT_CONSTRAINT_WEIGHT
+    if not (constraint_weight >= 0 and constraint_weight < float("inf")):
+        raise ValueError(f"constraint_weight must be a finite number >= 0, got {constraint_weight}")
+    if not 0.0 <= constraint_margin < 1.0:
+        raise ValueError(f"constraint_margin must be in [0, 1), got {constraint_margin}")
+    n_validation = DEFAULT_VALIDATION if n_validation is None else n_validation
+    for name, n in (("n_validation", n_validation), ("n_heldout", n_heldout)):
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"{name} must be a positive integer, got {n!r}")
+    if time_budget is not None and not (0 < time_budget < float("inf")):
+        raise ValueError(f"time_budget must be a positive number of seconds or None, got "
+                         f"{time_budget!r}")  # fmt: skip
+    constraint = (float(constraint_weight), float(constraint_margin))
+    return RobustPlan(
+        controllers=controllers,
+        trajectories=trajectories,
+        params=nominal_plant() if params is None else params,
+        configs=configs,
+        mode=mode,
+        front_weights=front,
+        constraint=constraint,
+        n_validation=n_validation,
+        n_heldout=n_heldout,
+        nominal_gains=nominal_gains,
+        time_budget=time_budget,
+        effort=effort,
+        jobs=tuple(plan_jobs(configs, mode, front, constraint)),
+    )
+
+
+def tune_robust(
+    controllers=DEFAULT_CONTROLLERS,
+    trajectories=THESIS_TRAJECTORIES,
+    *,
+    params: PlantParams | None = None,
+    robust: bool = True,
+    mode: str = "both",
+    effort: float = DEFAULT_EFFORT,
+    configs: dict | None = None,
+    front_weights=DEFAULT_FRONT,
+    constraint_weight: float | None = None,
+    constraint_margin: float = TuneConfig.constraint_margin,
+    n_validation: int | None = None,
+    n_heldout: int = DEFAULT_HELDOUT,
+    nominal_gains: dict | None = None,
+    time_budget: float | None = None,
+    checkpoint_dir=None,
+    resume: bool | dict = False,
+    progress: Callable | None = None,
+    **overrides,
+) -> RobustResult:
+    """Tune ``controllers`` on ``trajectories`` as ``pneujax autotune`` does (module docstring).
+
+    Args:
+        controllers: Controller names (default pid, smc, npid; any name :func:`tuning.preset`
+            knows, extended ones included).
+        trajectories: Trajectory names (default: the thesis' six; a registered
+            :class:`pneujax.Reference` by its name).
+        params: The nominal plant (default :func:`tuning.robust.nominal_plant`, the test bed).
+        robust: Tune over the presets' plant ensemble (True, the default) or the nominal plant
+            alone (False: no front, pick nor held-out report).
+        mode: Gain sets of the ``w = 1`` searches: ``"per_trajectory"``, ``"shared"`` or
+            ``"both"``.
+        effort: Scale on the presets' counts (CMA-ES generations, gradient steps, explore
+            points; :func:`tuning.presets.scale_counts`); no shape changes, so no new program.
+        configs: ``{controller: TuneConfig}`` used as they are, instead of the presets (then
+            neither ``effort`` nor ``overrides``).
+        front_weights: Front weights in ``[0, 1]`` (1 is always added): each ``w < 1`` one
+            more tuning per controller (:mod:`tuning.front`).
+        constraint_weight: ``μ`` of the constrained search (robust runs; default
+            :data:`tuning.jobs.DEFAULT_CONSTRAINT_WEIGHT`; 0: none).
+        constraint_margin: Its caps at ``1 − margin`` of the thesis' numbers, in ``[0, 1)``.
+        n_validation: Validation plants of the pick (default
+            :data:`tuning.front.DEFAULT_VALIDATION`).
+        n_heldout: Plants of the held-out report.
+        nominal_gains: ``{controller: {trajectory: gains}}`` of a nominal run, added to the
+            held-out report.
+        time_budget: Optional wall-clock cap, s, on the jobs together, shared equally by the
+            jobs still to run (machine-dependent; None: the run stops by its counts).
+        checkpoint_dir: Folder of the per-job checkpoints (written after every step; None:
+            none). In a ``jax.distributed`` run give it in one process only.
+        resume: True: continue every job from its checkpoint in ``checkpoint_dir``
+            (:func:`tuning.jobs.load_checkpoints`); or ``{job key: TuneState}``.
+        progress: ``progress(job, record, seconds)`` after every step of every job
+            (:class:`tuning.jobs.Job`, the history record, seconds since the job started), and
+            ``progress(job, None, seconds)`` when the job ends.
+        **overrides: :class:`TuneConfig` fields set on every controller's preset (``seed=1``,
+            ``ensemble=16``, ``risk="worst"``, ``method="gradient"``, ``steps=10``, ...); they
+            win over ``effort``.
+
+    Returns:
+        :class:`RobustResult`.
+
+    Raises:
+        ValueError: bad input (:func:`plan_robust`); FileNotFoundError or
+            :class:`tuning.checkpoint.CheckpointError` for ``resume=True`` without a usable
+            checkpoint.
+    """
+    plan = plan_robust(
+        controllers, trajectories, params=params, robust=robust, mode=mode, effort=effort,
+        configs=configs, front_weights=front_weights, constraint_weight=constraint_weight,
+        constraint_margin=constraint_margin, n_validation=n_validation, n_heldout=n_heldout,
+        nominal_gains=nominal_gains, time_budget=time_budget, **overrides,
+    )  # fmt: skip
+    return run_plan(plan, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress)
+
+
+def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
+             progress: Callable | None = None) -> RobustResult:  # fmt: skip
+    """Run ``plan`` (:func:`plan_robust`): the jobs, then (robust runs, if any ``w = 1``
+    search ran) the pick and the held-out report. Arguments as :func:`tune_robust`'s."""
+    t_call = time.perf_counter()
+    if resume is True:
+        if checkpoint_dir is None:
+            raise ValueError("resume=True needs a checkpoint_dir")
+        from .jobs import load_checkpoints
+
+        resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
+    jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress)
+    tune_s = time.perf_counter() - t_call
+    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+    front = held = None
+    picks = {c: r.per_trajectory for c, r in results.items()}
+    if plan.robust and results:  # collective computations on sharded ensembles
+        from .candidates import pick_all
+        from .jobs import CONSTRAINED
+
+        extra = {
+            c: {w: r for (c2, w), r in jobs.items() if c2 == c and w != CONSTRAINED and w < 1.0}
+            for c in results
+        }
+        constrained = {c: jobs[c, CONSTRAINED] for c in results if (c, CONSTRAINED) in jobs}
+        front, picks = pick_all(
+            results, extra, plan.trajectories, plan.configs, plan.params, plan.n_validation,
+            constrained=constrained,
+        )  # fmt: skip
+        held = heldout_rows(plan, results, picks)
+    return RobustResult(
+        controllers=plan.controllers,
+        trajectories=plan.trajectories,
+        params=plan.params,
+        configs=plan.configs,
+        jobs=jobs,
+        gains={c: {"per_trajectory": picks[c], "shared": r.shared} for c, r in results.items()},
+        front=front,
+        heldout=held,
+        n_validation=plan.n_validation,
+        n_heldout=plan.n_heldout,
+        effort=plan.effort,
+        tune_s=tune_s,
+        wall_s=time.perf_counter() - t_call,
+        status=status,
+    )
+
+
+def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress) -> tuple[dict, RESULTS]:
+    """Tune the jobs in turn (``time_budget``, if given, shared equally by the jobs still to
+    run). A Ctrl-C keeps the jobs done and the best so far of the one in progress, and runs no
+    more. Returns ``({(controller, w): TuneResult}, overall status)``."""
+    from .autotune import autotune
+
+    results, status = {}, RESULTS.successful
+    t_all, n = time.perf_counter(), len(plan.jobs)
+    for i, job in enumerate(plan.jobs):
+        cfg = job.config
+        if plan.time_budget is not None:
+            left = plan.time_budget - (time.perf_counter() - t_all)
+            cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
+        t0 = time.perf_counter()
+        show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
+        try:
+            res = autotune(
+                job.controller, plan.trajectories, mode=job.mode, config=cfg, params=plan.params,
+                resume=resume.get(job.key), callback=show, on_state=keep,
+            )  # fmt: skip
+        except KeyboardInterrupt:  # outside the search (e.g. while compiling): nothing to keep
+            return results, RESULTS.interrupted
+        finally:
+            if progress is not None:
+                progress(job, None, time.perf_counter() - t0)
+        results[job.key] = res
+        if res.status == RESULTS.interrupted:
+            return results, res.status
+        if res.status != RESULTS.successful:
+            status = res.status
+    return results, status
+
+
+def _callbacks(plan: RobustPlan, job: Job, checkpoint_dir, progress, t0: float):
+    """``(callback, on_state)`` of :func:`tuning.autotune` for ``job``: the progress call, and
+    the checkpoint written after every step (None each where not asked for)."""
+    show = keep = None
+    if progress is not None:
+
+        def show(rec):
+            progress(job, rec, time.perf_counter() - t0)
+
+    if checkpoint_dir is not None:
+        from .checkpoint import save_state
+        from .jobs import job_key
+
+        path = Path(checkpoint_dir) / job.file_name
+        key = job_key(job, plan.trajectories, plan.params)
+
+        def keep(state):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_state(path, state, key)
+
+    return show, keep
+
+
+def heldout_rows(plan: RobustPlan, results: dict, picks: dict | None = None) -> list[dict]:
+    """The held-out report's rows: per controller, trajectory and gain set (thesis, nominally
+    tuned if ``plan.nominal_gains``, the ``w = 1`` search, the pick, the shared gains), RMSE
+    (m) on the nominal plant and mean, p90 and worst over ``plan.n_heldout`` fresh plant draws
+    around it (:data:`tuning.robust.HELDOUT_SEED_OFFSET`: never used while tuning nor for the
+    pick)."""
+    from pneujax.controllers import reference_gains
+
+    from .robust import HELDOUT_SEED_OFFSET, draw_ensemble, heldout_table
+
+    rows = []
+    for c, r in results.items():
+        cfg = plan.configs[c]
+        heldout = draw_ensemble(
+            plan.n_heldout, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, cfg.uncertainty, plan.params
+        )
+        sets = {"thesis": {t: reference_gains(c, t) for t in plan.trajectories}}
+        if plan.nominal_gains is not None:
+            sets["tuned nominal"] = plan.nominal_gains[c]
+        sets["tuned robust w=1"] = r.per_trajectory
+        if picks is not None:
+            sets["pick (gains.json)"] = picks[c]
+        if r.shared is not None:
+            sets["tuned robust shared"] = {t: r.shared for t in plan.trajectories}
+        rows += heldout_table(c, sets, plan.trajectories, heldout, plan.params,
+                              duration=cfg.duration)  # fmt: skip
+    return rows
+
+
+__all__ = ["RobustPlan", "RobustResult", "plan_robust", "run_plan", "tune_robust"]

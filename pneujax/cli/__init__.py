@@ -16,7 +16,7 @@ from .common import CLIError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import autotune, simulate
+    from . import autotune, check_bench, export, simulate
     from . import fit as fit_cmd
 
     parser = argparse.ArgumentParser(
@@ -26,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     autotune.add_parser(sub)
+    check_bench.add_parser(sub)
+    export.add_parser(sub)
     fit_cmd.add_parser(sub)
     simulate.add_parser(sub)
     return parser

@@ -1,0 +1,5 @@
+"""``pneujax check-bench`` (being written)."""
+
+
+def add_parser(sub) -> None:
+    """Not registered yet."""

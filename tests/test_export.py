@@ -257,3 +257,40 @@ def test_cli_export_bad_input_exit_2_nothing_written(tmp_path, capsys, monkeypat
     assert len(err) == 1 and message in err[0], err
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no staging folder left
+
+
+@pytest.mark.parametrize("name", ["gpi_full", "gpi@y8s+pva+pwl16"])
+def test_array_gains_and_split_schedule_against_jitted_step(name, tmp_path):
+    """Array gains (``gpi_full``) and a sign-split schedule with a linear spline (a runtime
+    index into a table selected per sample): C against the jitted JAX step on random inputs
+    near the reference."""
+    from pneujax.controllers import get_controller
+
+    ctrl, gains = get_controller(name), reference_gains(name, "yd1")
+    c = compile_module(export_controller(name, gains), str(tmp_path))
+    rng = np.random.default_rng(3)
+    w, t = 2 * np.pi * 0.1, np.arange(300) * 1.5e-3
+    ref = np.stack([0.38 + 0.3 * np.sin(w * t), 0.3 * w * np.cos(w * t),
+                    -0.3 * w**2 * np.sin(w * t), -0.3 * w**3 * np.cos(w * t)], 1)  # fmt: skip
+    meas = np.stack([ref[:, 0] + rng.normal(0, 1e-4, 300), *rng.normal(2e5, 1e3, (2, 300))], 1)
+    u_c = open_loop_commands(c, meas, ref)
+    step = jax.jit(lambda g, s, m, r: ctrl.step(g, s, m, r, 1.5e-3, 0))
+    s = ctrl.init(gains, jnp.asarray(meas[0]), jnp.asarray(ref[0]), 1.5e-3)
+    u_j = []
+    for k in range(300):
+        u, s = step(gains, s, jnp.asarray(meas[k]), jnp.asarray(ref[k]))
+        u_j.append(float(u))
+    assert np.max(np.abs(u_c - np.array(u_j))) <= 1e-9
+    assert np.mean(np.abs(np.array(u_j)) < 4.99) > 0.1  # not only saturated commands
+
+
+def test_cli_export_shared_gains(tmp_path, capsys):
+    g = _gains("smc")._replace(k_s=3.0)
+    doc = gains_document({"smc": {"per_trajectory": {}, "shared": g}})
+    gfile = tmp_path / "gains.json"
+    gfile.write_text(json.dumps(doc))
+    out = tmp_path / "ctrl"
+    assert main(["export", "--controller", "smc", "--gains", str(gfile), "--mode", "shared",
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert "shared (shared set)" in (out / "README.txt").read_text()
+    assert ".k_s = 3.0," in (out / "pneujax_smc.c").read_text()

@@ -1,16 +1,24 @@
-"""The exported C controllers against the simulator over the whole 20 s yd1 run (issue 24).
+"""The exported C controllers against the simulator over 20 s of every trajectory (issue 24).
 
-For pid, smc, npid, gpi and npid@y8+pva+coulomb+spline60 (the suite's gains: thesis' yd1, the
-extended one with ±20 % tables, PVA/Coulomb terms and a random spline), on
-``PlantParams.test_bed()`` with its sensor noise: the float64 and float32 modules' max |Δu|
-(open loop on the measurements the simulated controller saw) and the closed-loop RMSE of the C
-controller with the JAX plant against ``simulate``'s.
+For pid, smc, npid, gpi and npid@y8+pva+coulomb+spline60 (the suite's gains: the thesis' of
+each trajectory, the extended one on the base's with ±20 % tables, PVA/Coulomb terms and a
+random spline), on
+``PlantParams.test_bed()`` with its sensor noise, per trajectory and for the float64 and float32
+modules:
 
-    python experiments/export_check.py
+Modules built with ``-ffp-contract=fast`` (+ ``-mfma`` on x86-64), XLA's arithmetic; pass
+``--no-fma`` for the C standard's (each product and sum rounded).
+
+* max |Δu| (V): open loop, the C ``step`` fed the measurements the simulated controller saw;
+* the closed-loop RMSE of the C controller with the JAX plant (one sample at a time) and its
+  difference from ``simulate``'s (mm).
+
+    python experiments/export_check.py [--trajectories yd1,yd5] [--controllers pid,npid]
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import tempfile
 
@@ -19,7 +27,15 @@ import numpy as np
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trajectories", default="yd1,yd2,yd3,yd4,yd5,yd6")
+    ap.add_argument("--controllers", default=None, help="default: the suite's five")
+    ap.add_argument("--no-fma", action="store_true", help="build without FMA contraction")
+    args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
+    import pneujax
+
+    pneujax.enable_compiled_cpu_loops()
     sys.path.insert(0, "tests")
     from test_export import NAMES, _gains
 
@@ -27,28 +43,44 @@ def main() -> None:
     from pneujax._simulate import reference_arrays
     from pneujax.export import export_controller
     from pneujax.export._verify import (
-        closed_loop,
+        closed_loops,
         compile_module,
         measured_inputs,
         open_loop_commands,
     )
 
     plant = PlantParams.test_bed()
-    ref = np.asarray(reference_arrays("yd1")[0])
-    print("yd1, 20 s, PlantParams.test_bed() (sensor noise on)")
-    print(f"{'controller':30s} {'dtype':8s} {'max|du| V':>10s} {'RMSE sim mm':>12s} "
-          f"{'RMSE C mm':>12s} {'diff mm':>10s}")  # fmt: skip
-    for name in NAMES:
-        g = _gains(name)
-        res = simulate(name, g, "yd1", plant)
-        meas = measured_inputs(res, plant)
+    trajs = args.trajectories.split(",")
+    names = args.controllers.split(",") if args.controllers else NAMES
+    print("20 s per trajectory, PlantParams.test_bed() (sensor noise on); RMSE in mm")
+    print(f"{'controller':30s} {'traj':5s} {'dtype':8s} {'max|du| V':>10s} {'RMSE sim':>11s} "
+          f"{'RMSE C':>11s} {'|diff|':>9s}")  # fmt: skip
+    worst = {}
+    for name in names:
+        gains = {t: _gains(name, t) for t in trajs}
+        res = {t: simulate(name, gains[t], t, plant) for t in trajs}
         for dtype in ("float64", "float32"):
-            c = compile_module(export_controller(name, g, dtype=dtype), tempfile.mkdtemp())
-            du = np.max(np.abs(open_loop_commands(c, meas, ref) - np.asarray(res.u)))
-            cl = closed_loop(c, "yd1", plant)
-            r = float(res.rmse) * 1e3
-            print(f"{name:30s} {dtype:8s} {du:10.3g} {r:12.6f} {cl.rmse * 1e3:12.6f} "
-                  f"{abs(cl.rmse * 1e3 - r):10.3g}", flush=True)  # fmt: skip
+            ctrls = [
+                compile_module(export_controller(name, gains[t], dtype=dtype),
+                               tempfile.mkdtemp(), match_xla=not args.no_fma)
+                for t in trajs
+            ]  # fmt: skip
+            dus = []
+            for c, t in zip(ctrls, trajs, strict=True):
+                ref = np.asarray(reference_arrays(t)[0])
+                u = open_loop_commands(c, measured_inputs(res[t], plant), ref)
+                dus.append(np.max(np.abs(u - np.asarray(res[t].u))))
+            cls = closed_loops(ctrls, trajs, plant)
+            for t, du, cl in zip(trajs, dus, cls, strict=True):
+                r = float(res[t].rmse) * 1e3
+                diff = abs(cl.rmse * 1e3 - r)
+                w = worst.setdefault((name, dtype), [0.0, 0.0])
+                w[0], w[1] = max(w[0], du), max(w[1], diff)
+                print(f"{name:30s} {t:5s} {dtype:8s} {du:10.3g} {r:11.6f} {cl.rmse * 1e3:11.6f} "
+                      f"{diff:9.3g}", flush=True)  # fmt: skip
+    print("\nworst over the trajectories: max|du| V, |RMSE diff| mm")
+    for (name, dtype), (du, diff) in worst.items():
+        print(f"  {name:30s} {dtype:8s} {du:10.3g} {diff:10.3g}")
 
 
 if __name__ == "__main__":

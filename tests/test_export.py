@@ -6,7 +6,10 @@ module is built with the system's C compiler under ``-std=c99 -Wall -Wextra -Wer
 loaded with ctypes, and fed the measurements that the controller of a closed-loop
 ``pneujax.simulate`` run on ``PlantParams.test_bed()`` (sensor noise and quantisation on) saw:
 
-* open loop, over the whole 20 s run: float64 max |Δu| ≤ 1e-9 V;
+* open loop, over the whole 20 s run: float64 max |Δu| ≤ 1e-9 V (built to fuse multiply-adds
+  exactly when XLA does, :func:`pneujax.export._verify.xla_arithmetic_flags`: the suite's XLA
+  does not, XLA's default does; where the C and XLA disagree the GPI's observer amplifies the
+  last bit to 0.05 V on yd2);
 * closed loop (the C controller in the loop with the JAX plant, one sample at a time): the RMSE
   of the first :data:`CL_SAMPLES` samples (2 s, to keep the suite short; the whole 20 s run is
   experiments/export_check.py) equals the simulator's over the same samples within 1e-6 mm.
@@ -55,10 +58,10 @@ CL_SAMPLES = 1334
 """Closed-loop samples checked in the suite (2 s at 1.5 ms)."""
 
 
-def _gains(name):
-    """The thesis' yd1 gains; for the extended controller, tables varied by ±20 % over the
-    stroke and a spline, PVA and Coulomb terms that are not zero (seeded)."""
-    g = reference_gains(name, "yd1")
+def _gains(name, trajectory="yd1"):
+    """The thesis' gains of ``trajectory``; for the extended controller, tables varied by ±20 %
+    over the stroke and a spline, PVA and Coulomb terms that are not zero (seeded)."""
+    g = reference_gains(name, trajectory)
     if name != EXTENDED:
         return g
     rng = np.random.default_rng(24)
@@ -101,6 +104,15 @@ def test_float64_open_loop_matches_simulate_over_20_s(case, tmp_path):
     du = np.max(np.abs(u - np.asarray(res.u)))
     assert du <= 1e-9, f"{name}: max |du| = {du:.3g} V"
     assert np.ptp(np.asarray(res.u)) > 0.1  # the commands compared are not constant
+
+
+def test_gpi_yd2_matches_with_xla_arithmetic(plant, tmp_path):
+    """The trajectory on which the GPI's observer amplifies an unfused multiply-add most."""
+    gains = _gains("gpi", "yd2")
+    res = simulate("gpi", gains, "yd2", plant)
+    c = _build("gpi", gains, "float64", tmp_path)
+    u = open_loop_commands(c, measured_inputs(res, plant), np.asarray(reference_arrays("yd2")[0]))
+    assert np.max(np.abs(u - np.asarray(res.u))) <= 1e-9
 
 
 def test_float64_closed_loop_rmse_matches_simulate(case, plant, tmp_path):
@@ -222,7 +234,7 @@ def test_cli_export_thesis_gains_by_default(tmp_path, capsys):
                        export_controller("pid", _gains("pid")).gain_fields,
                        export_controller("pid", _gains("pid")).state_fields)  # fmt: skip
     (tmp_path / "build").mkdir()
-    c = compile_module(m, str(tmp_path / "build"), opt="-O0")
+    c = compile_module(m, str(tmp_path / "build"), opt="-O0", match_xla=False)  # CFLAGS alone
     g = reference_gains("pid", "yd3")
     assert [c.gains.kp, c.gains.ki, c.gains.kd] == [float(np.float32(x)) for x in g[:3]]
 

@@ -395,7 +395,12 @@ def _readme(ctrl, cname, dtype, dt, gain_fields, state_fields, sdoc, provenance)
         "-----",
         f"  cc -std=c99 -Wall -Wextra -Werror -pedantic -O2 -c pneujax_{cname}.c",
         "  (link with -lm). The module was checked against pneujax's simulator sample for sample",
-        "  (tests/test_export.py).",
+        "  (tests/test_export.py, experiments/export_check.py).",
+        "  Arithmetic: XLA (the simulator, at its default level) fuses a*b + c into one FMA where",
+        "  the CPU has it; C99 rounds the product and the sum unless built with",
+        "  -ffp-contract=fast (and -mfma on x86-64). Both are correct, but high-gain observers",
+        "  amplify the last bit: the GPI drifts by up to 0.05 V from the simulator over 20 s",
+        "  without FMA, 0 V with it. Float32 loses more (measured: SMC, GPI); prefer double.",
         "",
     ]
     return "\n".join(lines)

@@ -6,8 +6,13 @@ random spline), on
 ``PlantParams.test_bed()`` with its sensor noise, per trajectory and for the float64 and float32
 modules:
 
-Modules built with ``-ffp-contract=fast`` (+ ``-mfma`` on x86-64), XLA's arithmetic; pass
-``--no-fma`` for the C standard's (each product and sum rounded).
+Arithmetic: by default the simulator runs with XLA's optimiser mostly off
+(``JAX_DISABLE_MOST_OPTIMIZATIONS=1``, as the suite), where XLA rounds every product and sum, and
+the C is built the same way (``-ffp-contract=off``): like is compared with like.
+``--xla-default`` runs XLA at its default level, where it fuses some ``a*b + c`` into FMAs; the
+C is then built with ``-ffp-contract=fast -mfma`` (``--no-fma``: without), whose fusion choices
+are the compiler's, not XLA's: the high-gain laws amplify the last-bit differences (measured:
+GPI yd2 0.046 V unfused C, extended NPID yd4 9e-5 V fused C).
 
 * max |Δu| (V): open loop, the C ``step`` fed the measurements the simulated controller saw;
 * the closed-loop RMSE of the C controller with the JAX plant (one sample at a time) and its
@@ -19,10 +24,10 @@ Modules built with ``-ffp-contract=fast`` (+ ``-mfma`` on x86-64), XLA's arithme
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 
-import jax
 import numpy as np
 
 
@@ -31,7 +36,12 @@ def main() -> None:
     ap.add_argument("--trajectories", default="yd1,yd2,yd3,yd4,yd5,yd6")
     ap.add_argument("--controllers", default=None, help="default: the suite's five")
     ap.add_argument("--no-fma", action="store_true", help="build without FMA contraction")
+    ap.add_argument("--xla-default", action="store_true", help="XLA at its default level")
     args = ap.parse_args()
+    if not args.xla_default:  # a script may set it; before JAX starts
+        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    import jax
+
     jax.config.update("jax_enable_x64", True)
     import pneujax
 
@@ -52,7 +62,11 @@ def main() -> None:
     plant = PlantParams.test_bed()
     trajs = args.trajectories.split(",")
     names = args.controllers.split(",") if args.controllers else NAMES
-    print("20 s per trajectory, PlantParams.test_bed() (sensor noise on); RMSE in mm")
+    from pneujax.export._verify import xla_arithmetic_flags
+
+    print("20 s per trajectory, PlantParams.test_bed() (sensor noise on); RMSE in mm; XLA "
+          f"{'default level' if args.xla_default else 'optimiser mostly off'}, C flags "
+          f"{[] if args.no_fma else xla_arithmetic_flags()}")  # fmt: skip
     print(f"{'controller':30s} {'traj':5s} {'dtype':8s} {'max|du| V':>10s} {'RMSE sim':>11s} "
           f"{'RMSE C':>11s} {'|diff|':>9s}")  # fmt: skip
     worst = {}

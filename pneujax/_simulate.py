@@ -11,8 +11,8 @@ balance (:func:`pneujax.rest_state`). The RMSE (5.7) is over the ``n`` samples
 Three entry points, all pure and jit-compiled (controller name, ``substeps``, ``integrator`` and
 ``unroll`` are static), vmappable over gains, reference samples + start positions and plant
 parameters, and differentiable in the gains (and the plant parameters). :func:`rollout` and
-:func:`tracking_rmse` are ``jax.jit`` functions wrapped to count runs for the one-time
-:class:`pneujax.CompiledLoopsHint` (the jitted function is their ``__wrapped__``):
+:func:`tracking_rmse` are recorded programs (:func:`pneujax.programs.jit`) wrapped to count runs
+for the one-time :class:`pneujax.CompiledLoopsHint` (the program is their ``__wrapped__``):
 
 * :func:`simulate` — user-facing: takes a reference name / :class:`Reference`, returns
   :class:`SimResult` with the traces;
@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from ._guard import GUARD_BOUND, check_guard, guard
 from ._open_loop import rest_state
 from ._pytree import concrete_values
@@ -315,7 +316,11 @@ def _check_values(smoothing, dt):
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=("controller", "substeps", "integrator", "unroll", "grad_guard"))
+@partial(
+    programs.jit,
+    name="simulate.rollout",
+    static_argnames=("controller", "substeps", "integrator", "unroll", "grad_guard"),
+)
 def rollout(
     controller: str | Controller,
     gains,
@@ -420,7 +425,7 @@ def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=_METRIC_STATICS)
+@partial(programs.jit, name="simulate.tracking_metrics", static_argnames=_METRIC_STATICS)
 def tracking_metrics(
     controller: str | Controller,
     gains,
@@ -446,7 +451,7 @@ def tracking_metrics(
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=_METRIC_STATICS)
+@partial(programs.jit, name="simulate.tracking_rmse", static_argnames=_METRIC_STATICS)
 def tracking_rmse(
     controller: str | Controller,
     gains,

@@ -84,6 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import programs
 from ._numbers import parse_float
 from ._simulate import SimResult, rollout, stack_references, tracking_rmse
 from ._timing import TS
@@ -416,7 +417,12 @@ def _chunk_fn(ctrl: Controller, names: tuple, substeps: int, integrator: str, me
     batch = NamedSharding(mesh, PartitionSpec(AXIS))
     rep = NamedSharding(mesh, PartitionSpec())
     out = NamedSharding(mesh, PartitionSpec(None, AXIS))
-    return jax.jit(per_traj, in_shardings=(batch, rep, rep, rep, rep, rep), out_shardings=out)
+    return programs.jit(
+        per_traj,
+        name=f"grid.chunk[{ctrl.name}]",
+        in_shardings=(batch, rep, rep, rep, rep, rep),
+        out_shardings=out,
+    )
 
 
 def _put(x, sharding):
@@ -662,15 +668,23 @@ def _run_chunks(fn, inputs: _Inputs, values, mesh, size, dtype, clock: _Clock, c
     return rmse, done, False
 
 
-def _traces(ctrl, values, idx, rows, samples, y0s, params, dt, substeps, integrator, dtype):
-    """Traces of the points ``idx`` × all trajectories (small; one device)."""
+@lru_cache(maxsize=32)
+def _traces_fn(ctrl: Controller, dt, substeps: int, integrator: str):
+    """Jitted ``(varied, base, samples, y0s, params) -> SimResult (points, n_traj, ...)``."""
 
     def one(varied, base, s, y0, params):
         gains = base._replace(**varied)
         return rollout(ctrl, gains, s, y0, params, dt, substeps, 0.0, integrator)
 
     per_traj = jax.vmap(one, in_axes=(None, 0, 0, 0, None))
-    fn = jax.jit(jax.vmap(per_traj, in_axes=(0, None, None, None, None)))
+    return programs.jit(
+        jax.vmap(per_traj, in_axes=(0, None, None, None, None)), name=f"grid.traces[{ctrl.name}]"
+    )
+
+
+def _traces(ctrl, values, idx, rows, samples, y0s, params, dt, substeps, integrator, dtype):
+    """Traces of the points ``idx`` × all trajectories (small; one device)."""
+    fn = _traces_fn(ctrl, dt, substeps, integrator)
     varied = {k: jnp.asarray(v[idx], dtype) for k, v in values.items()}
     return fn(
         varied,

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pneujax import TS, reference_arrays, tracking_metrics
+from pneujax import TS, programs, reference_arrays, tracking_metrics
 
 DEFAULT_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
 """Weights ``w`` of the front (0: nominal only, 1: risk only)."""
@@ -171,7 +171,7 @@ def _broadcast_plants(ensemble, nominal):
                                   is_leaf=lambda x: x is None)  # fmt: skip
 
 
-@partial(jax.jit, static_argnames=("controller", "substeps"))
+@partial(programs.jit, name="front.metrics_grid", static_argnames=("controller", "substeps"))
 def _metrics_grid(controller, gains, ref, y0, plants, substeps):
     """RMSE and Δu RMS of every candidate (leading axis of ``gains``) on every plant (leading
     axis of every ``plants`` leaf): ``(C, E)`` each. Module-level and keyed on static

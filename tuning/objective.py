@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pneujax import TS, stack_references, tracking_rmse
+from pneujax import TS, programs, stack_references, tracking_rmse
 from pneujax.controllers import (
     extension_of,
     get_controller,
@@ -235,12 +235,14 @@ _JITTED: list = []
 """Every jitted function the cached factories below created (one per spec)."""
 
 
-def _jit(spec: Spec, fn):
-    """``jax.jit(fn)``, with replicated outputs when the ensemble is sharded."""
+def _jit(spec: Spec, fn, name: str):
+    """``fn`` as the recorded program ``tuning.<name>[<controller>]``
+    (:func:`pneujax.programs.jit`), with replicated outputs when the ensemble is sharded."""
+    name = f"tuning.{name}[{spec.controller}]"
     if spec.replicated is None:
-        out = jax.jit(fn)
+        out = programs.jit(fn, name=name)
     else:
-        out = jax.jit(fn, out_shardings=spec.replicated)
+        out = programs.jit(fn, name=name, out_shardings=spec.replicated)
     _JITTED.append(out)
     return out
 
@@ -436,7 +438,7 @@ def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj):
 @lru_cache(maxsize=64)
 def value_and_grad_fn(spec: Spec):
     """Jitted ``(theta, smoothing, data) -> (loss (M,), grad (M, P), rmse (S,))``."""
-    return _jit(spec, partial(_loss_and_grad, spec))
+    return _jit(spec, partial(_loss_and_grad, spec), "value_and_grad")
 
 
 @lru_cache(maxsize=64)
@@ -446,7 +448,7 @@ def exact_fn(spec: Spec):
     def exact(theta, data):
         return _member_loss(spec, data, *_sim_metrics(spec, theta, 0.0, data))
 
-    return _jit(spec, exact)
+    return _jit(spec, exact, "exact")
 
 
 @lru_cache(maxsize=64)
@@ -456,7 +458,7 @@ def _cross_fn(spec: Spec):
         r, du = _runs(spec, data, gains, traj, 0.0)
         return normalised_loss(r, du, data[4][traj], data[5][traj], spec.chatter_weight)
 
-    return _jit(spec, cross)
+    return _jit(spec, cross, "cross")
 
 
 @lru_cache(maxsize=64)
@@ -472,16 +474,18 @@ def _report_fn(spec: Spec, substeps: int):
         thesis = _exact_batch(spec, plants, base, refs, y0, substeps, np.arange(lay.n_traj))
         return (*tuned, *thesis)
 
-    return _jit(spec, report)
+    return _jit(spec, report, "report")
 
 
 @lru_cache(maxsize=64)
 def _thesis_fn(spec: Spec, substeps: int):
     """Jitted ``(data) -> (rmse_thesis (T,), du_thesis (T,))`` of the base gains."""
     traj = np.arange(spec.n_traj)
-    return _jit(
-        spec, lambda data: _exact_batch(spec, data[2], data[3], data[0], data[1], substeps, traj)
-    )
+
+    def thesis(data):
+        return _exact_batch(spec, data[2], data[3], data[0], data[1], substeps, traj)
+
+    return _jit(spec, thesis, "thesis")
 
 
 @lru_cache(maxsize=64)
@@ -497,7 +501,7 @@ def _nominal_fn(spec: Spec, substeps: int):
 
         return jax.vmap(one)(base, refs, y0)
 
-    return _jit(spec, nominal)
+    return _jit(spec, nominal, "nominal")
 
 
 def compiled_programs() -> int:

@@ -317,7 +317,7 @@ def update_fn(spec: Spec, learning_rate: float):
         nan = carry.nan_count + (~ok).astype(carry.nan_count.dtype)
         return TuneCarry(theta, opt_state, best_theta, best_loss, nan), {"loss": loss, "ok": ok}
 
-    return _jit(spec, update)
+    return _jit(spec, update, "update")
 
 
 @lru_cache(maxsize=64)
@@ -330,7 +330,7 @@ def improve_fn(spec: Spec):
         best_theta, best_loss = _improve(carry.best_theta, carry.best_loss, carry.theta, loss)
         return carry._replace(best_theta=best_theta, best_loss=best_loss)
 
-    return _jit(spec, improve)
+    return _jit(spec, improve, "improve")
 
 
 def initial_theta(problem: Problem, seed: int, spread: float = 3.0) -> np.ndarray:
@@ -467,7 +467,7 @@ def restart_fn(spec: Spec, learning_rate: float):
             best_loss=jnp.where(mask, loss, carry.best_loss),
         )
 
-    return _jit(spec, restart)
+    return _jit(spec, restart, "restart")
 
 
 def _record(loss, best, nan_events: int, smoothing: float = 0.0, restarts=()) -> dict:

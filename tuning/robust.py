@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pneujax import programs
 from pneujax.params import PlantParams
 
 DEFAULT_RANGES = {
@@ -339,5 +340,9 @@ def _heldout_fns(controller: str, substeps: int, uncertain: tuple, replicated):
         return tracking_rmse(controller, g, ref, y0, prm, substeps=substeps)
 
     each = jax.vmap(one, (None, None, None, PlantParams.axes(None, **{f: 0 for f in uncertain})))
-    run = jax.jit(each) if replicated is None else jax.jit(each, out_shardings=replicated)
-    return run, jax.jit(one)
+    name = f"robust.heldout[{controller}]"
+    if replicated is None:
+        run = programs.jit(each, name=name)
+    else:
+        run = programs.jit(each, name=name, out_shardings=replicated)
+    return run, programs.jit(one, name=f"robust.heldout_one[{controller}]")

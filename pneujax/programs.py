@@ -1,0 +1,356 @@
+"""The one place where pneujax builds its jitted entry points, and the record of what it compiled.
+
+Every distinct compiled program costs a user 10-20 s on a cold 2-core CPU, so the programs a
+run builds are a budget one can see. :func:`jit` wraps :func:`jax.jit`: on a call with a new
+*key* (the values of the static arguments, and the tree structure, shapes, dtypes, weak types
+and shardings of the dynamic ones) it traces, lowers and compiles through JAX's ahead-of-time
+API (``jitted.trace(*args).lower().compile()``), timing each stage, keeps the executable for
+that key and appends a :class:`Record` (name, key text, seconds, whether the persistent
+compilation cache answered). A later call with the same key costs one dict lookup on a hashable
+key, then the executable's own dispatch.
+
+Inside a trace (``jit``, ``vmap``, ``grad`` of a caller: any dynamic leaf is a tracer) a program
+is simply the plain jitted function, inlined into the caller's program: nothing is compiled or
+recorded for it there.
+
+Reading the record::
+
+    with programs.recording() as rec:   # this block's own programs
+        run_something()
+    print(programs.summary(wall_s, rec.records))   # "compiled 3 programs in 41.2 s of a 90.0 s run"
+    programs.write_record(path, rec.records)
+
+:func:`records` is every program this process built. :func:`precompile` builds several
+programs' executables with their XLA compilations on a thread pool (jaxlib releases the GIL
+while compiling); tracing and lowering stay in sequence.
+
+The library sets no JAX option: the persistent compilation cache is the caller's choice, and a
+program it answers still counts here (``cache_hit`` True, small ``compile_s``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+
+import jax
+import numpy as np
+from jax._src.array import ArrayImpl
+from jax._src.core import Tracer
+from jax.sharding import SingleDeviceSharding
+
+__all__ = [
+    "Program",
+    "Record",
+    "Recorder",
+    "jit",
+    "precompile",
+    "records",
+    "recording",
+    "summary",
+    "write_record",
+]
+
+_LOCK = threading.RLock()
+_RECORDS: list = []
+_ACTIVE: list = []  # open recorders, innermost last
+_HITS = threading.local()  # persistent-cache hits seen by this thread's current compile
+_LISTENING = False
+
+_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+
+
+@dataclasses.dataclass(frozen=True)
+class Record:
+    """One compiled program.
+
+    Attributes:
+        name: The program's name (``"tuning.update"``).
+        key: What keyed it: static arguments and the dynamic arguments' shapes, as text.
+        trace_s: Seconds spent tracing to a jaxpr.
+        lower_s: Seconds lowering to StableHLO.
+        compile_s: Seconds of XLA compilation (or of the persistent cache's answer).
+        cache_hit: Whether the persistent compilation cache answered the compilation.
+    """
+
+    name: str
+    key: str
+    trace_s: float
+    lower_s: float
+    compile_s: float
+    cache_hit: bool
+
+    @property
+    def total_s(self) -> float:
+        return self.trace_s + self.lower_s + self.compile_s
+
+
+class Recorder:
+    """The programs built while a :func:`recording` block was open (``records``, in order)."""
+
+    def __init__(self):
+        self.records: list[Record] = []
+
+
+@contextmanager
+def recording():
+    """Context manager yielding a :class:`Recorder` of the programs built inside the block
+    (nested blocks each see their own and their inner blocks' programs)."""
+    rec = Recorder()
+    with _LOCK:
+        _ACTIVE.append(rec)
+    try:
+        yield rec
+    finally:
+        with _LOCK:
+            _ACTIVE.remove(rec)
+
+
+def records() -> list[Record]:
+    """Every program this process has built, in order."""
+    with _LOCK:
+        return list(_RECORDS)
+
+
+def summary(wall_s: float, recs=None) -> str:
+    """``"compiled N programs in T s of a W s run"``: ``T`` the tracing, lowering and
+    compilation seconds of ``recs`` (default: :func:`records`), ``W`` = ``wall_s``."""
+    recs = records() if recs is None else list(recs)
+    total = sum(r.total_s for r in recs)
+    n = len(recs)
+    return f"compiled {n} program{'s' if n != 1 else ''} in {total:.1f} s of a {wall_s:.1f} s run"
+
+
+def write_record(path, recs=None, wall_s: float | None = None) -> None:
+    """Write ``recs`` (default: :func:`records`) as JSON: ``{"programs": [Record fields...],
+    "n_programs", "trace_s", "lower_s", "compile_s", "wall_s"}``."""
+    recs = records() if recs is None else list(recs)
+    doc = {
+        "n_programs": len(recs),
+        "trace_s": sum(r.trace_s for r in recs),
+        "lower_s": sum(r.lower_s for r in recs),
+        "compile_s": sum(r.compile_s for r in recs),
+        "wall_s": wall_s,
+        "programs": [dataclasses.asdict(r) for r in recs],
+    }
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+        f.write("\n")
+
+
+def _listen():
+    """Count persistent-cache hits per thread (registered once, on the first build)."""
+    global _LISTENING
+    with _LOCK:
+        if _LISTENING:
+            return
+        _LISTENING = True
+
+    def on_event(event, **_):
+        if event == _HIT_EVENT:
+            _HITS.n = getattr(_HITS, "n", 0) + 1
+
+    jax.monitoring.register_event_listener(on_event)
+
+
+def _add(record: Record) -> None:
+    with _LOCK:
+        _RECORDS.append(record)
+        for rec in _ACTIVE:
+            rec.records.append(record)
+
+
+def _leaf_key(x):
+    """Hashable abstract value of one dynamic leaf; None for a tracer."""
+    t = type(x)
+    if t is ArrayImpl:
+        s = x.sharding
+        return (x.shape, x.dtype, x.weak_type, None if type(s) is SingleDeviceSharding else s)
+    if t is np.ndarray or isinstance(x, np.generic):
+        return (x.shape, x.dtype, False, None)
+    if isinstance(x, Tracer):
+        return None
+    if isinstance(x, jax.Array):
+        return (x.shape, x.dtype, x.weak_type, x.sharding)
+    return t  # a Python scalar: weakly typed, its value is not part of the program
+
+
+def _shape_text(k) -> str:
+    if isinstance(k, tuple):
+        shape, dtype, weak, _ = k
+        return f"{np.dtype(dtype).name}[{','.join(map(str, shape))}]{'~' if weak else ''}"
+    return k.__name__
+
+
+class Program:
+    """A jitted function that records and keeps one executable per key (:func:`jit`).
+
+    Attributes:
+        name: The program's name in the record.
+        jitted: The plain ``jax.jit`` function (what runs inside a caller's trace).
+    """
+
+    def __init__(self, fn, name: str, static_argnums=(), static_argnames=(), **jit_kwargs):
+        if isinstance(static_argnums, int):
+            static_argnums = (static_argnums,)
+        if isinstance(static_argnames, str):
+            static_argnames = (static_argnames,)
+        self.name = str(name)
+        nums, names = set(static_argnums), set(static_argnames)
+        try:
+            params = list(inspect.signature(fn).parameters.values())
+        except (TypeError, ValueError):
+            params = []
+        for i, p in enumerate(params):
+            if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD):
+                if p.name in names:
+                    nums.add(i)
+                elif i in nums:
+                    names.add(p.name)
+        self._static_nums = frozenset(nums)
+        self._static_names = frozenset(names)
+        # both given in full (jax infers neither from the other when both are passed)
+        self.jitted = jax.jit(
+            fn, static_argnums=tuple(sorted(nums)), static_argnames=tuple(sorted(names)),
+            **jit_kwargs,
+        )  # fmt: skip
+        self._exes: dict = {}
+        self.__wrapped__ = self.jitted
+        self.__doc__ = getattr(fn, "__doc__", None)
+        self.__name__ = getattr(fn, "__name__", self.name)
+
+    # -- keys --------------------------------------------------------------------------
+    def _split(self, args, kwargs):
+        """``(static key part, dynamic args, dynamic kwargs)``."""
+        sn, sk = self._static_nums, self._static_names
+        if sn:
+            statics = tuple((i, a) for i, a in enumerate(args) if i in sn)
+            args = tuple(a for i, a in enumerate(args) if i not in sn)
+        else:
+            statics = ()
+        if kwargs and sk:
+            statics += tuple((k, v) for k, v in kwargs.items() if k in sk)
+            kwargs = {k: v for k, v in kwargs.items() if k not in sk}
+        return statics, args, kwargs
+
+    def _key(self, statics, args, kwargs):
+        leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
+        keys = []
+        for x in leaves:
+            k = _leaf_key(x)
+            if k is None:
+                return None
+            keys.append(k)
+        return statics, treedef, tuple(keys)
+
+    def key_text(self, key) -> str:
+        statics, _, leaves = key
+        st = ", ".join(f"{k}={v!r}" if isinstance(k, str) else f"#{k}={v!r}" for k, v in statics)
+        st = st if len(st) <= 160 else st[:157] + "..."
+        shapes = " ".join(_shape_text(k) for k in leaves)
+        shapes = shapes if len(shapes) <= 240 else shapes[:237] + "..."
+        return f"{st}; {shapes}" if st else shapes
+
+    # -- building ----------------------------------------------------------------------
+    def _lower(self, args, kwargs):
+        t0 = time.perf_counter()
+        traced = self.jitted.trace(*args, **kwargs)
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
+        return lowered, t1 - t0, t2 - t1
+
+    def _compile(self, lowered):
+        _listen()
+        _HITS.n = 0
+        t0 = time.perf_counter()
+        exe = lowered.compile()
+        dt = time.perf_counter() - t0
+        return exe, dt, getattr(_HITS, "n", 0) > 0
+
+    def _store(self, key, exe, trace_s, lower_s, compile_s, hit):
+        with _LOCK:
+            if key in self._exes:  # built meanwhile by another thread: keep the first
+                return self._exes[key]
+            self._exes[key] = exe
+        _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit))
+        return exe
+
+    def _build(self, key, args, kwargs):
+        lowered, tr, lo = self._lower(args, kwargs)
+        exe, co, hit = self._compile(lowered)
+        return self._store(key, exe, tr, lo, co, hit)
+
+    def __call__(self, *args, **kwargs):
+        statics, dargs, dkwargs = self._split(args, kwargs)
+        try:
+            key = self._key(statics, dargs, dkwargs)
+            exe = self._exes.get(key) if key is not None else None
+        except TypeError:  # an unhashable static value: let jax say so
+            return self.jitted(*args, **kwargs)
+        if key is None:  # inside a caller's trace: inline the plain jitted function
+            return self.jitted(*args, **kwargs)
+        if exe is None:
+            exe = self._build(key, args, kwargs)
+        return exe(*dargs, **dkwargs)
+
+    # -- what jax.jit offers too -------------------------------------------------------
+    def trace(self, *args, **kwargs):
+        return self.jitted.trace(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self.jitted.lower(*args, **kwargs)
+
+    def eval_shape(self, *args, **kwargs):
+        return self.jitted.eval_shape(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        """Executables built so far (one per key)."""
+        return len(self._exes)
+
+    def __repr__(self):
+        return f"Program({self.name!r}, {len(self._exes)} built)"
+
+
+def jit(fn=None, *, name: str | None = None, static_argnums=(), static_argnames=(), **jit_kwargs):
+    """``jax.jit(fn, ...)`` as a recorded :class:`Program` named ``name`` (default: the
+    function's module and name). Usable as a decorator: ``@programs.jit(name="x")``."""
+    if fn is None:
+        return lambda f: jit(f, name=name, static_argnums=static_argnums,
+                             static_argnames=static_argnames, **jit_kwargs)  # fmt: skip
+    if name is None:
+        name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__name__', 'fn')}"
+    return Program(fn, name, static_argnums, static_argnames, **jit_kwargs)
+
+
+def precompile(jobs, workers: int | None = None) -> int:
+    """Build the executables of ``jobs`` = ``[(program, args)]`` or ``[(program, args,
+    kwargs)]``: trace and lower each in sequence, then run the XLA compilations on a thread
+    pool of ``workers`` threads (default: one per CPU, at most the number of jobs). Jobs whose
+    key is built already are skipped. Returns the number of programs built."""
+    todo, seen = [], set()
+    for job in jobs:
+        prog, args = job[0], tuple(job[1])
+        kwargs = dict(job[2]) if len(job) > 2 else {}
+        statics, dargs, dkwargs = prog._split(args, kwargs)
+        key = prog._key(statics, dargs, dkwargs)
+        if key is None or key in prog._exes or (id(prog), key) in seen:
+            continue
+        seen.add((id(prog), key))
+        lowered, tr, lo = prog._lower(args, kwargs)
+        todo.append((prog, key, lowered, tr, lo))
+    if not todo:
+        return 0
+    import os
+
+    n = workers or min(len(todo), os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=max(1, n)) as pool:
+        built = list(pool.map(lambda t: t[0]._compile(t[2]), todo))
+    for (prog, key, _, tr, lo), (exe, co, hit) in zip(todo, built, strict=True):
+        prog._store(key, exe, tr, lo, co, hit)
+    return len(todo)

@@ -1,0 +1,126 @@
+"""pneujax.programs: one recorded executable per key, counted as JAX's own log counts them."""
+
+import json
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pneujax import programs
+
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+_EVENTS: list = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, secs, **_: _EVENTS.append(event) if event == BACKEND_COMPILE else None
+)
+
+
+class _Log(logging.Handler):
+    """The lines of ``jax.log_compiles`` that say an XLA compilation finished."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.lines = []
+
+    def emit(self, record):
+        if "Finished XLA compilation" in record.getMessage():
+            self.lines.append(record.getMessage())
+
+
+def _scaled(x, y, n):
+    return jnp.sin(x) * n + y
+
+
+def test_second_call_builds_nothing_new_shape_builds_one():
+    prog = programs.jit(_scaled, name="test.scaled", static_argnames=("n",))
+    x3, x4 = jnp.arange(3.0), jnp.arange(4.0)
+    handler, log = _Log(), logging.getLogger("jax")
+    log.addHandler(handler)
+    n_events = len(_EVENTS)
+    try:
+        with jax.log_compiles(), programs.recording() as rec:
+            a = prog(x3, 1.0, n=2)
+            b = prog(x3, 5.0, n=2)  # another value of a dynamic scalar: same program
+            assert len(rec.records) == 1
+            c = prog(x4, 1.0, n=2)  # a new shape: one more
+            assert len(rec.records) == 2
+            d = prog(x3, 1.0, n=3)  # a new static value: one more
+            e = prog(np.arange(3.0), 1.0, n=2)  # numpy input of a built key: nothing new
+    finally:
+        log.removeHandler(handler)
+    assert [r.name for r in rec.records] == ["test.scaled"] * 3
+    assert "n=2" in rec.records[0].key and "float64[3]" in rec.records[0].key
+    assert "float64[4]" in rec.records[1].key and "n=3" in rec.records[2].key
+    # the count agrees with JAX's own log and its monitoring events
+    assert len(handler.lines) == 3, handler.lines
+    assert len(_EVENTS) - n_events == 3
+    assert prog._cache_size() == 3
+    np.testing.assert_array_equal(a, np.sin(np.arange(3.0)) * 2 + 1.0)
+    np.testing.assert_array_equal(b, np.sin(np.arange(3.0)) * 2 + 5.0)
+    np.testing.assert_array_equal(c, np.sin(np.arange(4.0)) * 2 + 1.0)
+    np.testing.assert_array_equal(d, np.sin(np.arange(3.0)) * 3 + 1.0)
+    np.testing.assert_array_equal(e, a)
+    for r in rec.records:
+        assert r.trace_s > 0 and r.lower_s > 0 and r.compile_s > 0
+
+
+def test_positional_static_and_pytrees():
+    def f(tree, k):
+        return tree["a"] * k + tree["b"][0]
+
+    prog = programs.jit(f, name="test.tree", static_argnums=1)
+    tree = {"a": jnp.ones(2), "b": (jnp.full(2, 3.0),)}
+    with programs.recording() as rec:
+        out = prog(tree, 4)
+        prog(tree, 4)
+        prog({"a": jnp.ones(2), "b": (jnp.ones(2), jnp.ones(1))}, 4)  # new structure
+    np.testing.assert_array_equal(out, np.full(2, 7.0))
+    assert len(rec.records) == 2 and "#1=4" in rec.records[0].key
+
+
+def test_under_transformations_the_program_is_inlined():
+    prog = programs.jit(_scaled, name="test.inline", static_argnames=("n",))
+    x = jnp.linspace(0.0, 1.0, 5)
+    with programs.recording() as rec:
+        g = jax.grad(lambda v: prog(v, 0.0, n=2).sum())(x)
+        v = jax.vmap(lambda v: prog(v, 1.0, n=2))(x[:, None])
+        j = jax.jit(lambda v: prog(v, 1.0, n=2))(x)
+    assert rec.records == []  # nothing of its own: it ran inside the callers' programs
+    np.testing.assert_allclose(g, 2 * np.cos(np.linspace(0.0, 1.0, 5)), rtol=1e-14)
+    np.testing.assert_allclose(v[:, 0], j, rtol=1e-14)
+
+
+def test_summary_and_record_file(tmp_path):
+    prog = programs.jit(_scaled, name="test.summary", static_argnames=("n",))
+    with programs.recording() as rec:
+        prog(jnp.arange(7.0), 1.0, n=1)
+        prog(jnp.arange(8.0), 1.0, n=1)
+    text = programs.summary(12.5, rec.records)
+    total = sum(r.trace_s + r.lower_s + r.compile_s for r in rec.records)
+    assert text == f"compiled 2 programs in {total:.1f} s of a 12.5 s run"
+    path = tmp_path / "programs.json"
+    programs.write_record(path, rec.records, wall_s=12.5)
+    doc = json.loads(path.read_text())
+    assert doc["n_programs"] == 2 and [p["name"] for p in doc["programs"]] == ["test.summary"] * 2
+    assert all(r in programs.records() for r in rec.records)
+
+
+def test_precompile_builds_on_threads_then_calls_build_nothing():
+    progs = [programs.jit(_scaled, name=f"test.pre{i}", static_argnames=("n",)) for i in range(3)]
+    x = jnp.arange(6.0)
+    with programs.recording() as rec:
+        n = programs.precompile([(p, (x, 1.0), {"n": 2}) for p in progs], workers=2)
+        assert n == 3 and len(rec.records) == 3
+        outs = [p(x, 1.0, n=2) for p in progs]
+        assert len(rec.records) == 3
+        assert programs.precompile([(progs[0], (x, 1.0), {"n": 2})]) == 0
+    for o in outs:
+        np.testing.assert_array_equal(o, np.sin(np.arange(6.0)) * 2 + 1.0)
+
+
+def test_unhashable_static_is_jax_error():
+    prog = programs.jit(_scaled, name="test.bad", static_argnames=("n",))
+    with pytest.raises((TypeError, ValueError)):
+        prog(jnp.ones(2), 1.0, n=[1])

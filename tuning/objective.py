@@ -160,7 +160,8 @@ def normalised_loss(rmse, du, rmse_thesis, du_thesis, weight: float):
     in V, :mod:`tuning.metrics`; λ = ``weight``, 0: the plain RMSE ratio)."""
     loss = rmse / rmse_thesis
     if weight > 0:
-        loss = loss + weight * du / jnp.maximum(du_thesis, DU_FLOOR)
+        xp = np if isinstance(du_thesis, np.ndarray) else jnp  # numpy stays numpy: no dispatch
+        loss = loss + weight * du / xp.maximum(du_thesis, DU_FLOOR)
     return loss
 
 
@@ -353,15 +354,17 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
 
     if spec.uncertain is None:
         return run(plants)
-    if spec.front:  # (1 − w)·nominal + w·risk (tuning.front), w, μ traced: one program
+    front = spec.front and isinstance(plants, FrontData)  # else: the plain risk over plants
+    if front:  # (1 − w)·nominal + w·risk (tuning.front), w, μ traced: one program
         plants, nominal, w, mu, limits = plants
     axes = PlantParams.axes(None, **{f: 0 for f in spec.uncertain})
     r, du = jax.vmap(run, in_axes=(axes,))(plants)
     measure, alpha, temperature = spec.risk
     r_risk, du_mean = risk(r, measure, alpha, temperature), jnp.mean(du)
-    if spec.front:
+    if front:
         r_nom, du_nom = run(nominal, chatter=True)
-        mix = (1.0 - w) * r_nom + w * r_risk
+        # w = 1 is the plain risk exactly, whatever the nominal run gives
+        mix = jnp.where(w == 1.0, r_risk, (1.0 - w) * r_nom + w * r_risk)
         return constrained_rmse(mix, r_nom, du_nom, limits[traj], mu), du_mean
     return r_risk, du_mean
 
@@ -432,6 +435,61 @@ def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj):
     return jax.vmap(one)(gains, refs, y0, jnp.asarray(traj))
 
 
+ROWS = 24
+"""Rows (gain set, trajectory) per call of the forward metrics program (:func:`_rows_fn`): every
+exact evaluation (a CMA-ES population, the gradient's exact checks, the reseed's cross
+evaluation, the thesis' normalisers and the report) goes through it in chunks of this many
+rows, the last chunk padded, so that it is one compiled program per controller and substep
+count, whatever the batch."""
+
+
+def core_spec(spec: Spec) -> Spec:
+    """``spec`` without what only the layout-bound programs need (layout sizes, chatter weight):
+    the key of the forward metrics program."""
+    return dataclasses.replace(spec, n_per=0, n_shared=0, chatter_weight=0.0)
+
+
+@lru_cache(maxsize=64)
+def _rows_fn(spec: Spec, substeps: int):
+    """Jitted ``(theta (B, P), traj (B,), thesis (B,) bool, data) -> (RMSE (B,) m, Δu_RMS (B,)
+    V)``: the exact run of each row's gains on its trajectory (``thesis``: the trajectory's base
+    gains themselves, ``theta`` ignored)."""
+
+    def rows(theta, traj, thesis, data):
+        base = jax.tree_util.tree_map(lambda b: b[traj], data[3])
+        tuned = _gains_at(spec, data[3], theta, traj)
+        gains = jax.tree_util.tree_map(
+            lambda b, g: jnp.where(thesis.reshape(thesis.shape + (1,) * (g.ndim - 1)), b, g),
+            base, tuned,
+        )  # fmt: skip
+        return _exact_batch(spec, data[2], gains, data[0][traj], data[1][traj], substeps, traj)
+
+    return _jit(spec, rows, "metrics")
+
+
+def row_metrics(spec: Spec, data, theta, traj, substeps: int, thesis=None):
+    """``(RMSE (B,) m, Δu_RMS (B,) V)`` (numpy) of rows ``(theta[i], traj[i])`` through the
+    forward metrics program in chunks of :data:`ROWS` (all dispatched before the first is
+    read); ``thesis[i]`` True: the trajectory's base gains instead of ``theta[i]``."""
+    theta = np.asarray(theta, float)
+    traj = np.asarray(traj, dtype=np.int32)
+    n = traj.shape[0]
+    if theta.shape[0] != n:
+        raise ValueError(f"theta has {theta.shape[0]} rows for {n} trajectory indices")
+    thesis = np.zeros(n, bool) if thesis is None else np.asarray(thesis, bool)
+    fn = _rows_fn(core_spec(spec), int(substeps))
+    pending = []
+    for start in range(0, n, ROWS):
+        idx = np.minimum(np.arange(start, start + ROWS), n - 1)
+        pending.append(fn(theta[idx], traj[idx], thesis[idx], data))
+    rmse, du = np.empty(n), np.empty(n)
+    for k, (r, d) in enumerate(pending):
+        stop = min((k + 1) * ROWS, n)
+        rmse[k * ROWS : stop] = np.asarray(r)[: stop - k * ROWS]
+        du[k * ROWS : stop] = np.asarray(d)[: stop - k * ROWS]
+    return rmse, du
+
+
 # -- the compiled functions, one per spec (and substep count) --------------------------------
 
 
@@ -439,53 +497,6 @@ def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj):
 def value_and_grad_fn(spec: Spec):
     """Jitted ``(theta, smoothing, data) -> (loss (M,), grad (M, P), rmse (S,))``."""
     return _jit(spec, partial(_loss_and_grad, spec), "value_and_grad")
-
-
-@lru_cache(maxsize=64)
-def exact_fn(spec: Spec):
-    """Jitted ``(theta, data) -> member losses (M,)`` of the exact controllers."""
-
-    def exact(theta, data):
-        return _member_loss(spec, data, *_sim_metrics(spec, theta, 0.0, data))
-
-    return _jit(spec, exact, "exact")
-
-
-@lru_cache(maxsize=64)
-def _cross_fn(spec: Spec):
-    def cross(theta, traj, data):
-        gains = _gains_at(spec, data[3], theta, traj)
-        r, du = _runs(spec, data, gains, traj, 0.0)
-        return normalised_loss(r, du, data[4][traj], data[5][traj], spec.chatter_weight)
-
-    return _jit(spec, cross, "cross")
-
-
-@lru_cache(maxsize=64)
-def _report_fn(spec: Spec, substeps: int):
-    """Jitted ``(theta, data) -> (rmse (S,), du (S,), rmse_thesis (T,), du_thesis (T,))``."""
-
-    def report(theta, data):
-        refs, y0, plants, base = data[:4]
-        lay = spec.layout
-        sims = lay.sim_traj
-        gains = _gains_at(spec, base, theta[lay.sim_member], sims)
-        tuned = _exact_batch(spec, plants, gains, refs[sims], y0[sims], substeps, sims)
-        thesis = _exact_batch(spec, plants, base, refs, y0, substeps, np.arange(lay.n_traj))
-        return (*tuned, *thesis)
-
-    return _jit(spec, report, "report")
-
-
-@lru_cache(maxsize=64)
-def _thesis_fn(spec: Spec, substeps: int):
-    """Jitted ``(data) -> (rmse_thesis (T,), du_thesis (T,))`` of the base gains."""
-    traj = np.arange(spec.n_traj)
-
-    def thesis(data):
-        return _exact_batch(spec, data[2], data[3], data[0], data[1], substeps, traj)
-
-    return _jit(spec, thesis, "thesis")
 
 
 @lru_cache(maxsize=64)
@@ -597,6 +608,9 @@ class Problem:
             raise ValueError(f"unknown grad_method {grad_method!r}; valid: {list(GRAD_METHODS)}")
         if ensemble is not None:
             check_risk(risk_measure, alpha, temperature)
+        # Every robust problem is a front problem (w = 1, μ = 0: the plain risk, exactly): w, μ
+        # and the caps are data, so the plain and the constrained searches share programs.
+        front = ensemble is not None
         self.space = space
         self.ctrl = get_controller(space.controller)
         self.trajectories = tuple(trajectories)
@@ -641,10 +655,10 @@ class Problem:
         ones = np.ones(n_t)
         # The thesis' batch does not depend on the layout: one program for every layout.
         no_layout = dataclasses.replace(self.spec, n_per=0, n_shared=0)
-        thesis = _thesis_fn(no_layout, int(substeps))(
-            self._place((refs, y0, plants, base, ones, ones))
-        )
-        self.thesis_rmse, self.thesis_chatter = (np.asarray(x) for x in thesis)
+        self.thesis_rmse, self.thesis_chatter = row_metrics(
+            self.spec, self._place((refs, y0, plants, base, ones, ones)),
+            np.zeros((n_t, space.size)), np.arange(n_t), int(substeps), np.ones(n_t, bool),
+        )  # fmt: skip
         if not np.all(np.isfinite(self.thesis_rmse)):
             bad = [
                 t
@@ -746,8 +760,14 @@ class Problem:
         return _loss_and_grad(self.spec, theta, smoothing, data)
 
     def exact_loss(self, theta):
-        """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``."""
-        return exact_fn(self.spec)(jnp.asarray(theta), self.data)
+        """Exact member losses ``(M,)`` (with the chatter penalty) at log-gains ``theta``
+        (numpy; through the forward metrics program, :func:`row_metrics`)."""
+        lay = self.layout
+        theta = np.asarray(theta, float)
+        r, du = row_metrics(self.spec, self.data, theta[lay.sim_member], lay.sim_traj,
+                            self.substeps)  # fmt: skip
+        loss = self.sim_loss(r, du) * lay.sim_weight
+        return np.bincount(lay.sim_member, weights=loss, minlength=lay.n_members)
 
     def cross_rmse(self, theta_c):
         """Exact normalised loss of every candidate log-gain row on every trajectory, as an
@@ -756,17 +776,26 @@ class Problem:
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        fn = _cross_fn(self.spec)
-        loss = np.asarray(fn(jnp.asarray(theta_c)[cand], traj, self.data))
-        return (loss * self.thesis_rmse[traj]).reshape(n_c, n_t)
+        r, du = row_metrics(self.spec, self.data, np.asarray(theta_c, float)[cand], traj,
+                            self.substeps)  # fmt: skip
+        loss = normalised_loss(
+            r, du, self.thesis_rmse[traj], self.thesis_chatter[traj], self.chatter_weight
+        )
+        return (np.asarray(loss) * self.thesis_rmse[traj]).reshape(n_c, n_t)
 
     def report_metrics(self, theta, substeps: int):
         """Exact RMSE (m) and chatter Δu_RMS (V) of every simulation at ``substeps`` (the
         accuracy results are reported at, which may be finer than the tuning's) over the
         report's run length, and of the thesis' gains: ``(rmse (S,), du (S,), rmse_thesis
         (T,), du_thesis (T,))``."""
-        fn = _report_fn(self.spec, substeps)
-        return tuple(np.asarray(x) for x in fn(jnp.asarray(theta), self.report_data))
+        lay, n_t = self.layout, len(self.trajectories)
+        theta = np.asarray(theta, float)
+        rows = np.vstack([theta[lay.sim_member], np.zeros((n_t, theta.shape[1]))])
+        traj = np.concatenate([lay.sim_traj, np.arange(n_t)])
+        thesis = np.arange(traj.shape[0]) >= lay.sim_traj.shape[0]
+        r, du = row_metrics(self.spec, self.report_data, rows, traj, substeps, thesis)
+        s = lay.sim_traj.shape[0]
+        return r[:s], du[:s], r[s:], du[s:]
 
     def time_report(self, theta, substeps: int) -> float:
         """Wall seconds of one run of :meth:`report_metrics` at ``substeps``, compilation
@@ -774,11 +803,9 @@ class Problem:
         per process and problem shape (the first call compiles, then times a second run)."""
         key = (self.spec, substeps, self.report_data[0].shape)
         if key not in _REPORT_SECONDS:
-            fn = _report_fn(self.spec, substeps)
-            theta = jnp.asarray(theta)
-            jax.block_until_ready(fn(theta, self.report_data))
+            self.report_metrics(theta, substeps)
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(theta, self.report_data))
+            self.report_metrics(theta, substeps)
             _REPORT_SECONDS[key] = time.perf_counter() - t0
         return _REPORT_SECONDS[key]
 

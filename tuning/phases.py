@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from .cmaes import BAD, member_rows
-from .objective import Problem, Spec, _jit, exact_fn, value_and_grad_fn
+from .objective import Problem, Spec, _jit, value_and_grad_fn
 from .rollback import RollbackState, member_finite, reset_members, rollback_nonfinite
 
 
@@ -320,17 +320,17 @@ def update_fn(spec: Spec, learning_rate: float):
     return _jit(spec, update, "update")
 
 
-@lru_cache(maxsize=64)
-def improve_fn(spec: Spec):
-    """Jitted ``(carry, data) -> carry``: the exact loss at the current gains, into the best."""
-    exact = exact_fn(spec)
-
-    def improve(carry: TuneCarry, data):
-        loss = exact(carry.theta, data)
-        best_theta, best_loss = _improve(carry.best_theta, carry.best_loss, carry.theta, loss)
-        return carry._replace(best_theta=best_theta, best_loss=best_loss)
-
-    return _jit(spec, improve, "improve")
+def _improve_exact(problem: Problem, carry: TuneCarry) -> TuneCarry:
+    """The exact loss at the current gains, into the best (through the problem's forward metrics
+    program, :meth:`tuning.objective.Problem.exact_loss`; the best-so-far update on the host)."""
+    theta = np.asarray(carry.theta)
+    loss = problem.exact_loss(theta)
+    best_theta, best_loss = np.asarray(carry.best_theta), np.asarray(carry.best_loss)
+    better = np.isfinite(loss) & (loss < best_loss)
+    return carry._replace(
+        best_theta=np.where(better[:, None], theta, best_theta),
+        best_loss=np.where(better, loss, best_loss).astype(best_loss.dtype),
+    )
 
 
 def initial_theta(problem: Problem, seed: int, spread: float = 3.0) -> np.ndarray:
@@ -396,7 +396,7 @@ class Gradient:
                 carry = _restart(p.spec, float(cfg.learning_rate), moves, carry)
                 restarts = [[m, c] for m, c, _ in moves]
         if k == 0 or (eps > 0 and (k + 1) % cfg.eval_every == 0):
-            carry = improve_fn(p.spec)(carry, p.data)
+            carry = _improve_exact(p, carry)
         carry, info = update_fn(p.spec, float(cfg.learning_rate))(
             carry, jnp.asarray(eps), p.data, self.box
         )
@@ -406,8 +406,7 @@ class Gradient:
         return GradState(_count(k + 1), carry), rec
 
     def finish(self, s: GradState) -> GradState:
-        carry = improve_fn(self.problem.spec)(s.carry, self.problem.data)
-        return s._replace(carry=jax.device_get(carry))
+        return s._replace(carry=jax.device_get(_improve_exact(self.problem, s.carry)))
 
     def best(self, s: GradState):
         return np.asarray(s.carry.best_theta), np.asarray(s.carry.best_loss)

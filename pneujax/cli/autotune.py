@@ -534,6 +534,9 @@ def run(args) -> int:
     dist = init_distributed(args)  # before the first JAX computation
     resume, out = _check_inputs(args, setup, dist)
     enable_compile_cache(args)
+    from .. import programs
+
+    n_before = len(programs.records())  # this run's programs: those recorded from here on
     try:
         t_all = time.perf_counter()
         jobs, status = _tune_all(args, setup, resume, dist)
@@ -551,12 +554,15 @@ def run(args) -> int:
                 out.discard()
             return exit_code(status)
         table_md = _write_outputs(out, args, setup, results, held, front)
+        built, wall = programs.records()[n_before:], time.perf_counter() - t_all
+        programs.write_record(out.file("programs.json"), built, wall_s=wall)
         path = out.commit()
     except BaseException:
         if out is not None:
             out.discard()
         raise
     _print_summary(table_md, results, seconds, path, status)
+    print(programs.summary(wall, built))
     return exit_code(status)
 
 

@@ -194,8 +194,15 @@ def _loop(
     key=None,
     *,
     options: LoopOptions,
+    n_valid=None,
 ):
     """The scan shared by :func:`rollout`, :func:`tracking_rmse` and :func:`tracking_metrics`.
+
+    ``n_valid`` (traced int, or None: all ``n``): only the first ``n_valid`` samples are run and
+    counted; the scan skips the others with a ``lax.cond`` on an unbatched predicate (it stays a
+    branch under ``vmap``), so a run of any shorter length is the same program. The pressure
+    noise of sample ``k`` does not depend on ``n`` (JAX's partitionable threefry), so the
+    prefix is the shorter run itself.
 
     Returns ``(rmse, du_rms, bad, status, out)``: ``out`` holds the per-sample traces when
     ``options.record``, else None.
@@ -252,9 +259,24 @@ def _loop(
         def body(carry, inp):
             return inner(guard(carry, options.grad_guard, options.guard_bound), inp)
 
+    count, count_du = n, max(n - 1, 1)
+    if n_valid is not None:
+        if options.record:
+            raise ValueError("n_valid is for the traceless runs (tracking_rmse/metrics)")
+        n_valid = jnp.asarray(n_valid)
+        xs = (*xs, jnp.arange(n, dtype=n_valid.dtype))
+        counted = body
+
+        def body(carry, inp):
+            return jax.lax.cond(
+                inp[3] < n_valid, lambda c: counted(c, inp[:3]), lambda c: (c, None), carry
+            )
+
+        count = n_valid.astype(dtype)
+        count_du = jnp.maximum(count - 1, 1)
     (_, _, sq, sq_du, _, bad, hit), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
-    rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))
-    du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / max(n - 1, 1)))
+    rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / count))
+    du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / count_du))
     status = jnp.where(bad, STATUS_NONFINITE, jnp.where(hit, STATUS_BOUNDED, STATUS_OK))
     return rmse, du_rms, bad, status.astype(jnp.int32), out
 
@@ -410,7 +432,7 @@ _METRIC_STATICS = ("controller", "substeps", "integrator", "unroll", "checkpoint
 
 
 def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator,
-             meas_noise, unroll, checkpoint, key, grad_guard) -> Metrics:  # fmt: skip
+             meas_noise, unroll, checkpoint, key, grad_guard, n_valid=None) -> Metrics:  # fmt: skip
     """The traceless run behind :func:`tracking_metrics` and :func:`tracking_rmse` (whatever a
     caller does not use, XLA drops)."""
     options = LoopOptions(
@@ -419,8 +441,9 @@ def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing
     )  # fmt: skip
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, du_rms, _, status, _ = _loop(
-        ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options
-    )
+        ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options,
+        n_valid=n_valid,
+    )  # fmt: skip
     return Metrics(rmse=rmse, du_rms=du_rms, status=status)
 
 
@@ -441,12 +464,13 @@ def tracking_metrics(
     checkpoint: bool = True,
     key=None,
     grad_guard: str = "reverse",
+    n_valid=None,
 ) -> Metrics:
     """RMSE and command chatter of a closed-loop run without storing traces (:class:`Metrics`;
     arguments as :func:`tracking_rmse`)."""
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard,
+        unroll, checkpoint, key, grad_guard, n_valid,
     )  # fmt: skip
 
 
@@ -467,8 +491,13 @@ def tracking_rmse(
     checkpoint: bool = True,
     key=None,
     grad_guard: str = "reverse",
+    n_valid=None,
 ):
     """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
+
+    ``n_valid`` (traced int, or None: every sample): the RMSE of the first ``n_valid`` samples
+    only, the run of that length, in the program of the whole length (the later samples are
+    skipped, not computed).
 
     ``checkpoint`` (static, default True) rematerialises the scan body in reverse mode; False
     gives the plain scan (for the gradient-cost benchmark). ``key``: the sensor-noise key and
@@ -480,7 +509,7 @@ def tracking_rmse(
     """
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard,
+        unroll, checkpoint, key, grad_guard, n_valid,
     ).rmse  # fmt: skip
 
 

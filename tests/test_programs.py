@@ -124,3 +124,37 @@ def test_unhashable_static_is_jax_error():
     prog = programs.jit(_scaled, name="test.bad", static_argnames=("n",))
     with pytest.raises((TypeError, ValueError)):
         prog(jnp.ones(2), 1.0, n=[1])
+
+
+def test_a_masked_prefix_is_the_shorter_run_in_one_program():
+    # The tuned prefix as data (n_valid): the RMSE, chatter and gradient of the first n samples
+    # of a longer run equal the run of n samples (test-bed plant: its sensor noise included),
+    # samples after the prefix are not run (NaN there changes nothing), and every prefix length
+    # is the same program.
+    from pneujax import PlantParams, reference_arrays, thesis_gains, tracking_metrics
+
+    prm = PlantParams.test_bed()
+    g = thesis_gains("pid", "yd1")
+    short, y0 = reference_arrays("yd1", duration=0.3)
+    long, _ = reference_arrays("yd1", duration=0.6)
+    n = short.shape[0]
+    ref = tracking_metrics("pid", g, short, y0, prm, substeps=1)
+    poisoned = jnp.asarray(long).at[n:].set(jnp.nan)
+    with programs.recording() as rec:
+        masked = tracking_metrics("pid", g, poisoned, y0, prm, substeps=1, n_valid=np.int32(n))
+        other = tracking_metrics("pid", g, long, y0, prm, substeps=1, n_valid=np.int32(n + 7))
+    assert [r.name for r in rec.records] == ["simulate.tracking_metrics"]
+    np.testing.assert_allclose(masked.rmse, ref.rmse, rtol=1e-12)
+    np.testing.assert_allclose(masked.du_rms, ref.du_rms, rtol=1e-12)
+    assert int(masked.status) == int(ref.status)
+    longer = tracking_metrics("pid", g, long[: n + 7], y0, prm, substeps=1)
+    np.testing.assert_allclose(other.rmse, longer.rmse, rtol=1e-12)
+
+    def loss(kp, samples, n_valid=None):
+        kw = {} if n_valid is None else {"n_valid": n_valid}
+        return tracking_metrics("pid", g._replace(kp=kp), samples, y0, prm, substeps=1, **kw).rmse
+
+    d_ref = jax.grad(loss)(g.kp, short)
+    d_mask = jax.grad(loss)(g.kp, poisoned, np.int32(n))
+    np.testing.assert_allclose(d_mask, d_ref, rtol=1e-10)
+    assert np.isfinite(d_mask)

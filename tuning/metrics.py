@@ -23,14 +23,25 @@ def loss_terms(
     substeps: int = 2,
     smoothing=0.0,
     grad_guard: str = "reverse",
+    n_valid=None,
 ):
     """``(RMSE m, Δu_RMS V)`` of one closed-loop run (arguments as
     :func:`pneujax.tracking_rmse`), both NaN if the run became non-finite.
 
     The two terms of a member's loss; :func:`pneujax.tracking_metrics` (which this calls) returns
-    them with the run's status in a result object.
+    them with the run's status in a result object. ``n_valid``: the first samples only
+    (:func:`pneujax.tracking_rmse`).
     """
     m = pneujax.tracking_metrics(
-        controller, gains, ref_samples, y0, params, dt, substeps, smoothing, grad_guard=grad_guard
+        controller,
+        gains,
+        ref_samples,
+        y0,
+        params,
+        dt,
+        substeps,
+        smoothing,
+        grad_guard=grad_guard,
+        n_valid=n_valid,
     )
     return m.rmse, m.du_rms

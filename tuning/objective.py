@@ -310,7 +310,8 @@ def constraint_limits(rmse_ref, rmse_nominal, du_nominal, margin: float) -> np.n
 
 
 # -- traceable pieces: pure functions of (spec, arrays) --------------------------------------
-# data = (refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis (T,))
+# data = (refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis (T,),
+#         n_valid () [optional: the samples counted, None: all])
 
 
 def _gains_at(spec: Spec, base, theta, traj):
@@ -333,8 +334,13 @@ def _gains_at(spec: Spec, base, theta, traj):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+def _n_valid(data):
+    """Samples counted per run (:attr:`Problem.metrics_data`'s 7th entry), or None (all)."""
+    return data[6] if len(data) > 6 else None
+
+
 def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse",
-         traj=0):  # fmt: skip
+         traj=0, n_valid=None):  # fmt: skip
     """``(RMSE m, Δu_RMS V)`` of one simulation (Δu 0 unless ``chatter``); on an ensemble, the
     risk of the RMSEs over its plants and their mean chatter; on a front, the RMSE-equivalent
     of :func:`constrained_rmse` (``traj``: the simulation's trajectory index, for its limits).
@@ -344,11 +350,12 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
     def run(params, chatter=chatter):
         if chatter:
             return loss_terms(
-                spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing, grad_guard
-            )
+                spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing, grad_guard,
+                n_valid,
+            )  # fmt: skip
         r = tracking_rmse(
             spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing,
-            grad_guard=grad_guard,
+            grad_guard=grad_guard, n_valid=n_valid,
         )  # fmt: skip
         return r, jnp.zeros_like(r)
 
@@ -374,9 +381,11 @@ def _runs(spec: Spec, data, gains, traj, smoothing):
     tuning's substeps (chatter computed only when it is penalised)."""
     refs, y0, plants = data[:3]
 
+    n_valid = _n_valid(data)
+
     def one(g, ref, y, t):
         return _one(spec, plants, g, ref, y, smoothing, spec.substeps, spec.chatter_weight > 0,
-                    traj=t)  # fmt: skip
+                    traj=t, n_valid=n_valid)  # fmt: skip
 
     return jax.vmap(one)(gains, refs[traj], y0[traj], jnp.asarray(traj))
 
@@ -396,7 +405,8 @@ def _member_loss(spec: Spec, data, sim_rmse, sim_du):
 
 def _loss_and_grad(spec: Spec, theta, smoothing, data):
     """``(member_loss (M,), grad (M, P), sim_rmse (S,))`` at log-gains ``theta``."""
-    refs, y0, plants, base, rmse_thesis, du_thesis = data
+    refs, y0, plants, base, rmse_thesis, du_thesis = data[:6]
+    n_valid = _n_valid(data)
     lay = spec.layout
     if spec.grad_method == "reverse":
 
@@ -412,7 +422,7 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
         j = jnp.asarray(lay.sim_traj)[s_idx]
         r, du = _one(
             spec, plants, _gains_at(spec, base, th_s, j), refs[j], y0[j], smoothing,
-            spec.substeps, spec.chatter_weight > 0, grad_guard="forward", traj=j,
+            spec.substeps, spec.chatter_weight > 0, grad_guard="forward", traj=j, n_valid=n_valid,
         )  # fmt: skip
         loss = normalised_loss(r, du, rmse_thesis[j], du_thesis[j], spec.chatter_weight)
         return loss, (r, du)
@@ -425,12 +435,12 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
     return _member_loss(spec, data, r, du), g, r
 
 
-def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj):
+def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj, n_valid=None):
     """Exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)`` of
-    trajectory indices ``traj`` ``(B,)``."""
+    trajectory indices ``traj`` ``(B,)`` (the first ``n_valid`` samples, None: all)."""
 
     def one(g, ref, y, t):
-        return _one(spec, plants, g, ref, y, 0.0, substeps, True, traj=t)
+        return _one(spec, plants, g, ref, y, 0.0, substeps, True, traj=t, n_valid=n_valid)
 
     return jax.vmap(one)(gains, refs, y0, jnp.asarray(traj))
 
@@ -462,7 +472,8 @@ def _rows_fn(spec: Spec, substeps: int):
             lambda b, g: jnp.where(thesis.reshape(thesis.shape + (1,) * (g.ndim - 1)), b, g),
             base, tuned,
         )  # fmt: skip
-        return _exact_batch(spec, data[2], gains, data[0][traj], data[1][traj], substeps, traj)
+        return _exact_batch(spec, data[2], gains, data[0][traj], data[1][traj], substeps, traj,
+                            _n_valid(data))  # fmt: skip
 
     return _jit(spec, rows, "metrics")
 
@@ -507,8 +518,11 @@ def _nominal_fn(spec: Spec, substeps: int):
     def nominal(data):
         refs, y0, plants, base = data[:4]
 
+        n_valid = _n_valid(data)
+
         def one(g, ref, y):
-            return loss_terms(spec.controller, g, ref, y, plants.nominal, spec.dt, substeps)
+            return loss_terms(spec.controller, g, ref, y, plants.nominal, spec.dt, substeps,
+                              n_valid=n_valid)  # fmt: skip
 
         return jax.vmap(one)(base, refs, y0)
 
@@ -651,12 +665,25 @@ class Problem:
         self.base_gains = tuple(start_gains(self.ctrl.name, t, run) for t in self.trajectories)
         """The start (thesis) gains of each trajectory, as simulated (:func:`start_gains`)."""
         base = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *self.base_gains)
+        # One run length per trajectory set for the forward metrics program: a tuned prefix
+        # shorter than the report's run is data (the samples counted, n_valid), so the exact
+        # evaluations of a search of any length and the report share the arrays' shapes and
+        # hence the program. The gradient program keeps arrays of the tuned length: through a
+        # skipped sample (lax.cond) reverse mode costs 4.5x the plain run, measured
+        # (benchmarks/prefix_cost.py), while the forward run costs no more.
         refs, y0 = stack_references(self.trajectories, dt, duration)
+        r_refs, m_refs = refs, refs
+        n_valid = np.asarray(refs.shape[1], np.int32)
+        if report_duration is not None and report_duration != duration:
+            r_refs = stack_references(self.trajectories, dt, report_duration)[0]
+            if r_refs.shape[1] > refs.shape[1]:  # the tuned prefix of the report's run
+                m_refs = r_refs
+        n_whole = np.asarray(r_refs.shape[1], np.int32)
         ones = np.ones(n_t)
         # The thesis' batch does not depend on the layout: one program for every layout.
         no_layout = dataclasses.replace(self.spec, n_per=0, n_shared=0)
         self.thesis_rmse, self.thesis_chatter = row_metrics(
-            self.spec, self._place((refs, y0, plants, base, ones, ones)),
+            self.spec, self._place((m_refs, y0, plants, base, ones, ones, n_valid)),
             np.zeros((n_t, space.size)), np.arange(n_t), int(substeps), np.ones(n_t, bool),
         )  # fmt: skip
         if not np.all(np.isfinite(self.thesis_rmse)):
@@ -681,12 +708,12 @@ class Problem:
         norm = (self.thesis_rmse, self.thesis_chatter)
         self.data = self._place((refs, y0, plants, base, *norm))
         """``(refs (T, n, 4), y0 (T,), plants, base gains (T,), rmse_thesis (T,), du_thesis
-        (T,))``: the argument of every jitted call."""
-        self.report_data = self.data
-        """:attr:`data` over the report's run length."""
-        if report_duration is not None and report_duration != duration:
-            r_refs, r_y0 = stack_references(self.trajectories, dt, report_duration)
-            self.report_data = self._place((r_refs, r_y0, plants, base, *norm))
+        (T,))`` over the tuned run: the argument of the gradient program."""
+        self.metrics_data = self._place((m_refs, y0, plants, base, *norm, n_valid))
+        """:attr:`data` as the forward metrics program takes it: over the report's run when that
+        is longer, with ``n_valid ()`` (the tuned run's samples, counted) appended."""
+        self.report_data = self._place((r_refs, y0, plants, base, *norm, n_whole))
+        """:attr:`data` over the report's run length (every sample counted)."""
 
     @classmethod
     def from_config(cls, space, trajectories, layout, config, params=None, ensemble=None):
@@ -764,7 +791,7 @@ class Problem:
         (numpy; through the forward metrics program, :func:`row_metrics`)."""
         lay = self.layout
         theta = np.asarray(theta, float)
-        r, du = row_metrics(self.spec, self.data, theta[lay.sim_member], lay.sim_traj,
+        r, du = row_metrics(self.spec, self.metrics_data, theta[lay.sim_member], lay.sim_traj,
                             self.substeps)  # fmt: skip
         loss = self.sim_loss(r, du) * lay.sim_weight
         return np.bincount(lay.sim_member, weights=loss, minlength=lay.n_members)
@@ -776,7 +803,7 @@ class Problem:
         n_c, n_t = theta_c.shape[0], len(self.trajectories)
         cand = np.repeat(np.arange(n_c), n_t)
         traj = np.tile(np.arange(n_t), n_c)
-        r, du = row_metrics(self.spec, self.data, np.asarray(theta_c, float)[cand], traj,
+        r, du = row_metrics(self.spec, self.metrics_data, np.asarray(theta_c, float)[cand], traj,
                             self.substeps)  # fmt: skip
         loss = normalised_loss(
             r, du, self.thesis_rmse[traj], self.thesis_chatter[traj], self.chatter_weight

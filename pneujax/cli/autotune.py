@@ -561,8 +561,7 @@ def run(args) -> int:
         if out is not None:
             out.discard()
         raise
-    _print_summary(table_md, results, seconds, path, status)
-    print(programs.summary(wall, built))
+    _print_summary(table_md, results, seconds, path, status, programs.summary(wall, built))
     return exit_code(status)
 
 
@@ -828,7 +827,8 @@ def _write_outputs(out, args, setup: _Setup, results: dict, held, front=None) ->
     return table_md
 
 
-def _print_summary(table_md: str, results: dict, seconds: float, path, status) -> None:
+def _print_summary(table_md: str, results: dict, seconds: float, path, status,
+                   compiled: str = "") -> None:  # fmt: skip
     from pneujax.status import RESULTS, message
 
     print(table_md)
@@ -836,6 +836,8 @@ def _print_summary(table_md: str, results: dict, seconds: float, path, status) -
         edges = {k: v for k, v in r.at_box_edge.items() if v}
         if edges:
             print(f"{c}: gains at a box edge (widen --band to explore further): {edges}")
+    if compiled:  # the program budget (pneujax.programs.summary)
+        print(compiled)
     print(f"tuned {', '.join(results) or 'nothing'} in {seconds:.1f} s; wrote {path}/")
     if status != RESULTS.successful:
         print(message(status))

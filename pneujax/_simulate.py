@@ -11,8 +11,8 @@ balance (:func:`pneujax.rest_state`). The RMSE (5.7) is over the ``n`` samples
 Three entry points, all pure and jit-compiled (controller name, ``substeps``, ``integrator`` and
 ``unroll`` are static), vmappable over gains, reference samples + start positions and plant
 parameters, and differentiable in the gains (and the plant parameters). :func:`rollout` and
-:func:`tracking_rmse` are ``jax.jit`` functions wrapped to count runs for the one-time
-:class:`pneujax.CompiledLoopsHint` (the jitted function is their ``__wrapped__``):
+:func:`tracking_rmse` are recorded programs (:func:`pneujax.programs.jit`) wrapped to count runs
+for the one-time :class:`pneujax.CompiledLoopsHint` (the program is their ``__wrapped__``):
 
 * :func:`simulate` — user-facing: takes a reference name / :class:`Reference`, returns
   :class:`SimResult` with the traces;
@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from ._guard import GUARD_BOUND, check_guard, guard
 from ._open_loop import rest_state
 from ._pytree import concrete_values
@@ -193,8 +194,15 @@ def _loop(
     key=None,
     *,
     options: LoopOptions,
+    n_valid=None,
 ):
     """The scan shared by :func:`rollout`, :func:`tracking_rmse` and :func:`tracking_metrics`.
+
+    ``n_valid`` (traced int, or None: all ``n``): only the first ``n_valid`` samples are run and
+    counted; the scan skips the others with a ``lax.cond`` on an unbatched predicate (it stays a
+    branch under ``vmap``), so a run of any shorter length is the same program. The pressure
+    noise of sample ``k`` does not depend on ``n`` (JAX's partitionable threefry), so the
+    prefix is the shorter run itself.
 
     Returns ``(rmse, du_rms, bad, status, out)``: ``out`` holds the per-sample traces when
     ``options.record``, else None.
@@ -251,9 +259,24 @@ def _loop(
         def body(carry, inp):
             return inner(guard(carry, options.grad_guard, options.guard_bound), inp)
 
+    count, count_du = n, max(n - 1, 1)
+    if n_valid is not None:
+        if options.record:
+            raise ValueError("n_valid is for the traceless runs (tracking_rmse/metrics)")
+        n_valid = jnp.asarray(n_valid)
+        xs = (*xs, jnp.arange(n, dtype=n_valid.dtype))
+        counted = body
+
+        def body(carry, inp):
+            return jax.lax.cond(
+                inp[3] < n_valid, lambda c: counted(c, inp[:3]), lambda c: (c, None), carry
+            )
+
+        count = n_valid.astype(dtype)
+        count_du = jnp.maximum(count - 1, 1)
     (_, _, sq, sq_du, _, bad, hit), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
-    rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / n))
-    du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / max(n - 1, 1)))
+    rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / count))
+    du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / count_du))
     status = jnp.where(bad, STATUS_NONFINITE, jnp.where(hit, STATUS_BOUNDED, STATUS_OK))
     return rmse, du_rms, bad, status.astype(jnp.int32), out
 
@@ -315,7 +338,11 @@ def _check_values(smoothing, dt):
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=("controller", "substeps", "integrator", "unroll", "grad_guard"))
+@partial(
+    programs.jit,
+    name="simulate.rollout",
+    static_argnames=("controller", "substeps", "integrator", "unroll", "grad_guard"),
+)
 def rollout(
     controller: str | Controller,
     gains,
@@ -405,7 +432,7 @@ _METRIC_STATICS = ("controller", "substeps", "integrator", "unroll", "checkpoint
 
 
 def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator,
-             meas_noise, unroll, checkpoint, key, grad_guard) -> Metrics:  # fmt: skip
+             meas_noise, unroll, checkpoint, key, grad_guard, n_valid=None) -> Metrics:  # fmt: skip
     """The traceless run behind :func:`tracking_metrics` and :func:`tracking_rmse` (whatever a
     caller does not use, XLA drops)."""
     options = LoopOptions(
@@ -414,13 +441,14 @@ def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing
     )  # fmt: skip
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, du_rms, _, status, _ = _loop(
-        ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options
-    )
+        ctrl, gains, ref_samples, y0, params, dt, smoothing, meas_noise, key, options=options,
+        n_valid=n_valid,
+    )  # fmt: skip
     return Metrics(rmse=rmse, du_rms=du_rms, status=status)
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=_METRIC_STATICS)
+@partial(programs.jit, name="simulate.tracking_metrics", static_argnames=_METRIC_STATICS)
 def tracking_metrics(
     controller: str | Controller,
     gains,
@@ -436,17 +464,18 @@ def tracking_metrics(
     checkpoint: bool = True,
     key=None,
     grad_guard: str = "reverse",
+    n_valid=None,
 ) -> Metrics:
     """RMSE and command chatter of a closed-loop run without storing traces (:class:`Metrics`;
     arguments as :func:`tracking_rmse`)."""
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard,
+        unroll, checkpoint, key, grad_guard, n_valid,
     )  # fmt: skip
 
 
 @counts_runs
-@partial(jax.jit, static_argnames=_METRIC_STATICS)
+@partial(programs.jit, name="simulate.tracking_rmse", static_argnames=_METRIC_STATICS)
 def tracking_rmse(
     controller: str | Controller,
     gains,
@@ -462,8 +491,13 @@ def tracking_rmse(
     checkpoint: bool = True,
     key=None,
     grad_guard: str = "reverse",
+    n_valid=None,
 ):
     """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
+
+    ``n_valid`` (traced int, or None: every sample): the RMSE of the first ``n_valid`` samples
+    only, the run of that length, in the program of the whole length (the later samples are
+    skipped, not computed).
 
     ``checkpoint`` (static, default True) rematerialises the scan body in reverse mode; False
     gives the plain scan (for the gradient-cost benchmark). ``key``: the sensor-noise key and
@@ -475,7 +509,7 @@ def tracking_rmse(
     """
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard,
+        unroll, checkpoint, key, grad_guard, n_valid,
     ).rmse  # fmt: skip
 
 

@@ -55,6 +55,7 @@ under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from ..references import register_reference
@@ -252,6 +253,10 @@ def run(args) -> int:
     dist = init_distributed(args)  # before the first JAX computation
     resume, out = _check_inputs(args, plan, dist)
     enable_compile_cache(args)
+    from .. import programs
+
+    n_before = len(programs.records())  # this run's programs: those recorded from here on
+    t_all = time.perf_counter()
     try:
         ckpt = Path(args.out) / "checkpoint" if dist.is_writer else None
         result = run_plan(plan, checkpoint_dir=ckpt, resume=resume, progress=_show(plan, dist))
@@ -260,10 +265,12 @@ def run(args) -> int:
                 out.discard()
             return exit_code(result.status)
         table_md = write_outputs(out, result, plant, plots=not args.no_plots)
+        built, wall = programs.records()[n_before:], time.perf_counter() - t_all
+        programs.write_record(out.file("programs.json"), built, wall_s=wall)
         path = out.commit()
     except BaseException:
         if out is not None:
             out.discard()
         raise
-    print_summary(table_md, result, path)
+    print_summary(table_md, result, path, programs.summary(wall, built))
     return exit_code(result.status)

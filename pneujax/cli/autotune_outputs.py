@@ -86,8 +86,9 @@ def history_document(controller: str, r) -> dict:
     }
 
 
-def print_summary(table_md: str, result, path) -> None:
-    """The RMSE table, box edges, the time and folder, and how the run ended, on stdout."""
+def print_summary(table_md: str, result, path, compiled: str = "") -> None:
+    """The RMSE table, box edges, the program budget line (:func:`pneujax.programs.summary`),
+    the time and folder, and how the run ended, on stdout."""
     from pneujax.status import RESULTS, message
 
     print(table_md)
@@ -95,6 +96,8 @@ def print_summary(table_md: str, result, path) -> None:
         edges = {k: v for k, v in r.at_box_edge.items() if v}
         if edges:
             print(f"{c}: gains at a box edge (widen --band to explore further): {edges}")
+    if compiled:  # printed just before the 'tuned' line (the distributed test reads that last)
+        print(compiled)
     names = ", ".join(result.results) or "nothing"
     print(f"tuned {names} in {result.tune_s:.1f} s; wrote {path}/")
     if result.status != RESULTS.successful:

@@ -90,9 +90,14 @@ class TuneConfig:
             gains on every machine). With a cap the result depends on the machine's speed and
             load: no step starts that would end after the cap at the last step's pace, less
             the time the final exact evaluation is estimated to need, and the best so far is
-            returned (``status`` ``time_budget``). ``steps``, ``cma_generations`` and
-            ``explore_samples`` stay maximums. In a ``jax.distributed`` run process 0's clock
-            decides for all processes (:func:`tuning.collective.stop_together`).
+            returned (``status`` ``time_budget``). Under a cap the gradient phase has no step
+            count: it steps until the clock stops it, so the run uses its budget (``steps``
+            is then the length of the smoothing schedule, exact steps after it);
+            ``cma_generations`` and ``explore_samples`` stay maximums. Compilation counts in
+            the budget: every program the run may call is compiled (and run once) before
+            the clock-bound loop starts, so what is compiled does not depend on where the
+            clock stops. In a ``jax.distributed`` run process 0's clock decides for all
+            processes (:func:`tuning.collective.stop_together`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :class:`tuning.phases.Explore`), in batches of the
@@ -448,9 +453,12 @@ def autotune(
     phases, final = build_phases(space, trajectories, mode, config, params, ensemble)
     state = initial_state(phases) if resume is None else _checked(resume, phases)
     deadlines = _deadlines(config, phases, final, t_call)
+    if config.time_budget is not None:
+        _warm_up(phases)
     state, status = run_phases(
-        phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call
-    )
+        phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call,
+        open_ended=_open_ended(config, phases),
+    )  # fmt: skip
     last = min(state.phase, len(phases) - 1)
     best = phases[last].best(state.states[last])
     if last < len(phases) - 1:  # stopped before the last phase: into its layout
@@ -483,6 +491,33 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
         return [end] * len(phases)
     search = min(end, t_call + config.hybrid_fraction * config.time_budget)
     return [search] * (len(phases) - 1) + [end]
+
+
+def _open_ended(config: TuneConfig, phases) -> list[bool]:
+    """Which phases of a budgeted run step until the clock stops them rather than at their
+    count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
+    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps). Explore and
+    CMA-ES keep their counts as maximums (CMA-ES's state logs every generation, an array sized
+    by its count); in a hybrid the time they leave goes to the gradient phase."""
+    return [config.time_budget is not None and isinstance(ph, Gradient) for ph in phases]
+
+
+def _warm_up(phases) -> None:
+    """Compile (and run once, on throwaway states) every program a budgeted run may call, so
+    that what is compiled does not depend on where its clock stops: one step and the finish of
+    each phase in turn, and the gradient phase's reseeding step (``cross_rmse`` and the
+    restart, which a run reaches only at ``reseed_at`` of its steps). The time this takes is
+    part of the budget (the clock starts at the call). The run itself starts from its own
+    state: the phases are pure functions of their states (CMA-ES rebuilds its strategies from
+    its log), so a budgeted run takes the same steps as one without the warm-up."""
+    prev = None
+    for ph in phases:
+        s = ph.init(prev)
+        s, _ = ph.step(s)
+        if isinstance(ph, Gradient) and ph.reseed_step > 0:
+            s, _ = ph.step(s._replace(done=np.asarray(ph.reseed_step, np.int64)))
+        s = ph.finish(s)
+        prev = ph.best(s)
 
 
 def _widen(history: list, layout) -> list:

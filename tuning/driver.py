@@ -1,11 +1,12 @@
 """The one loop that runs a tuner's phases (:mod:`tuning.phases`) over one state.
 
 The driver alone owns what is not the search itself: the counts (each phase's ``count``), the
-optional wall-clock cap (a deadline per phase, off by default), progress (``callback(record)``
-after every step), checkpoints (``on_state(state)`` after every step and at the end),
-the collective stop of a ``jax.distributed`` run (:func:`tuning.collective.stop_together`,
-process 0's clock decides) and ``KeyboardInterrupt`` (the state so far is kept, and the run
-says :data:`pneujax.status.RESULTS.interrupted`).
+optional wall-clock cap (a deadline per phase, off by default; a phase marked open-ended runs
+past its count until its deadline, so a budgeted run uses its budget), progress
+(``callback(record)`` after every step), checkpoints (``on_state(state)`` after every step and
+at the end), the collective stop of a ``jax.distributed`` run
+(:func:`tuning.collective.stop_together`, process 0's clock decides) and ``KeyboardInterrupt``
+(the state so far is kept, and the run says :data:`pneujax.status.RESULTS.interrupted`).
 
 :class:`TuneState` is all of a run: the index of the running phase, one state per phase (a
 phase not yet started holds its zero template) and the history of records. It is data only
@@ -65,6 +66,8 @@ def run_phases(
     callback: Callable | None = None,
     on_state: Callable | None = None,
     t_call: float | None = None,
+    open_ended: Sequence[bool] | None = None,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> tuple[TuneState, RESULTS]:
     """Run ``phases`` from ``state`` to the end of the last one.
 
@@ -77,40 +80,47 @@ def run_phases(
         callback: ``callback(record)`` after every step (progress).
         on_state: ``on_state(state)`` after every step and once at the end (checkpoints).
         t_call: Time origin of the records' ``seconds``.
+        open_ended: Per phase, True: its ``count`` is no limit when it has a deadline; it steps
+            until the deadline stops it (its records' ``phase_steps`` is then None; the run
+            says ``time_budget``). A phase without a deadline always stops at its count.
+        clock: The time source of the deadlines and records (``time.perf_counter``; tests
+            inject a fake one).
 
     Returns:
         ``(state, status)``: ``successful``, ``time_budget`` (a deadline cut a phase short) or
         ``interrupted`` (``KeyboardInterrupt``; the state is the last complete step's).
     """
-    t_call = time.perf_counter() if t_call is None else t_call
+    t_call = clock() if t_call is None else t_call
     deadlines = list(deadlines or [None] * len(phases))
+    open_ended = list(open_ended or [False] * len(phases))
     status = RESULTS.successful
     try:
         while state.phase < len(phases):
             i = state.phase
             ph, s = phases[i], state.states[i]
             t_step = 0.0  # the last step's duration (the first one may include compilation)
-            while ph.done(s) < ph.count:
-                end = deadlines[i]
-                if end is not None and stop_together(time.perf_counter() + t_step >= end):
+            end = deadlines[i]
+            unbounded = end is not None and open_ended[i]
+            while unbounded or ph.done(s) < ph.count:
+                if end is not None and stop_together(clock() + t_step >= end):
                     status = RESULTS.time_budget
                     break
-                t0 = time.perf_counter()
+                t0 = clock()
                 s, rec = ph.step(s)
                 rec = {
                     "step": len(state.history) + 1,
                     **rec,
                     "phase": ph.name,
                     "phase_step": ph.done(s),
-                    "phase_steps": ph.count,
-                    "seconds": time.perf_counter() - t_call,
+                    "phase_steps": None if unbounded else ph.count,
+                    "seconds": clock() - t_call,
                 }
                 state = _with(state, i, s, state.history + [rec])
                 if callback is not None:
                     callback(rec)
                 if on_state is not None:
                     on_state(state)
-                t_step = time.perf_counter() - t0
+                t_step = clock() - t0
             s = ph.finish(s)
             nxt = list(state.states)
             nxt[i] = s

@@ -129,7 +129,8 @@ _OPTIONS = (("band", "band"), ("steps", "steps"), ("lr", "learning_rate"),
 def _stage(rec: dict) -> str:
     """Progress label of a history record: its phase and its count within that phase."""
     label = _PHASE_LABELS.get(rec.get("phase"), "gradient step")
-    return f"{label} {rec['phase_step']}/{rec['phase_steps']}"
+    total = rec["phase_steps"]  # None: a budgeted phase that steps until the clock stops it
+    return f"{label} {rec['phase_step']}" + ("" if total is None else f"/{total}")
 
 
 def _parse_inputs(args):

@@ -1,0 +1,111 @@
+"""A time budget that holds and is used (issue 23, item 4).
+
+The driver's budget logic is checked with an injected clock (no timing); one budgeted
+:func:`tuning.autotune` call, on the problem shape of tests/test_tuning.py (TRAJS, 0.3 s runs, 2
+starts, both modes: its programs are shared), checks that the call returns within its budget
+plus 1 s, that the gradient phase runs past its preset count, and that the steps it takes are
+those of a run without a budget.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pneujax.status import RESULTS
+from tuning import TuneConfig, autotune
+from tuning.driver import TuneState, run_phases
+
+TRAJS = ("yd1", "yd3")
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+class FakePhase:
+    """A phase whose state is its step count; each step advances the clock by ``seconds``."""
+
+    name = "fake"
+
+    def __init__(self, count, clock, seconds=1.0):
+        self.count, self.clock, self.seconds = count, clock, seconds
+
+    def init(self, prev):
+        return 0
+
+    def template(self):
+        return 0
+
+    def done(self, s):
+        return s
+
+    def step(self, s):
+        self.clock.now += self.seconds
+        return s + 1, {"loss": [float(s)], "best": [float(s)]}
+
+    def finish(self, s):
+        return s
+
+    def best(self, s):
+        return np.zeros((1, 1)), np.zeros(1)
+
+
+def _run(count, deadline, open_ended, seconds=1.0):
+    clock = FakeClock()
+    ph = FakePhase(count, clock, seconds)
+    state = TuneState(0, (0,), [])
+    out, status = run_phases(
+        [ph], state, deadlines=[deadline], open_ended=[open_ended], clock=clock, t_call=0.0
+    )
+    return out, status, clock.now
+
+
+def test_open_ended_phase_steps_until_the_clock_not_its_count():
+    out, status, now = _run(count=2, deadline=10.0, open_ended=True)
+    # 1 s steps from t = 0: the 9th ends at 9 s; a 10th would end at the deadline.
+    assert len(out.history) == 9 and now == 9.0
+    assert status == RESULTS.time_budget
+    assert {r["phase_steps"] for r in out.history} == {None}
+    assert [r["phase_step"] for r in out.history] == list(range(1, 10))
+
+
+def test_bounded_phase_stops_at_its_count_and_no_step_ends_past_the_deadline():
+    out, status, now = _run(count=2, deadline=10.0, open_ended=False)
+    assert len(out.history) == 2 and status == RESULTS.successful
+    assert {r["phase_steps"] for r in out.history} == {2}
+    # Slow steps: none starts that would end after the deadline at the last step's pace.
+    out, status, now = _run(count=100, deadline=10.0, open_ended=True, seconds=3.0)
+    assert len(out.history) == 3 and now == 9.0 and status == RESULTS.time_budget
+
+
+def test_open_ended_without_a_deadline_keeps_the_count():
+    out, status, _ = _run(count=3, deadline=None, open_ended=True)
+    assert len(out.history) == 3 and status == RESULTS.successful
+
+
+def test_budgeted_call_returns_in_time_and_uses_its_budget():
+    kw = dict(steps=3, n_starts=2, duration=0.3, eval_every=2, seed=7, method="gradient")
+    cfg = TuneConfig(**kw)
+    plain = autotune("pid", TRAJS, mode="both", config=cfg)  # compiles the shapes' programs
+    budget = 8.0
+    t0 = time.perf_counter()
+    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
+    wall = time.perf_counter() - t0
+    assert wall <= budget + 1.0, wall
+    assert res.status == RESULTS.time_budget
+    assert res.steps_done > cfg.steps  # past the preset count: the clock stopped it
+    # Its first steps are those of the run without a budget (the warm-up changes nothing).
+    drop = ("seconds", "phase_steps")
+    strip = [{k: v for k, v in r.items() if k not in drop} for r in res.history[: cfg.steps]]
+    assert strip == [{k: v for k, v in r.items() if k not in drop} for r in plain.history]
+    # Past the schedule the steps are exact (smoothing 0), and never worse than the thesis'.
+    assert {r["smoothing"] for r in res.history[cfg.steps :]} == {0.0}
+    for t in TRAJS:
+        assert res.rmse_per_trajectory[t] <= res.rmse_thesis[t]
+        assert res.rmse_per_trajectory[t] <= plain.rmse_per_trajectory[t] * (1 + 1e-9)

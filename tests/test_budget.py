@@ -109,3 +109,25 @@ def test_budgeted_call_returns_in_time_and_uses_its_budget():
     for t in TRAJS:
         assert res.rmse_per_trajectory[t] <= res.rmse_thesis[t]
         assert res.rmse_per_trajectory[t] <= plain.rmse_per_trajectory[t] * (1 + 1e-9)
+
+
+def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():
+    """tune_robust with a budget: the jobs use their shares (more steps than the count), and
+    the pick and held-out report fit in what was kept for them (the shapes of
+    tests/test_product.py: PID, yd3, 0.3 s, 1 start, 2 plants)."""
+    import pneujax as pj
+    import tuning
+
+    kw = dict(
+        params=pj.PlantParams.test_bed(M=7.0), method="gradient", steps=1, n_starts=1,
+        duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
+    )  # fmt: skip
+    plain = tuning.tune_robust(["pid"], ["yd3"], **kw)  # compiles the shapes' programs
+    budget = 8.0
+    t0 = time.perf_counter()
+    res = tuning.tune_robust(["pid"], ["yd3"], time_budget=budget, **kw)
+    wall = time.perf_counter() - t0
+    assert wall <= budget + 1.0, wall
+    assert res.status == RESULTS.time_budget and res.heldout and res.front
+    assert list(res.jobs) == list(plain.jobs)
+    assert all(r.steps_done > 1 for r in res.jobs.values())

@@ -16,7 +16,9 @@ candidate of the final choice. Every reported RMSE and every "best" is measured 
 **exact** controllers.
 
 A run stops by its counts (same seed, same gains, on any machine); ``time_budget`` is an
-optional cap. A ``KeyboardInterrupt`` returns the best so far (``status`` ``interrupted``), and
+optional cap that the run uses: under it the gradient phase steps until the clock stops it, and
+every program the run may call is compiled before its clock-bound loop (compilation counts in
+the budget). A ``KeyboardInterrupt`` returns the best so far (``status`` ``interrupted``), and
 ``resume=`` continues from a :class:`~tuning.driver.TuneState` (e.g. a checkpoint,
 :mod:`tuning.checkpoint`) to the gains of an uninterrupted run, bit for bit, in any phase.
 """
@@ -454,7 +456,7 @@ def autotune(
     state = initial_state(phases) if resume is None else _checked(resume, phases)
     deadlines = _deadlines(config, phases, final, t_call)
     if config.time_budget is not None:
-        _warm_up(phases)
+        _warm_up(phases, deadlines)
     state, status = run_phases(
         phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call,
         open_ended=_open_ended(config, phases),
@@ -502,17 +504,22 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
     return [config.time_budget is not None and isinstance(ph, Gradient) for ph in phases]
 
 
-def _warm_up(phases) -> None:
+def _warm_up(phases, deadlines) -> None:
     """Compile (and run once, on throwaway states) every program a budgeted run may call, so
     that what is compiled does not depend on where its clock stops: one step and the finish of
     each phase in turn, and the gradient phase's reseeding step (``cross_rmse`` and the
     restart, which a run reaches only at ``reseed_at`` of its steps). The time this takes is
     part of the budget (the clock starts at the call). The run itself starts from its own
     state: the phases are pure functions of their states (CMA-ES rebuilds its strategies from
-    its log), so a budgeted run takes the same steps as one without the warm-up."""
+    its log), so a budgeted run takes the same steps as one without the warm-up. A phase
+    whose deadline has passed (a cold compile ate the budget) is not warmed: it takes no
+    step."""
     prev = None
-    for ph in phases:
+    for ph, end in zip(phases, deadlines, strict=True):
         s = ph.init(prev)
+        if time.perf_counter() >= end:
+            prev = ph.best(s)
+            continue
         s, _ = ph.step(s)
         if isinstance(ph, Gradient) and ph.reseed_step > 0:
             s, _ = ph.step(s._replace(done=np.asarray(ph.reseed_step, np.int64)))

@@ -6,7 +6,8 @@
 1. **the jobs** (:mod:`tuning.jobs`), each one :func:`tuning.autotune` (the single search):
    every controller's risk-only search (``w = 1``), its other front weights, and its
    constrained search; checkpointed per job (``checkpoint_dir``) and resumable (``resume``),
-   ``time_budget`` (optional) shared equally by the jobs still to run;
+   ``time_budget`` (optional, on the whole call) shared equally by the jobs still to run,
+   less what the pick and the held-out report are measured to need;
 2. **the front and the pick** (robust runs, :mod:`tuning.candidates`, :mod:`tuning.front`):
    the candidates of each trajectory judged on ``n_validation`` validation plants, and the pick
    per trajectory (what ``gains.json`` holds);
@@ -62,7 +63,8 @@ class RobustPlan:
         n_heldout: Plants of the held-out report.
         nominal_gains: ``{controller: {trajectory: gains}}`` of a nominal run, added to the
             held-out report, or None.
-        time_budget: Optional wall-clock cap, s, on all the jobs together (None: counts only).
+        time_budget: Optional wall-clock cap, s, on the whole run: jobs, pick and held-out
+            report (None: counts only).
         effort: The scale on the presets' counts the configs were built with.
         jobs: The jobs, in order (:func:`tuning.jobs.plan_jobs`).
     """
@@ -282,8 +284,11 @@ def tune_robust(
         n_heldout: Plants of the held-out report.
         nominal_gains: ``{controller: {trajectory: gains}}`` of a nominal run, added to the
             held-out report.
-        time_budget: Optional wall-clock cap, s, on the jobs together, shared equally by the
-            jobs still to run (machine-dependent; None: the run stops by its counts).
+        time_budget: Optional wall-clock cap, s, on the whole call (machine-dependent; None:
+            the run stops by its counts). A robust run first keeps what its pick and held-out
+            report need (run once on stand-in gains to compile and time them,
+            :func:`_post_reserve`); the rest is shared equally by the jobs still to run, each
+            of which uses its share (:func:`tuning.autotune`'s open-ended gradient phase).
         checkpoint_dir: Folder of the per-job checkpoints (written after every step; None:
             none). In a ``jax.distributed`` run give it in one process only.
         resume: True: continue every job from its checkpoint in ``checkpoint_dir``
@@ -323,25 +328,14 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from .jobs import load_checkpoints
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
-    jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress)
+    reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
+    budget = None
+    if plan.time_budget is not None:
+        budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
+    jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget)
     tune_s = time.perf_counter() - t_call
     results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-    front = held = None
-    picks = {c: r.per_trajectory for c, r in results.items()}
-    if plan.robust and results:  # collective computations on sharded ensembles
-        from .candidates import pick_all
-        from .jobs import CONSTRAINED
-
-        extra = {
-            c: {w: r for (c2, w), r in jobs.items() if c2 == c and w != CONSTRAINED and w < 1.0}
-            for c in results
-        }
-        constrained = {c: jobs[c, CONSTRAINED] for c in results if (c, CONSTRAINED) in jobs}
-        front, picks = pick_all(
-            results, extra, plan.trajectories, plan.configs, plan.params, plan.n_validation,
-            constrained=constrained,
-        )  # fmt: skip
-        held = heldout_rows(plan, results, picks)
+    front, held, picks = _pick_and_report(plan, jobs, results)
     return RobustResult(
         controllers=plan.controllers,
         trajectories=plan.trajectories,
@@ -360,18 +354,63 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
     )
 
 
-def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress) -> tuple[dict, RESULTS]:
-    """Tune the jobs in turn (``time_budget``, if given, shared equally by the jobs still to
-    run). A Ctrl-C keeps the jobs done and the best so far of the one in progress, and runs no
-    more. Returns ``({(controller, w): TuneResult}, overall status)``."""
+def _pick_and_report(plan: RobustPlan, jobs: dict, results: dict):
+    """``(front rows, held-out rows, picks)`` of a run's jobs: the pick and the held-out report
+    for a robust run (None, None and the ``w = 1`` gains otherwise)."""
+    front = held = None
+    picks = {c: r.per_trajectory for c, r in results.items()}
+    if plan.robust and results:  # collective computations on sharded ensembles
+        from .candidates import pick_all
+        from .jobs import CONSTRAINED
+
+        extra = {
+            c: {w: r for (c2, w), r in jobs.items() if c2 == c and w != CONSTRAINED and w < 1.0}
+            for c in results
+        }
+        constrained = {c: jobs[c, CONSTRAINED] for c in results if (c, CONSTRAINED) in jobs}
+        front, picks = pick_all(
+            results, extra, plan.trajectories, plan.configs, plan.params, plan.n_validation,
+            constrained=constrained,
+        )  # fmt: skip
+        held = heldout_rows(plan, results, picks)
+    return front, held, picks
+
+
+def _post_reserve(plan: RobustPlan) -> float:
+    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
+    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
+    and programs as the run's), which compiles their programs inside the budget, then timed
+    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+    import types
+
+    from pneujax.controllers import reference_gains
+
+    def stand_in(c):
+        gains = {t: reference_gains(c, t) for t in plan.trajectories}
+        return types.SimpleNamespace(per_trajectory=gains, shared=None, fields=None)
+
+    jobs = {job.key: stand_in(job.controller) for job in plan.jobs}
+    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+    _pick_and_report(plan, jobs, results)
+    t0 = time.perf_counter()
+    _pick_and_report(plan, jobs, results)
+    return 2.0 * (time.perf_counter() - t0) + 0.5
+
+
+def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
+              budget: float | None = None) -> tuple[dict, RESULTS]:  # fmt: skip
+    """Tune the jobs in turn (``budget`` s, if given, shared equally by the jobs still to run:
+    ``time_budget`` less what was spent and kept before them). A Ctrl-C keeps the jobs done and
+    the best so far of the one in progress, and runs no more. Returns ``({(controller, w):
+    TuneResult}, overall status)``."""
     from .autotune import autotune
 
     results, status = {}, RESULTS.successful
     t_all, n = time.perf_counter(), len(plan.jobs)
     for i, job in enumerate(plan.jobs):
         cfg = job.config
-        if plan.time_budget is not None:
-            left = plan.time_budget - (time.perf_counter() - t_all)
+        if budget is not None:
+            left = budget - (time.perf_counter() - t_all)
             cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)

@@ -17,7 +17,7 @@ Run::
 
     python experiments/own_bench.py --out results/own_bench           # full: 10 s log
     python experiments/own_bench.py --short --out /tmp/own_bench       # minutes, not a result
-    python experiments/own_bench.py --reuse-fit --tune-args "--time-budget 3600"  # count-bounded
+    python experiments/own_bench.py --reuse-fit --tune-args "--time-budget 3600 --budget-caps-only"
 
 ``--short`` uses a 4 s log, a 4 s trajectory, fewer fit steps and a small tuning budget; its
 ratio only shows that the path runs.

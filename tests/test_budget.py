@@ -109,6 +109,11 @@ def test_budgeted_call_returns_in_time_and_uses_its_budget():
     for t in TRAJS:
         assert res.rmse_per_trajectory[t] <= res.rmse_thesis[t]
         assert res.rmse_per_trajectory[t] <= plain.rmse_per_trajectory[t] * (1 + 1e-9)
+    # budget_caps_only: the counts end the run, the cap is a safety stop: the plain run's gains.
+    capped = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget,
+                      budget_caps_only=True)  # fmt: skip
+    assert capped.status == RESULTS.successful and capped.steps_done == cfg.steps
+    assert capped.per_trajectory == plain.per_trajectory and capped.shared == plain.shared
 
 
 def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():

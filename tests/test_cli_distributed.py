@@ -179,6 +179,7 @@ TUNE = [
     "0",  # no constrained search: what is checked is the equality of 1 and 2 processes
     "--time-budget",
     "3600",  # never reached, but every step's stop decision is then broadcast
+    "--budget-caps-only",  # the counts end the run, so 1 and 2 processes take the same steps
     "--no-plots",
 ]
 

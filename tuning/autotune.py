@@ -148,6 +148,10 @@ class TuneConfig:
             gradient costs the same at any ``n`` (4–6 forward runs), a CMA-ES generation
             improves by ``O(1/n)``; at n = 64 above, the gradient was ahead of both CMA-ES
             (and at n = 256 the issue's harness found it 0.2x CMA-ES's loss).
+        budget_caps_only: With a ``time_budget``: False (default), the gradient phase has no
+            step count and the run uses its budget; True, every count stays a maximum and the
+            budget only caps the run (a count-bounded run with a safety stop: same seed, same
+            gains as without it while the cap is not reached).
     """
 
     steps: int = 60
@@ -183,6 +187,7 @@ class TuneConfig:
     constraint_margin: float = 0.05
     cma_full_max: int = 32
     hybrid_gradient_min: int = 64
+    budget_caps_only: bool = False
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -234,6 +239,8 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        if not isinstance(self.budget_caps_only, bool):
+            bad("budget_caps_only", self.budget_caps_only, "True or False")
         for name in ("cma_full_max", "hybrid_gradient_min"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -500,8 +507,10 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
     count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
     0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps). Explore and
     CMA-ES keep their counts as maximums (CMA-ES's state logs every generation, an array sized
-    by its count); in a hybrid the time they leave goes to the gradient phase."""
-    return [config.time_budget is not None and isinstance(ph, Gradient) for ph in phases]
+    by its count); in a hybrid the time they leave goes to the gradient phase. None with
+    ``budget_caps_only``."""
+    on = config.time_budget is not None and not config.budget_caps_only
+    return [on and isinstance(ph, Gradient) for ph in phases]
 
 
 def _warm_up(phases, deadlines) -> None:

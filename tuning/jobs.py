@@ -115,8 +115,9 @@ def plan_jobs(configs: dict, mode: str, front_weights=DEFAULT_FRONT,
 def checkpoint_key(controller: str, trajectories, mode: str, config: TuneConfig,
                    plant=None) -> dict:  # fmt: skip
     """What a checkpoint must match to be resumed: the problem and every setting of the search
-    (the optional time cap aside)."""
-    cfg = {k: v for k, v in dataclasses.asdict(config).items() if k != "time_budget"}
+    (the optional time cap and how it applies aside)."""
+    clock = ("time_budget", "budget_caps_only")
+    cfg = {k: v for k, v in dataclasses.asdict(config).items() if k not in clock}
     if cfg["uncertainty"] is not None:
         cfg["uncertainty"] = sorted(cfg["uncertainty"].items())
     return {

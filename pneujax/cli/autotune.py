@@ -122,7 +122,7 @@ _PHASE_LABELS = {"explore": "random starts, batch", "cmaes": "CMA-ES generation"
 _OPTIONS = (("band", "band"), ("steps", "steps"), ("lr", "learning_rate"),
             ("starts", "n_starts"), ("smoothing", "smoothing"), ("grad", "grad_method"),
             ("duration", "duration"), ("chatter_weight", "chatter_weight"),
-            ("method", "method"))  # fmt: skip
+            ("method", "method"), ("budget_caps_only", "budget_caps_only"))  # fmt: skip
 """``(option, TuneConfig field)`` of the options that set a field of every preset."""
 
 

@@ -129,6 +129,14 @@ def add_parser(sub, run) -> None:
         "steps) and gives the same gains on every machine",
     )
     p.add_argument(
+        "--budget-caps-only",
+        action="store_const",
+        const=True,
+        default=None,
+        help="with --time-budget: keep every count as a maximum and use the budget only as a "
+        "cap (default: the gradient steps until the budget is spent)",
+    )
+    p.add_argument(
         "--effort",
         type=positive_float,
         default=DEFAULT_EFFORT,

@@ -35,6 +35,26 @@ Measured (2-core CPU shared with other jobs, best of 3, ``--public-api --repeats
 3.4x, through tracking_rmse 5.3 / 3.4 / 3.6x: simulate's stored traces cost nothing in reverse
 (the unused outputs are dead code), the guard 2–13 % (noise of the same order).
 
+Issue 23 reported 7.0x / 5.7x (PID / NPID) against the 5.9x / 3.9x above and asked what raised
+it. Nothing in the code did: from the commit that measured 5.9 / 3.9 (53d4a3e) to 385cd0c the
+simulation path (``pneujax/_simulate.py``, ``_guard.py``, ``integrator.py``, ``dynamics.py``,
+``plant.py``, ``valve.py``, the PID and NPID) changed only by renames (``method`` →
+``integrator``) and docstrings. Both commits run in turn on one 2-core machine under a load
+average of 7–9 (``--public-api --controllers pid,npid --methods
+simulate-grad,simulate-grad-unguarded --repeats 5``, a git worktree of 53d4a3e in /tmp; order
+old, new, old, new), simulate-grad / forward:
+
+========  ======  ======  ======  ======
+commit    53d4a3e 385cd0c 53d4a3e 385cd0c
+PID       6.35x   8.33x   14.58x  5.14x
+NPID      4.06x   5.34x   3.75x   4.02x
+========  ======  ======  ======  ======
+
+The same code spans 6.4–14.6x (PID) and 3.8–4.1x (NPID) from one run to the next (the PID's
+forward reference, 17–64 ms, is what load moves most): the reported rise is inside that spread.
+Whether the ratio is ≤ 5x needs a quiet machine; no change was made for it (none could be
+judged at this noise).
+
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api]``
 """

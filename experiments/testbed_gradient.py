@@ -16,9 +16,10 @@ while CMA-ES did. This script looks at the loss the tuner differentiates, withou
   (``p_noise = p_quantum = y_quantum = 0``, ``Fc = Fs = 0``: no LuGre friction; the dead band,
   delay, spool and leaks stay).
 * **(1) Line scan.** ``L(θ0 + α d)/L(θ0)`` for ``d = −g/|g|`` (``g``: the gradient at ``θ0`` with
-  the sensor-noise key the tuner uses, key 0, :func:`pneujax.plant.default_key`), 41 ``α`` from
-  1e-6 to 1e-1 (θ units), and the first-order prediction ``1 − α |g| / L0``. On ``test_bed()``
-  also the same scan with the loss averaged over ``--keys-avg`` keys (every point the same keys).
+  the sensor-noise key the tuner uses, key 0, :func:`pneujax.plant.default_key`), 41 ``α``
+  from 1e-6 to 1e-1 (θ units; ``--alpha-max``), and the first-order prediction
+  ``1 − α |g| / L0``. On ``test_bed()`` also the same scan with the loss averaged over
+  ``--keys-avg`` keys (every point the same keys).
   A loss that is flat (exactly equal) at small ``α`` is piecewise flat; one whose decrease
   does not follow the prediction at small ``α`` has a gradient that is not its slope.
 * **(2) Noise across keys.** ``g_k`` for ``--keys`` keys (0 … K−1): the cosine of each ``g_k``
@@ -134,7 +135,7 @@ def flat_count(r):
 
 def run(args):
     keys = jax.vmap(jax.random.key)(jnp.arange(args.keys))
-    alphas = np.logspace(-6, -1, args.points)
+    alphas = np.logspace(-6, np.log10(args.alpha_max), args.points)
     tb, sm = PlantParams.test_bed(), smooth_plant(PlantParams.test_bed())
     findings = []
     for label, name, fields in (("npid", "npid", None), ("extended", EXTENDED, EXT_FIELDS)):
@@ -200,6 +201,7 @@ def main():
     ap.add_argument("--keys", type=int, default=16)
     ap.add_argument("--keys-avg", type=int, default=8)
     ap.add_argument("--points", type=int, default=41)
+    ap.add_argument("--alpha-max", type=float, default=0.1, help="largest step, theta units")
     run(ap.parse_args())
 
 

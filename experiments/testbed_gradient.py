@@ -47,14 +47,23 @@ Measured (2-core CPU under load, default arguments, 21:58 UTC run, ~2 min; numbe
 * **Turning the plant's non-smooth effects off changes the problem**: the smooth plant's
   gradient has cosine 0.17 to the test bed's on the NPID gains (0.99 on the feedforward).
 
+* **How far the line goes** (``--alpha-max 3 --points 21 --keys 2 --keys-avg 2``, 22:37 UTC):
+  along ``−g/|g|`` the extended NPID's test-bed loss is lowest near α = 0.32 (0.881), 0.891 at
+  0.68, then 22.5x the start at α = 1.42 and 107x at 3; the NPID's is 0.937 at 0.07, 0.97 at
+  0.32, 1.09 at 0.68. Adam's first step moves every entry by about the learning rate, a step
+  of norm ≈ lr·√n in θ: 0.2·√100 = 2 for the extended NPID at its preset's lr 0.2, past the
+  blow-up at 1.4.
+
 Reading: the gradient on ``test_bed()`` is usable as it is; it is neither noise-driven nor
-zero. A no-progress run is then the method's doing (step size against the ~2e-4 jitter of the
-exact loss it compares, the surrogate's gradient, acceptance), not the gradient's. Of the three
+zero. A no-progress run is then the method's doing, most likely its step size (a first step of
+norm ~2 lands where the loss is 20-100x the start), not the gradient's. Of the three
 remedies, smoothing the plant's own effects would tune another plant (cos 0.17 on the NPID
 gains); averaging keys buys nothing for the direction (cos ≥ 0.998) and only lowers the exact
 loss's jitter, which matters where steps are below ~1e-3 in θ or the best-so-far is decided by
-differences under ~2e-4; the controllers' smooth surrogate is what to keep annealing, with the
-step size set well above the jitter scale.
+differences under ~2e-4; the controllers' smooth surrogate is what to keep annealing, with a
+step whose norm stays between the jitter scale (~1e-3 in θ) and where the line turns up (~0.3
+here): e.g. a learning rate scaled as 1/√n, or a cap on the step's norm. (Adam's step follows
+sign(g), not this line: the scale is the point, to be checked in the tuner itself.)
 """
 
 from __future__ import annotations

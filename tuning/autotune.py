@@ -16,7 +16,9 @@ candidate of the final choice. Every reported RMSE and every "best" is measured 
 **exact** controllers.
 
 A run stops by its counts (same seed, same gains, on any machine); ``time_budget`` is an
-optional cap. A ``KeyboardInterrupt`` returns the best so far (``status`` ``interrupted``), and
+optional cap that the run uses: under it the gradient phase steps until the clock stops it, and
+every program the run may call is compiled before its clock-bound loop (compilation counts in
+the budget). A ``KeyboardInterrupt`` returns the best so far (``status`` ``interrupted``), and
 ``resume=`` continues from a :class:`~tuning.driver.TuneState` (e.g. a checkpoint,
 :mod:`tuning.checkpoint`) to the gains of an uninterrupted run, bit for bit, in any phase.
 """
@@ -90,9 +92,14 @@ class TuneConfig:
             gains on every machine). With a cap the result depends on the machine's speed and
             load: no step starts that would end after the cap at the last step's pace, less
             the time the final exact evaluation is estimated to need, and the best so far is
-            returned (``status`` ``time_budget``). ``steps``, ``cma_generations`` and
-            ``explore_samples`` stay maximums. In a ``jax.distributed`` run process 0's clock
-            decides for all processes (:func:`tuning.collective.stop_together`).
+            returned (``status`` ``time_budget``). Under a cap the gradient phase has no step
+            count: it steps until the clock stops it, so the run uses its budget (``steps``
+            is then the length of the smoothing schedule, exact steps after it);
+            ``cma_generations`` and ``explore_samples`` stay maximums. Compilation counts in
+            the budget: every program the run may call is compiled (and run once) before
+            the clock-bound loop starts, so what is compiled does not depend on where the
+            clock stops. In a ``jax.distributed`` run process 0's clock decides for all
+            processes (:func:`tuning.collective.stop_together`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :class:`tuning.phases.Explore`), in batches of the
@@ -141,6 +148,10 @@ class TuneConfig:
             gradient costs the same at any ``n`` (4–6 forward runs), a CMA-ES generation
             improves by ``O(1/n)``; at n = 64 above, the gradient was ahead of both CMA-ES
             (and at n = 256 the issue's harness found it 0.2x CMA-ES's loss).
+        budget_caps_only: With a ``time_budget``: False (default), the gradient phase has no
+            step count and the run uses its budget; True, every count stays a maximum and the
+            budget only caps the run (a count-bounded run with a safety stop: same seed, same
+            gains as without it while the cap is not reached).
     """
 
     steps: int = 60
@@ -176,6 +187,7 @@ class TuneConfig:
     constraint_margin: float = 0.05
     cma_full_max: int = 32
     hybrid_gradient_min: int = 64
+    budget_caps_only: bool = False
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -227,6 +239,8 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        if not isinstance(self.budget_caps_only, bool):
+            bad("budget_caps_only", self.budget_caps_only, "True or False")
         for name in ("cma_full_max", "hybrid_gradient_min"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -448,9 +462,12 @@ def autotune(
     phases, final = build_phases(space, trajectories, mode, config, params, ensemble)
     state = initial_state(phases) if resume is None else _checked(resume, phases)
     deadlines = _deadlines(config, phases, final, t_call)
+    if config.time_budget is not None:
+        _warm_up(phases, deadlines)
     state, status = run_phases(
-        phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call
-    )
+        phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call,
+        open_ended=_open_ended(config, phases),
+    )  # fmt: skip
     last = min(state.phase, len(phases) - 1)
     best = phases[last].best(state.states[last])
     if last < len(phases) - 1:  # stopped before the last phase: into its layout
@@ -483,6 +500,40 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
         return [end] * len(phases)
     search = min(end, t_call + config.hybrid_fraction * config.time_budget)
     return [search] * (len(phases) - 1) + [end]
+
+
+def _open_ended(config: TuneConfig, phases) -> list[bool]:
+    """Which phases of a budgeted run step until the clock stops them rather than at their
+    count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
+    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps). Explore and
+    CMA-ES keep their counts as maximums (CMA-ES's state logs every generation, an array sized
+    by its count); in a hybrid the time they leave goes to the gradient phase. None with
+    ``budget_caps_only``."""
+    on = config.time_budget is not None and not config.budget_caps_only
+    return [on and isinstance(ph, Gradient) for ph in phases]
+
+
+def _warm_up(phases, deadlines) -> None:
+    """Compile (and run once, on throwaway states) every program a budgeted run may call, so
+    that what is compiled does not depend on where its clock stops: one step and the finish of
+    each phase in turn, and the gradient phase's reseeding step (``cross_rmse`` and the
+    restart, which a run reaches only at ``reseed_at`` of its steps). The time this takes is
+    part of the budget (the clock starts at the call). The run itself starts from its own
+    state: the phases are pure functions of their states (CMA-ES rebuilds its strategies from
+    its log), so a budgeted run takes the same steps as one without the warm-up. A phase
+    whose deadline has passed (a cold compile ate the budget) is not warmed: it takes no
+    step."""
+    prev = None
+    for ph, end in zip(phases, deadlines, strict=True):
+        s = ph.init(prev)
+        if time.perf_counter() >= end:
+            prev = ph.best(s)
+            continue
+        s, _ = ph.step(s)
+        if isinstance(ph, Gradient) and ph.reseed_step > 0:
+            s, _ = ph.step(s._replace(done=np.asarray(ph.reseed_step, np.int64)))
+        s = ph.finish(s)
+        prev = ph.best(s)
 
 
 def _widen(history: list, layout) -> list:

@@ -123,14 +123,15 @@ _PHASE_LABELS = {"explore": "random starts, batch", "cmaes": "CMA-ES generation"
 _OPTIONS = (("band", "band"), ("steps", "steps"), ("lr", "learning_rate"),
             ("starts", "n_starts"), ("smoothing", "smoothing"), ("grad", "grad_method"),
             ("duration", "duration"), ("chatter_weight", "chatter_weight"),
-            ("method", "method"))  # fmt: skip
+            ("method", "method"), ("budget_caps_only", "budget_caps_only"))  # fmt: skip
 """``(option, TuneConfig field)`` of the options that set a field of every preset."""
 
 
 def _stage(rec: dict) -> str:
     """Progress label of a history record: its phase and its count within that phase."""
     label = _PHASE_LABELS.get(rec.get("phase"), "gradient step")
-    return f"{label} {rec['phase_step']}/{rec['phase_steps']}"
+    total = rec["phase_steps"]  # None: a budgeted phase that steps until the clock stops it
+    return f"{label} {rec['phase_step']}" + ("" if total is None else f"/{total}")
 
 
 def _parse_inputs(args):

@@ -125,6 +125,16 @@ def pytest_collection_modifyitems(session, config, items):
 # another's trace) are counted once: only the outermost span adds.
 _STATS = {"hits": 0, "misses": 0, "saved_s": 0.0, "trace_s": 0.0, "lower_s": 0.0, "xla_s": 0.0}
 _SPANS: list = []
+_FILE = [""]
+"""The test file running now (its tests, and its fixtures' set-up)."""
+_PER_FILE: dict = {}
+"""Per test file: [programs compiled (cache misses), cache hits, XLA or cache-load seconds]."""
+
+
+def _per_file() -> list:
+    return _PER_FILE.setdefault(_FILE[0], [0, 0, 0.0])
+
+
 _TRACE, _LOWER, _XLA = (
     "/jax/core/compile/jaxpr_trace_duration",
     "/jax/core/compile/jaxpr_to_mlir_module_duration",
@@ -135,8 +145,10 @@ _TRACE, _LOWER, _XLA = (
 def _on_event(event, **kwargs):
     if event == "/jax/compilation_cache/cache_hits":
         _STATS["hits"] += 1
+        _per_file()[1] += 1
     elif event == "/jax/compilation_cache/cache_misses":
         _STATS["misses"] += 1
+        _per_file()[0] += 1
 
 
 def _on_duration(event, duration, **kwargs):
@@ -146,6 +158,7 @@ def _on_duration(event, duration, **kwargs):
         _STATS["lower_s"] += duration
     elif event == _XLA:
         _STATS["xla_s"] += duration
+        _per_file()[2] += duration
 
 
 def _on_span(event, start, end, **kwargs):
@@ -170,11 +183,20 @@ jax.monitoring.register_event_time_span_listener(_on_span)
 _WORKER_STATS = []
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _FILE[0] = item.path.name
+    try:
+        return (yield)
+    finally:
+        _FILE[0] = ""
+
+
 def pytest_sessionfinish(session):
     _STATS["trace_s"] = _union_seconds(_SPANS)
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:  # an xdist worker: report to the controller
-        workeroutput["pneujax_compile_cache"] = json.dumps(_STATS)
+        workeroutput["pneujax_compile_cache"] = json.dumps({**_STATS, "per_file": _PER_FILE})
 
 
 @pytest.hookimpl(optionalhook=True)  # an xdist hook
@@ -185,8 +207,18 @@ def pytest_testnodedown(node, error):
 
 
 def pytest_terminal_summary(terminalreporter):
-    runs = _WORKER_STATS or [_STATS]
+    runs = _WORKER_STATS or [{**_STATS, "per_file": _PER_FILE}]
     total = {k: sum(s[k] for s in runs) for k in _STATS}
+    per_file: dict = {}
+    for s in runs:
+        for name, (misses, hits, xla_s) in s["per_file"].items():
+            row = per_file.setdefault(name or "(outside tests)", [0, 0, 0.0])
+            row[0], row[1], row[2] = row[0] + misses, row[1] + hits, row[2] + xla_s
+    top = sorted(per_file.items(), key=lambda kv: -kv[1][2])[:8]
+    terminalreporter.write_line(
+        "JAX programs compiled (cache misses) / cache hits / XLA or cache-load s, by test file: "
+        + ", ".join(f"{name} {m}/{h}/{x:.0f}" for name, (m, h, x) in top)
+    )
     terminalreporter.write_line(
         f"JAX in the test processes (subprocesses not counted), summed over {len(runs)} "
         f"process(es): tracing {total['trace_s']:.0f} s, lowering {total['lower_s']:.0f} s, XLA "

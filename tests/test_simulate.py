@@ -173,12 +173,19 @@ def test_nonfinite_member_of_tracking_rmse_is_nan_and_leaves_the_others_exact():
         g = gains._replace(kp=kp)
         return jax.vmap(lambda g: tracking_rmse("pid", g, samples, y0, P))(g)
 
-    r, vjp = jax.vjp(batch, gains.kp)
-    (g,) = vjp(jnp.ones(2))
+    def one(kp):
+        return tracking_rmse("pid", good._replace(kp=kp), samples, y0, P)
+
+    @jax.jit  # the batch and the lone run in one program: one compilation instead of four
+    def both(kp, kp_good):
+        r, vjp = jax.vjp(batch, kp)
+        (g,) = vjp(jnp.ones(2))
+        return r, g, jax.value_and_grad(one)(kp_good)
+
+    r, g, (r_one, g_one) = both(gains.kp, good.kp)
     assert np.isfinite(float(r[0])) and np.isnan(float(r[1]))
-    one = lambda kp: tracking_rmse("pid", good._replace(kp=kp), samples, y0, P)  # noqa: E731
-    assert float(r[0]) == pytest.approx(float(one(good.kp)), rel=1e-12)
-    assert float(g[0]) == pytest.approx(float(jax.grad(one)(good.kp)), rel=1e-10)
+    assert float(r[0]) == pytest.approx(float(r_one), rel=1e-12)
+    assert float(g[0]) == pytest.approx(float(g_one), rel=1e-10)
 
 
 CD_CASES = {"pid": ("yd1", 0.0), "smc": ("yd3", 0.2), "npid": ("yd6", 0.2)}
@@ -196,8 +203,16 @@ def test_grad_finite_for_every_gain_and_matches_central_differences(name):
         return tracking_rmse(name, g, s, y0, P, DT, 2, smoothing)
 
     axes = (0, 0, 0, None)
-    grad = jax.jit(jax.vmap(jax.grad(rmse), in_axes=axes))
-    fwd = jax.jit(jax.vmap(rmse, in_axes=axes))
+    # One program for the gradients and the differences' values (a second, forward-only
+    # program would be another compilation).
+    value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(rmse), in_axes=axes))
+
+    def grad(*args):
+        return value_and_grad(*args)[1]
+
+    def fwd(*args):
+        return value_and_grad(*args)[0]
+
     gr = grad(gains, samples, y0s, 0.0)
     for field, value in zip(gains._fields, gr, strict=True):
         assert value.shape == (6,)

@@ -1,6 +1,6 @@
 """A user's own files end to end, plots on: ``--trajectory-file`` in ``autotune`` and
-``simulate``, ``--plant`` (and ``--preset``) in all three commands, ``pneujax fit`` on a short
-generated log; and the plots' ensemble band against a loop over the plants.
+``simulate``, ``--plant`` (and ``--preset``) in all three commands, ``pneujax fit`` on
+tests/test_fit.py's generated log; and the plots' ensemble band against a loop over the plants.
 
 Runs are short (0.3-1.2 s, one gradient step, two-plant ensembles): compilation dominates.
 """
@@ -14,7 +14,7 @@ import pytest
 
 import pneujax as pj
 from pneujax.cli import main
-from pneujax.logs import Log, save_log
+from pneujax.logs import save_log
 from pneujax.references import REFERENCES
 
 
@@ -113,23 +113,18 @@ def test_simulate_trajectory_file_with_thesis_gains_and_plots(tmp_path, wave, be
     assert float(row.split("|")[2]) == pytest.approx(float(want.rmse) * 1e3, abs=1e-3)
 
 
-def test_fit_on_a_short_log_then_simulate_on_the_fitted_plant(tmp_path, capsys):
-    truth = pj.PlantParams(M=6.5, Fv=200.0)
-    ref = pj.Reference.from_samples(
-        "steps", np.where(np.arange(800) * pj.TS < 0.6, 0.30, 0.40), pj.TS, y0=0.30
-    )
-    res = pj.simulate("pid", pj.thesis_gains("pid", "yd1"), ref, truth)
-    log = Log.from_arrays(
-        np.asarray(res.t), np.asarray(res.u), np.asarray(res.y), np.asarray(res.p1),
-        np.asarray(res.p2),
-    )  # fmt: skip
-    save_log(tmp_path / "log.csv", log)
+def test_fit_on_a_log_then_simulate_on_the_fitted_plant(tmp_path, capsys):
+    # tests/test_fit.py's log and fields (one log length, four fields): the fit's programs are
+    # those of that file's fits (cache hits), not a shape of their own.
+    from test_fit import closed_loop_log
+
+    save_log(tmp_path / "log.csv", closed_loop_log(pj.PlantParams(M=6.5, Fv=200.0)))
     fit_out = tmp_path / "fit"
     argv = [
         "fit",
         str(tmp_path / "log.csv"),
         "--fit",
-        "M,Fv",
+        "M,Fv,c_valve,u_max",
         "--preset",
         "thesis",
         "--max-steps",

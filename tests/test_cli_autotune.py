@@ -69,6 +69,11 @@ def test_output_folder_that_cannot_be_written(tmp_path, capsys):
     assert blocker.read_text() == "not a folder"
 
 
+DEFAULT_METHOD = ["--trajectories", "yd3", "--duration", "0.3", "--nominal", "--no-plots"]
+"""The default method (the presets' hybrid) on a tiny nominal problem: the tests that tune with it
+share its compiled programs (one shape per controller: y_d3, 0.3 s, the presets' 2 starts)."""
+
+
 def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
     tmp_path, capsys, monkeypatch
 ):
@@ -77,14 +82,14 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
     out = tmp_path / "run"
     real = cli_autotune.progress
 
-    def interrupt_at_2(line):  # Ctrl-C right after step 2 of 3
+    def interrupt_at_2(line):  # Ctrl-C right after gradient step 2 of 3
         real(line)
-        if "step 2/3" in line:
+        if "gradient step 2/3" in line:
             raise KeyboardInterrupt
 
     monkeypatch.setattr(cli_autotune, "progress", interrupt_at_2)
-    args = ["autotune", *SMALL[:4], "--steps", "3", *SMALL[6:], "--out", str(out)]
-    assert main(args) == 130  # interrupted: best gains so far written, checkpoint kept
+    args = ["autotune", "--controllers", "pid", "--steps", "3", *DEFAULT_METHOD[:-1]]
+    assert main([*args, "--out", str(out)]) == 130  # interrupted: best gains so far, checkpoint
     monkeypatch.setattr(cli_autotune, "progress", real)
     printed = capsys.readouterr().out
     assert "thesis Table 5.4 (experiment)" in printed
@@ -102,51 +107,16 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
     shared = load_gains(out / "gains.json", "pid", mode="shared")
     assert g.kp > 0 and shared.kp > 0
     hist = json.loads((out / "history_pid.json").read_text())
-    assert hist["steps_done"] == 2 and len(hist["history"]) == 2
-    # Resume continues from the checkpoint of step 2 to step 3.
-    assert (
-        main(
-            [
-                "autotune",
-                *SMALL[:4],
-                "--steps",
-                "3",
-                "--starts",
-                "1",
-                "--duration",
-                "0.3",
-                *SMALL[-3:],
-                "--no-plots",
-                "--resume",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    done = hist["steps_done"]  # the CMA-ES generations, then 2 gradient steps
+    assert len(hist["history"]) == done and hist["history"][-1]["phase"] == "gradient"
+    assert [r["phase_step"] for r in hist["history"][-2:]] == [1, 2]
+    # Resume continues from the checkpoint of gradient step 2 to step 3.
+    assert main([*args, "--no-plots", "--resume", "--out", str(out)]) == 0
     hist = json.loads((out / "history_pid.json").read_text())
-    assert hist["steps_done"] == 3 and len(hist["history"]) == 3
+    assert hist["steps_done"] == done + 1 and len(hist["history"]) == done + 1
+    assert hist["history"][-1]["phase_step"] == 3
     # Resuming a different problem is refused.
-    assert (
-        main(
-            [
-                "autotune",
-                *SMALL[:4],
-                "--steps",
-                "3",
-                "--starts",
-                "2",
-                "--duration",
-                "0.3",
-                *SMALL[-3:],
-                "--no-plots",
-                "--resume",
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
+    assert main([*args, "--starts", "3", "--no-plots", "--resume", "--out", str(out)]) == 2
 
 
 def test_resume_without_checkpoint_writes_nothing(tmp_path, capsys):
@@ -198,8 +168,7 @@ def test_ctrl_c_in_the_default_method_keeps_every_controller_and_resumes_bit_for
     # nominal problem; Ctrl-C in the SMC's CMA-ES phase, after the PID finished.
     import pneujax.cli.autotune as cli_autotune
 
-    small = ["--controllers", "pid,smc", "--trajectories", "yd3", "--steps", "2", "--duration",
-             "0.3", "--nominal", "--no-plots"]  # fmt: skip
+    small = ["--controllers", "pid,smc", "--steps", "2", *DEFAULT_METHOD]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert main(["autotune", *small, "--out", str(whole)]) == 0
     real = cli_autotune.progress
@@ -230,11 +199,11 @@ def test_trajectory_file_and_plant_file(tmp_path, capsys):
     t = np.linspace(0.0, 0.5, 51)
     traj.write_text("t,y_d\n" + "".join(f"{a},{0.3 + 0.05 * np.sin(6.0 * a)}\n" for a in t))
     plant = tmp_path / "bench.json"
-    pj.PlantParams(M=7.0).save(plant)
+    pj.PlantParams.test_bed(M=7.0).save(plant)
     out = tmp_path / "o"
-    argv = ["autotune", "--controllers", "pid", "--steps", "2", "--starts", "1", "--duration",
-            "0.3", "--no-plots", "--trajectory-file", str(traj), "--plant", str(plant),
-            "--nominal"]  # fmt: skip
+    # DEFAULT_METHOD's shapes (a 0.3 s run of one trajectory): the PID's programs are shared.
+    argv = ["autotune", "--controllers", "pid", "--steps", "2", "--duration", "0.3", "--no-plots",
+            "--trajectory-file", str(traj), "--plant", str(plant), "--nominal"]  # fmt: skip
     assert main([*argv, "--out", str(out)]) == 0
     rows = [ln for ln in (out / "rmse.md").read_text().splitlines() if ln.startswith("| pid |")]
     assert [r.split("|")[2].strip() for r in rows] == ["wave"]  # only the file's trajectory

@@ -81,9 +81,10 @@ def test_autotune_robust_with_trajectory_and_plant_files_writes_gains_and_plots(
 
 def test_autotune_nominal_default_preset_is_the_test_bed(tmp_path, wave, capsys):
     out = tmp_path / "tune"
+    # The default method on one 0.3 s trajectory, as tests/test_cli_autotune.py's DEFAULT_METHOD
+    # runs it: the same programs (cache hits).
     argv = ["autotune", "--controllers", "pid", "--trajectory-file", str(wave), "--nominal",
-            "--method", "gradient", "--steps", "1", "--starts", "1", "--duration", "0.3",
-            "--out", str(out)]  # fmt: skip
+            "--steps", "1", "--duration", "0.3", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0, capsys.readouterr().err
     _registry_untouched()
     assert (out / "tracking_pid.png").stat().st_size > 0

@@ -92,7 +92,6 @@ pneujax.enable_compiled_cpu_loops()
 
 FIRST = (
     "test_cli_distributed.py",  # several CLI processes at once
-    "test_user_files.py",  # the longest single test: a robust autotune with its front
     "test_robust.py",  # a 2-device subprocess and ensemble tuning
     "test_tuning.py",
     "test_checkpoint.py",

@@ -91,10 +91,27 @@ class Record:
 
 
 class Recorder:
-    """The programs built while a :func:`recording` block was open (``records``, in order)."""
+    """What a :func:`recording` block did with programs.
+
+    Attributes:
+        records: The programs built while the block was open, in order.
+        used: ``{(name, key text)}`` of every program called while the block was open, built
+            there or earlier in the process (what the block *needs*: the same set on a cold or
+            a warm process, which makes it the number a program budget is checked against).
+    """
 
     def __init__(self):
         self.records: list[Record] = []
+        self._used: dict = {}
+
+    @property
+    def used(self) -> set:
+        return set(self._used.values())
+
+    def _use(self, program, key) -> None:
+        ident = (id(program), key)
+        if ident not in self._used:
+            self._used[ident] = (program.name, program.key_text(key))
 
 
 @contextmanager
@@ -297,6 +314,9 @@ class Program:
             return self.jitted(*args, **kwargs)
         if exe is None:
             exe = self._build(key, args, kwargs)
+        if _ACTIVE:  # a recording block is open: note the use (cheap: a dict lookup)
+            for rec in tuple(_ACTIVE):
+                rec._use(self, key)
         return exe(*dargs, **dkwargs)
 
     # -- what jax.jit offers too -------------------------------------------------------

@@ -66,6 +66,29 @@ def test_second_call_builds_nothing_new_shape_builds_one():
         assert r.trace_s > 0 and r.lower_s > 0 and r.compile_s > 0
 
 
+def test_a_recording_sees_the_programs_it_uses_built_or_not():
+    """``Recorder.used`` is what a block needs, the same on a warm process as on a cold one:
+    the program budget of a run is checked against it."""
+    prog = programs.jit(_scaled, name="test.used", static_argnames=("n",))
+    x3, x4 = jnp.arange(3.0), jnp.arange(4.0)
+    with programs.recording() as cold:
+        prog(x3, 1.0, n=2)
+        prog(x4, 1.0, n=2)
+    with programs.recording() as warm:  # both built already: nothing built, two used
+        prog(x3, 2.0, n=2)
+        prog(x4, 2.0, n=2)
+        prog(x3, 3.0, n=2)
+    assert len(cold.records) == 2 and warm.records == []
+    assert warm.used == cold.used and len(warm.used) == 2
+    assert {name for name, _ in warm.used} == {"test.used"}
+    assert {key for _, key in warm.used} == {r.key for r in cold.records}
+    with programs.recording() as outer:
+        with programs.recording() as inner:
+            prog(x3, 1.0, n=5)
+        prog(x3, 1.0, n=2)
+    assert len(inner.used) == 1 and len(outer.used) == 2
+
+
 def test_positional_static_and_pytrees():
     def f(tree, k):
         return tree["a"] * k + tree["b"][0]

@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 import pneujax as pj
+from pneujax import programs
 from pneujax.cli import main
 from pneujax.logs import save_log
 from pneujax.references import REFERENCES
+from tuning.product import PROGRAM_BUDGET
 
 
 @pytest.fixture(autouse=True)
@@ -53,8 +55,17 @@ def test_autotune_robust_with_trajectory_and_plant_files_writes_gains_and_plots(
             str(bench), "--method", "gradient", "--steps", "1", "--starts", "1", "--duration",
             "0.3", "--ensemble", "2", "--heldout", "2", "--validation", "3",
             "--out", str(out)]  # fmt: skip
-    assert main(argv) == 0, capsys.readouterr().err
+    with programs.recording() as rec:
+        assert main(argv) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
     _registry_untouched()
+    # The program budget (issue 22): every program the robust run of one controller uses,
+    # built here or by an earlier test of this process, is within tuning.PROGRAM_BUDGET; the
+    # run's programs.json and its printed line count what it built.
+    assert len(rec.used) <= PROGRAM_BUDGET, sorted(name for name, _ in rec.used)
+    record = json.loads((out / "programs.json").read_text())
+    assert record["n_programs"] == len(rec.records) == len(record["programs"])
+    assert f"compiled {len(rec.records)} program" in printed
     names = {p.name for p in out.iterdir()}
     assert {"gains.json", "rmse.md", "tracking_pid.png", "loss_curves.png"} <= names
     assert {"pareto.md", "pareto.csv", "pareto.png"} <= names

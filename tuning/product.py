@@ -45,6 +45,14 @@ DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
 DEFAULT_HELDOUT = 32
 """Plants of the held-out report (fresh draws, ``--heldout``)."""
 
+PROGRAM_BUDGET = 11
+"""Most programs a robust run may use per controller (:class:`pneujax.programs.Recorder`
+``used``): the forward metrics program at the search's and the report's substeps, the two
+jobs' gradient ``update`` and ``restart`` programs, the nominal run, the pick's grid, the
+held-out report's two and the figures' rollout. Measured: 33 for the default three-controller
+run (its ``programs.json``). A ceiling, checked by the suite, so that a new shape cannot creep
+in unseen; it is not the target of 3 per controller plus 3 shared (not reached yet)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class RobustPlan:

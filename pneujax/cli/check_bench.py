@@ -45,6 +45,7 @@ from .common import CLIError, parse_controllers, parse_trajectories, positive_fl
 from .inputs import (
     add_plant_arg,
     add_trajectory_file_arg,
+    load_gains_arg,
     load_plant_arg,
     load_trajectory_file_arg,
     plant_label,
@@ -258,16 +259,7 @@ def run(args) -> int:
         raise CLIError(str(err)) from None
     if log.p1 is None or log.p2 is None:
         raise CLIError(f"{args.log}: the prediction needs the columns p1 and p2")
-    if args.gains is None:
-        if args.mode == "shared":
-            raise CLIError("--mode shared needs a gains file (--gains FILE)")
-        from ..controllers import reference_gains
-
-        gains = reference_gains(controller, name)
-    else:
-        from ..gains_io import load_gains
-
-        gains = load_gains(args.gains, controller, name, args.mode)
+    gains = load_gains_arg(args, controller, name)
     h = max(1, int(round(args.horizon / log.dt)))
     chk = check_log(log, params, controller, gains, reference, args.substeps,
                     args.velocity_window, h)  # fmt: skip

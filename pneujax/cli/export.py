@@ -24,7 +24,8 @@ import os
 import subprocess
 
 from .._timing import TS
-from .common import CLIError, OutputDir, parse_controllers, parse_trajectories, positive_float
+from .common import OutputDir, parse_controllers, parse_trajectories, positive_float
+from .inputs import load_gains_arg
 
 
 def add_parser(sub) -> None:
@@ -97,18 +98,12 @@ def _commit() -> str:
 
 def _load(args, controller: str):
     """``(gains, provenance lines)`` of ``--gains`` / ``--mode`` / ``--trajectory``."""
+    gains = load_gains_arg(args, controller, args.trajectory)
     if args.gains is None:
-        if args.mode == "shared":
-            raise CLIError("--mode shared needs a gains file (--gains FILE)")
-        from ..controllers import reference_gains
-
-        return reference_gains(controller, args.trajectory), [
+        return gains, [
             f"Gains: the thesis' gains of {args.trajectory} (pneujax.controllers.reference_gains;"
             " no --gains file)."
         ]
-    from ..gains_io import load_gains
-
-    gains = load_gains(args.gains, controller, args.trajectory, args.mode)
     with open(args.gains, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()
     what = f"trajectory {args.trajectory}" if args.mode == "per_trajectory" else "shared set"

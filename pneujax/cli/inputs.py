@@ -1,7 +1,8 @@
-"""Command-line inputs shared by ``pneujax simulate``, ``autotune`` and ``fit``: the plant
+"""Command-line inputs shared by the commands: the plant
 (``--preset {test-bed,thesis}``, default ``test-bed``, or ``--plant FILE``, a ``pneujax-plant/1``
 file, e.g. from ``pneujax fit``) and ``--trajectory-file CSV`` (the user's own desired
-trajectory, columns ``t,y_d`` in s and m; ``simulate`` and ``autotune``).
+trajectory, columns ``t,y_d`` in s and m; ``simulate`` and ``autotune``), and the gains of
+``--gains FILE`` / ``--mode`` (``export`` and ``check-bench``).
 
 Each ``add_*`` adds the option to a parser; each ``load_*`` turns the parsed value into library
 objects, raising :class:`CLIError` (one line, exit code 2) on a bad file. Load them before any
@@ -121,3 +122,24 @@ def load_trajectory_file_arg(args, params=None, dt: float = TS) -> list[Referenc
             raise CLIError(f"--trajectory-file: two files are named {ref.name!r}")
         refs.append(ref)
     return refs
+
+
+def load_gains_arg(args, controller: str, trajectory: str):
+    """The gains of ``--gains FILE`` (a ``pneujax autotune`` gains JSON; ``--mode`` picks the
+    per-trajectory or the shared set) for ``trajectory``, or with no file the thesis' gains of
+    it (:func:`pneujax.controllers.reference_gains`: yd1's for a trajectory of the user's).
+    Used by ``pneujax export`` and ``check-bench``.
+
+    Raises:
+        CLIError: ``--mode shared`` without a gains file.
+        ValueError: a bad gains file (:func:`pneujax.gains_io.load_gains`).
+    """
+    if args.gains is None:
+        if args.mode == "shared":
+            raise CLIError("--mode shared needs a gains file (--gains FILE)")
+        from ..controllers import reference_gains
+
+        return reference_gains(controller, trajectory)
+    from ..gains_io import load_gains
+
+    return load_gains(args.gains, controller, trajectory, args.mode)

@@ -12,12 +12,12 @@ import optax
 import pytest
 
 import pneujax
-from pneujax import simulate, thesis_gains
+from pneujax import programs, simulate, thesis_gains
 from pneujax.status import RESULTS
 from tuning import TuneConfig, autotune, make_space
 from tuning.autotune import best_summary, state_template
 from tuning.checkpoint import load_state, save_state
-from tuning.objective import Problem, compiled_programs, make_layout
+from tuning.objective import Problem, make_layout
 from tuning.phases import Explore, init_carry, make_optimizer, update_fn
 from tuning.rollback import rollback_nonfinite
 
@@ -355,14 +355,14 @@ def test_a_second_identical_call_compiles_nothing(hybrid_run):
             if "ompil" in record.getMessage():
                 self.lines.append(record.getMessage())
 
-    n, handler, log = compiled_programs(), Count(), logging.getLogger("jax")
+    handler, log = Count(), logging.getLogger("jax")
     log.addHandler(handler)
     try:
-        with jax.log_compiles(True):
+        with jax.log_compiles(True), programs.recording() as rec:
             again = autotune("pid", TRAJS, config=HYBRID)
     finally:
         log.removeHandler(handler)
-    assert compiled_programs() == n and handler.lines == [], handler.lines[:3]
+    assert rec.records == [] and handler.lines == [], handler.lines[:3]
     # ... and gives the same gains, history and status, bit for bit.
     assert again.per_trajectory == hybrid_run.per_trajectory and again.shared == hybrid_run.shared
     strip = [{k: v for k, v in r.items() if k != "seconds"} for r in again.history]

@@ -232,20 +232,14 @@ def _layout(n_traj: int, n_per: int, n_shared: int) -> Layout:
 _REPORT_SECONDS: dict = {}
 """Measured wall seconds of a report evaluation per (spec, substeps, shape)."""
 
-_JITTED: list = []
-"""Every jitted function the cached factories below created (one per spec)."""
-
 
 def _jit(spec: Spec, fn, name: str):
     """``fn`` as the recorded program ``tuning.<name>[<controller>]``
     (:func:`pneujax.programs.jit`), with replicated outputs when the ensemble is sharded."""
     name = f"tuning.{name}[{spec.controller}]"
     if spec.replicated is None:
-        out = programs.jit(fn, name=name)
-    else:
-        out = programs.jit(fn, name=name, out_shardings=spec.replicated)
-    _JITTED.append(out)
-    return out
+        return programs.jit(fn, name=name)
+    return programs.jit(fn, name=name, out_shardings=spec.replicated)
 
 
 class FrontData(NamedTuple):
@@ -527,12 +521,6 @@ def _nominal_fn(spec: Spec, substeps: int):
         return jax.vmap(one)(base, refs, y0)
 
     return _jit(spec, nominal, "nominal")
-
-
-def compiled_programs() -> int:
-    """Programs compiled so far by this module's cached functions (a second identical tuning
-    run in the same process adds none: the tests count them)."""
-    return sum(fn._cache_size() for fn in _JITTED)
 
 
 class Problem:

@@ -26,7 +26,11 @@ on a hashable :class:`Spec` (controller, tuned fields, layout sizes, substeps, g
 chatter weight, risk settings, ensemble axes): all arrays (references, initial positions,
 plants, base gains, the thesis' normalisers) arrive as arguments (:attr:`Problem.data`), as in
 :mod:`pneujax.grid`. Two problems with the same spec share the compiled programs, so a second
-identical :func:`tuning.autotune` call in one process compiles nothing.
+identical :func:`tuning.autotune` call in one process compiles nothing. Every forward run
+(the search's exact evaluations, the thesis' normalisers and nominal caps, the report, the
+validation pick and the held-out report) is rows of (gain set, trajectory) through one forward
+metrics program per controller and substep count (:func:`row_outputs`); the pick's and the
+report's plants are its data, fed in chunks of the tuning ensemble's size (:class:`Evaluator`).
 """
 
 from __future__ import annotations
@@ -334,12 +338,12 @@ def _n_valid(data):
 
 
 def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse",
-         traj=0, n_valid=None):  # fmt: skip
+         traj=0, n_valid=None, full=False):  # fmt: skip
     """``(RMSE m, Δu_RMS V)`` of one simulation (Δu 0 unless ``chatter``); on an ensemble, the
     risk of the RMSEs over its plants and their mean chatter; on a front, the RMSE-equivalent
     of :func:`constrained_rmse` (``traj``: the simulation's trajectory index, for its limits).
     ``grad_guard``: the loop's derivative guard (:mod:`pneujax._guard`), ``"forward"`` under
-    ``jax.jacfwd``."""
+    ``jax.jacfwd``. ``full``: the six fields of :class:`RowOutputs` instead (one row's)."""
 
     def run(params, chatter=chatter):
         if chatter:
@@ -354,7 +358,8 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
         return r, jnp.zeros_like(r)
 
     if spec.uncertain is None:
-        return run(plants)
+        r, du = run(plants)
+        return (r, du, r[None], du[None], r, du) if full else (r, du)
     front = spec.front and isinstance(plants, FrontData)  # else: the plain risk over plants
     if front:  # (1 − w)·nominal + w·risk (tuning.front), w, μ traced: one program
         plants, nominal, w, mu, limits = plants
@@ -366,7 +371,11 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
         r_nom, du_nom = run(nominal, chatter=True)
         # w = 1 is the plain risk exactly, whatever the nominal run gives
         mix = jnp.where(w == 1.0, r_risk, (1.0 - w) * r_nom + w * r_risk)
-        return constrained_rmse(mix, r_nom, du_nom, limits[traj], mu), du_mean
+        value = constrained_rmse(mix, r_nom, du_nom, limits[traj], mu)
+        return (value, du_mean, r, du, r_nom, du_nom) if full else (value, du_mean)
+    if full:
+        nan = jnp.full_like(r_risk, jnp.nan)
+        return r_risk, du_mean, r, du, nan, nan
     return r_risk, du_mean
 
 
@@ -430,69 +439,230 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
 
 
 def _exact_batch(spec: Spec, plants, gains, refs, y0, substeps: int, traj, n_valid=None):
-    """Exact ``(RMSE (B,), Δu_RMS (B,))`` of gains ``(B,)`` on references ``(B,)`` of
-    trajectory indices ``traj`` ``(B,)`` (the first ``n_valid`` samples, None: all)."""
+    """Exact :class:`RowOutputs` of gains ``(B,)`` on references ``(B,)`` of trajectory indices
+    ``traj`` ``(B,)`` (the first ``n_valid`` samples, None: all)."""
 
     def one(g, ref, y, t):
-        return _one(spec, plants, g, ref, y, 0.0, substeps, True, traj=t, n_valid=n_valid)
+        return _one(spec, plants, g, ref, y, 0.0, substeps, True, traj=t, n_valid=n_valid,
+                    full=True)  # fmt: skip
 
-    return jax.vmap(one)(gains, refs, y0, jnp.asarray(traj))
+    return RowOutputs(*jax.vmap(one)(gains, refs, y0, jnp.asarray(traj)))
+
+
+class RowOutputs(NamedTuple):
+    """What the forward metrics program gives per row (:func:`row_outputs`): m and V.
+
+    Attributes:
+        rmse: The row's RMSE as the search sees it ``(B,)``: the plain run's, the risk over the
+            ensemble, or a front's RMSE-equivalent (:func:`constrained_rmse`).
+        du: Its Δu_RMS ``(B,)`` (the ensemble's mean).
+        plant_rmse: RMSE on each plant of the ensemble slot ``(B, E)`` (the one plant: ``E =
+            1``).
+        plant_du: Δu_RMS on each of those plants ``(B, E)``.
+        nominal_rmse: RMSE on a front's nominal plant ``(B,)`` (the one plant without an
+            ensemble; NaN for a plain risk problem).
+        nominal_du: Δu_RMS on it ``(B,)``.
+    """
+
+    rmse: object
+    du: object
+    plant_rmse: object
+    plant_du: object
+    nominal_rmse: object
+    nominal_du: object
 
 
 ROWS = 24
 """Rows (gain set, trajectory) per call of the forward metrics program (:func:`_rows_fn`): every
 exact evaluation (a CMA-ES population, the gradient's exact checks, the reseed's cross
-evaluation, the thesis' normalisers and the report) goes through it in chunks of this many
-rows, the last chunk padded, so that it is one compiled program per controller and substep
-count, whatever the batch."""
+evaluation, the thesis' normalisers and their nominal numbers, the report, the validation pick
+and the held-out report) goes through it in chunks of this many rows, the last chunk padded,
+so that it is one compiled program per controller and substep count, whatever the batch."""
 
 
 def core_spec(spec: Spec) -> Spec:
-    """``spec`` without what only the layout-bound programs need (layout sizes, chatter weight):
-    the key of the forward metrics program."""
-    return dataclasses.replace(spec, n_per=0, n_shared=0, chatter_weight=0.0)
+    """``spec`` without what only the layout-bound programs need (layout sizes, chatter weight,
+    the search's own substeps and gradient method): the key of the forward metrics program."""
+    return dataclasses.replace(
+        spec, n_per=0, n_shared=0, chatter_weight=0.0, substeps=0, grad_method="reverse"
+    )
 
 
 @lru_cache(maxsize=64)
 def _rows_fn(spec: Spec, substeps: int):
-    """Jitted ``(theta (B, P), traj (B,), thesis (B,) bool, data) -> (RMSE (B,) m, Δu_RMS (B,)
-    V)``: the exact run of each row's gains on its trajectory (``thesis``: the trajectory's base
-    gains themselves, ``theta`` ignored)."""
+    """Jitted ``(theta (B, P), traj (B,), thesis (B,) bool, given (B,) bool, gains (B,), data)
+    -> RowOutputs``: the exact run of each row's gains on its trajectory. A row's gains are
+    its trajectory's base gains with the tuned leaves set from ``theta``; ``thesis``: the base
+    gains themselves; ``given``: the row of ``gains`` (a gains pytree with leading axis ``B``),
+    as they are (``theta`` ignored in both)."""
 
-    def rows(theta, traj, thesis, data):
+    def rows(theta, traj, thesis, given, gains, data):
+        def where(mask, a, b):
+            return jax.tree_util.tree_map(
+                lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (y.ndim - 1)), x, y),
+                a, b,
+            )  # fmt: skip
+
         base = jax.tree_util.tree_map(lambda b: b[traj], data[3])
         tuned = _gains_at(spec, data[3], theta, traj)
-        gains = jax.tree_util.tree_map(
-            lambda b, g: jnp.where(thesis.reshape(thesis.shape + (1,) * (g.ndim - 1)), b, g),
-            base, tuned,
-        )  # fmt: skip
-        return _exact_batch(spec, data[2], gains, data[0][traj], data[1][traj], substeps, traj,
+        run = where(given, gains, where(thesis, base, tuned))
+        return _exact_batch(spec, data[2], run, data[0][traj], data[1][traj], substeps, traj,
                             _n_valid(data))  # fmt: skip
 
     return _jit(spec, rows, "metrics")
 
 
-def row_metrics(spec: Spec, data, theta, traj, substeps: int, thesis=None):
-    """``(RMSE (B,) m, Δu_RMS (B,) V)`` (numpy) of rows ``(theta[i], traj[i])`` through the
-    forward metrics program in chunks of :data:`ROWS` (all dispatched before the first is
-    read); ``thesis[i]`` True: the trajectory's base gains instead of ``theta[i]``."""
-    theta = np.asarray(theta, float)
+def _stack_gains(rows, like):
+    """Gains pytrees ``rows`` (a list) stacked leaf by leaf ``(B, ...)``, each leaf in the dtype
+    of ``like``'s (the base gains ``(T, ...)``), so that every call has the same key."""
+    return jax.tree_util.tree_map(
+        lambda b, *xs: np.asarray(xs, dtype=b.dtype).reshape((len(xs),) + tuple(b.shape[1:])),
+        like, *rows,
+    )  # fmt: skip
+
+
+def row_outputs(spec: Spec, data, theta, traj, substeps: int, thesis=None,
+                gains=None) -> RowOutputs:  # fmt: skip
+    """:class:`RowOutputs` (numpy) of rows ``(theta[i], traj[i])`` through the forward metrics
+    program in chunks of :data:`ROWS` (all dispatched before the first is read);
+    ``thesis[i]`` True: the trajectory's base gains instead of ``theta[i]``; ``gains``: a list
+    of gains pytrees, one per row, run as they are (``theta`` may then be None)."""
     traj = np.asarray(traj, dtype=np.int32)
     n = traj.shape[0]
+    base = data[3]
+    given = gains is not None
+    if theta is None:
+        theta = np.zeros((n, _n_theta(spec)))
+    theta = np.asarray(theta, float)
     if theta.shape[0] != n:
         raise ValueError(f"theta has {theta.shape[0]} rows for {n} trajectory indices")
+    if given and len(gains) != n:
+        raise ValueError(f"{len(gains)} gain sets for {n} trajectory indices")
     thesis = np.zeros(n, bool) if thesis is None else np.asarray(thesis, bool)
+    flag = np.full(n, given)
     fn = _rows_fn(core_spec(spec), int(substeps))
     pending = []
     for start in range(0, n, ROWS):
         idx = np.minimum(np.arange(start, start + ROWS), n - 1)
-        pending.append(fn(theta[idx], traj[idx], thesis[idx], data))
-    rmse, du = np.empty(n), np.empty(n)
-    for k, (r, d) in enumerate(pending):
-        stop = min((k + 1) * ROWS, n)
-        rmse[k * ROWS : stop] = np.asarray(r)[: stop - k * ROWS]
-        du[k * ROWS : stop] = np.asarray(d)[: stop - k * ROWS]
-    return rmse, du
+        if given:
+            rows = _stack_gains([gains[i] for i in idx], base)
+        else:  # unused: zeros of the rows' shapes
+            rows = jax.tree_util.tree_map(
+                lambda b: np.zeros((ROWS,) + tuple(b.shape[1:]), b.dtype), base
+            )
+        pending.append(fn(theta[idx], traj[idx], thesis[idx], flag[idx], rows, data))
+    parts = [[np.asarray(x) for x in out] for out in pending]
+    return RowOutputs(*(np.concatenate([p[k] for p in parts])[:n] for k in range(6)))
+
+
+def _n_theta(spec: Spec) -> int:
+    """``P``, the length of a θ row of ``spec``."""
+    if spec.shapes is None:
+        return len(spec.field_index)
+    return sum(math.prod(s) for s in spec.shapes)
+
+
+def row_metrics(spec: Spec, data, theta, traj, substeps: int, thesis=None):
+    """``(RMSE (B,) m, Δu_RMS (B,) V)`` (numpy) of rows ``(theta[i], traj[i])`` through the
+    forward metrics program (:func:`row_outputs`: the rows' :attr:`RowOutputs.rmse` and
+    :attr:`RowOutputs.du`); ``thesis[i]`` True: the trajectory's base gains instead of
+    ``theta[i]``."""
+    out = row_outputs(spec, data, theta, traj, substeps, thesis)
+    return out.rmse, out.du
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluator:
+    """Gain sets judged on a plant table (a nominal plant and an ensemble of any size) through a
+    search's forward metrics program: the validation pick (:mod:`tuning.front`) and the held-out
+    report (:func:`tuning.robust.heldout_table`) reuse the program that ran the search's exact
+    evaluations, with their plants as data in chunks of the search ensemble's size (the last
+    chunk padded by repeating a plant), instead of programs of their own.
+
+    Attributes:
+        spec: The search's :class:`Spec` (its :func:`core_spec` keys the program); its
+            ``uncertain`` fields are replaced by the evaluated ensemble's.
+        trajectories: The trajectory names rows index (the search's, in order: the
+            references' shape is part of the program's key).
+        n_plants: Plants per call (the search ensemble's size), or None: the evaluated
+            ensemble's own size.
+    """
+
+    spec: Spec
+    trajectories: tuple
+    n_plants: int | None = None
+
+    def plant_metrics(self, gains: list, traj, ensemble, nominal, substeps: int,
+                      duration: float | None = None):  # fmt: skip
+        """``(RMSE (B, 1 + n) m, Δu_RMS (B, 1 + n) V)`` (numpy) of gain sets ``gains[i]`` (full
+        gains pytrees) on trajectory index ``traj[i]``, over ``duration`` s (None: the
+        trajectories' own), at ``substeps``: column 0 on ``nominal``
+        (:class:`~pneujax.params.PlantParams`), column ``1 + e`` on plant ``e`` of ``ensemble``
+        (:class:`tuning.robust.Ensemble`; its plants must be readable on this host)."""
+        traj = np.asarray(traj, dtype=np.int32)
+        n_rows, n = traj.shape[0], ensemble.n
+        spec = dataclasses.replace(
+            self.spec, uncertain=tuple(sorted(ensemble.factors)), replicated=None, front=True
+        )
+        if spec.risk is None:  # any measure: the rows' risk values are not read
+            spec = dataclasses.replace(spec, risk=("mean", 0.0, 0.1))
+        per_call = self.n_plants or n
+        refs, y0 = stack_references(self.trajectories, spec.dt, duration)
+        n_t = len(self.trajectories)
+        base = jax.tree_util.tree_map(
+            lambda *xs: np.asarray(xs),
+            *(start_gains(spec.controller, t) for t in self.trajectories),
+        )
+        ones = np.ones(n_t)
+        free = np.tile(np.array([1.0, np.inf, np.inf]), (n_t, 1))
+        n_valid = np.asarray(refs.shape[1], np.int32)
+        rmse = np.empty((n_rows, 1 + n))
+        du = np.empty((n_rows, 1 + n))
+        for start in range(0, n, per_call):
+            idx = np.minimum(np.arange(start, start + per_call), n - 1)
+            chunk = jax.tree_util.tree_map(
+                lambda ax, leaf, idx=idx: leaf if ax is None else np.asarray(leaf)[idx],
+                ensemble.axes, ensemble.params, is_leaf=lambda x: x is None,
+            )  # fmt: skip
+            plants = FrontData(chunk, nominal, np.float64(1.0), np.float64(0.0), free)
+            data = (refs, y0, plants, base, ones, ones, n_valid)
+            out = row_outputs(spec, data, None, traj, substeps, gains=gains)
+            keep = min(per_call, n - start)
+            rmse[:, 1 + start : 1 + start + keep] = out.plant_rmse[:, :keep]
+            du[:, 1 + start : 1 + start + keep] = out.plant_du[:, :keep]
+            if start == 0:
+                rmse[:, 0], du[:, 0] = out.nominal_rmse, out.nominal_du
+        return rmse, du
+
+
+def search_evaluator(controller: str, trajectories, config, fields=None) -> Evaluator:
+    """The :class:`Evaluator` of a search of ``controller`` on ``trajectories`` under
+    :class:`tuning.autotune.TuneConfig` ``config`` tuning ``fields`` (None: the controller's
+    tunable ones): the key its forward metrics program was built with (a robust search's),
+    in chunks of its ensemble's size."""
+    from .space import make_space
+
+    trajectories = tuple(trajectories)
+    space = make_space(controller, trajectories, config.band, fields)
+    ctrl = get_controller(space.controller)
+    spec = Spec(
+        ctrl.name,
+        tuple(ctrl.gain_names.index(f) for f in space.fields),
+        len(trajectories),
+        0,
+        0,
+        0,
+        "reverse",
+        float(TS),
+        0.0,
+        (config.risk, float(config.cvar_alpha), float(config.risk_temperature)),
+        None,
+        None,
+        True,
+        None if space.plain else tuple(space.shapes),
+        None if space.plain else space.factors,
+    )
+    return Evaluator(core_spec(spec), trajectories, int(config.ensemble) or None)
 
 
 # -- the compiled functions, one per spec (and substep count) --------------------------------
@@ -502,25 +672,6 @@ def row_metrics(spec: Spec, data, theta, traj, substeps: int, thesis=None):
 def value_and_grad_fn(spec: Spec):
     """Jitted ``(theta, smoothing, data) -> (loss (M,), grad (M, P), rmse (S,))``."""
     return _jit(spec, partial(_loss_and_grad, spec), "value_and_grad")
-
-
-@lru_cache(maxsize=64)
-def _nominal_fn(spec: Spec, substeps: int):
-    """Jitted ``(data) -> (RMSE (T,) m, Δu_RMS (T,) V)`` of the base gains on a front's nominal
-    plant alone (:class:`FrontData`): the thesis' gains' numbers the caps are made of."""
-
-    def nominal(data):
-        refs, y0, plants, base = data[:4]
-
-        n_valid = _n_valid(data)
-
-        def one(g, ref, y):
-            return loss_terms(spec.controller, g, ref, y, plants.nominal, spec.dt, substeps,
-                              n_valid=n_valid)  # fmt: skip
-
-        return jax.vmap(one)(base, refs, y0)
-
-    return _jit(spec, nominal, "nominal")
 
 
 class Problem:
@@ -668,12 +819,13 @@ class Problem:
                 m_refs = r_refs
         n_whole = np.asarray(r_refs.shape[1], np.int32)
         ones = np.ones(n_t)
-        # The thesis' batch does not depend on the layout: one program for every layout.
-        no_layout = dataclasses.replace(self.spec, n_per=0, n_shared=0)
-        self.thesis_rmse, self.thesis_chatter = row_metrics(
+        # The thesis' rows do not depend on the layout (the metrics program's key does not):
+        # their normalisers, and on a front their nominal numbers (the caps' source), in one go.
+        thesis = row_outputs(
             self.spec, self._place((m_refs, y0, plants, base, ones, ones, n_valid)),
             np.zeros((n_t, space.size)), np.arange(n_t), int(substeps), np.ones(n_t, bool),
         )  # fmt: skip
+        self.thesis_rmse, self.thesis_chatter = thesis.rmse, thesis.du
         if not np.all(np.isfinite(self.thesis_rmse)):
             bad = [
                 t
@@ -685,11 +837,8 @@ class Problem:
         """Constrained problems: :func:`constraint_limits` ``(T, 3)`` (RMSE_ref m, RMSE cap m,
         Δu_RMS cap V per trajectory), else None."""
         if front and constraint_weight > 0:
-            nominal = _nominal_fn(no_layout, int(substeps))(
-                self._place((refs, y0, plants, base, ones, ones))
-            )
             self.limits = constraint_limits(
-                self.thesis_rmse, *(np.asarray(x) for x in nominal), constraint_margin
+                self.thesis_rmse, thesis.nominal_rmse, thesis.nominal_du, constraint_margin
             )
             plants = plants._replace(constraint_weight=np.float64(constraint_weight),
                                      limits=self.limits)  # fmt: skip

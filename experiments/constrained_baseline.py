@@ -34,9 +34,11 @@ import argparse
 import csv
 import io
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
@@ -47,11 +49,37 @@ pneujax.enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one
 
 from pneujax import reference_arrays  # noqa: E402
 from pneujax.controllers import reference_gains  # noqa: E402
-from tuning.front import CHATTER_FLOOR, _broadcast_plants, _metrics_grid, evaluate_candidates  # noqa: E402
+from tuning.front import CHATTER_FLOOR, evaluate_candidates  # noqa: E402
 from tuning.robust import HELDOUT_SEED_OFFSET, draw_ensemble, nominal_plant  # noqa: E402
 from tuning.space import make_space  # noqa: E402
 
 SINES = ("yd1", "yd2", "yd3", "yd4")
+
+
+def _broadcast_plants(ensemble, nominal):
+    """Nominal plant first, then the ensemble's, every leaf batched ``(1 + n,)`` (this script's
+    own grid, apart from the library's evaluator: the baseline shares none of its code)."""
+    n = ensemble.n
+
+    def join(nom, ens, ax):
+        ens = jnp.broadcast_to(jnp.asarray(ens), (n,)) if ax is None else jnp.asarray(ens)
+        return jnp.concatenate([jnp.asarray(nom)[None], ens])
+
+    return jax.tree_util.tree_map(join, nominal, ensemble.params, ensemble.axes,
+                                  is_leaf=lambda x: x is None)  # fmt: skip
+
+
+@partial(jax.jit, static_argnames=("controller", "substeps"))
+def _metrics_grid(controller, gains, ref, y0, plants, substeps):
+    """RMSE and Δu RMS of every candidate (leading axis of ``gains``) on every plant (leading
+    axis of every ``plants`` leaf): ``(C, E)`` each."""
+
+    def one(g, p):
+        m = pneujax.tracking_metrics(controller, g, ref, y0, p, substeps=substeps)
+        return m.rmse, m.du_rms
+
+    over_plants = jax.vmap(one, in_axes=(None, 0))
+    return jax.vmap(over_plants, in_axes=(0, None))(gains, plants)
 
 
 def cvar(r: np.ndarray, alpha: float = 0.75) -> np.ndarray:

@@ -169,3 +169,56 @@ def test_sharded_ensemble_gives_the_losses_of_an_unsharded_one():
     for a, b in zip(sharded, single, strict=True):
         np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-13, atol=0)
     assert np.all(np.isfinite(np.array(sharded[1]))) and np.any(np.array(sharded[1]) != 0)
+
+
+def test_heldout_table_is_separate_runs_through_the_search_program():
+    """The held-out report's rows equal one simulation at a time (nominal plant and each
+    held-out plant), its plants fed to the search's forward metrics program in chunks of the
+    tuning ensemble's size (2: the held-out 3 plants take two chunks, the last padded), and it
+    builds no program the search did not."""
+    import dataclasses
+
+    from pneujax import programs, tracking_rmse
+    from pneujax import reference_arrays as refs_of
+    from tuning.objective import search_evaluator
+    from tuning.presets import preset
+    from tuning.robust import heldout_table
+
+    trajs, nominal = ("yd3", "yd1"), nominal_plant()
+    cfg = dataclasses.replace(preset("pid"), ensemble=2, duration=0.3, tune_duration=None,
+                              substeps=1)  # fmt: skip
+    ens = draw_ensemble(2, cfg.ensemble_seed, cfg.uncertainty, nominal)
+    space = make_space("pid", trajs, cfg.band)
+    Problem.from_config(space, trajs, make_layout(2, 1, 0), cfg, nominal, ens)  # builds it
+    held = draw_ensemble(3, seed=11, ranges=cfg.uncertainty, nominal=nominal)
+    g = thesis_gains("pid", "yd1")
+    sets = {
+        "thesis": {t: thesis_gains("pid", t) for t in trajs},
+        "x": {"yd1": g._replace(kp=g.kp * 1.5)},
+    }
+    with programs.recording() as rec:
+        rows = heldout_table("pid", sets, trajs, held, nominal, substeps=1, duration=0.3,
+                             evaluator=search_evaluator("pid", trajs, cfg))  # fmt: skip
+    assert rec.records == []
+    assert [(r["trajectory"], r["gains"]) for r in rows] == [
+        ("yd3", "thesis"), ("yd1", "thesis"), ("yd1", "x")
+    ]  # fmt: skip
+    for row in rows:
+        gains = sets[row["gains"]][row["trajectory"]]
+        ref, y0 = refs_of(row["trajectory"], duration=0.3)
+
+        def one(prm, gains=gains, ref=ref, y0=y0):
+            return float(tracking_rmse("pid", gains, ref, y0, prm, substeps=1))
+
+        r = [
+            one(
+                nominal.replace(
+                    **{f: float(np.asarray(getattr(held.params, f))[e]) for f in held.factors}
+                )
+            )  # fmt: skip
+            for e in range(held.n)
+        ]
+        np.testing.assert_allclose(row["nominal"], one(nominal), rtol=1e-12)
+        np.testing.assert_allclose(row["mean"], np.mean(r), rtol=1e-12)
+        np.testing.assert_allclose(row["p90"], np.percentile(r, 90), rtol=1e-12)
+        np.testing.assert_allclose(row["worst"], max(r), rtol=1e-12)

@@ -61,15 +61,17 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
     gains}}``. ``constrained``: ``{controller: TuneResult}`` of the constrained searches that
     ran."""
     constrained = constrained or {}
-    from .front import VALIDATION_SEED_OFFSET, evaluate_candidates, pick
+    from .front import VALIDATION_SEED_OFFSET, evaluate_all, pick
+    from .objective import search_evaluator
     from .robust import draw_ensemble
     from .space import make_space
 
+    trajectories = tuple(trajectories)
     rows, picks = [], {}
     for c, res in results.items():
         cfg = configs[c]
-        # Unsharded (every process evaluates all of it, and picks alike): the nominal plant is
-        # joined to it, which global arrays split over processes would not allow.
+        # Unsharded (every process evaluates all of it, and picks alike): its plants are data
+        # of the search's forward metrics program, in chunks of the tuning ensemble's size.
         val = draw_ensemble(
             n_validation,
             cfg.ensemble_seed + VALIDATION_SEED_OFFSET,
@@ -79,11 +81,15 @@ def pick_all(results: dict, extra: dict, trajectories, configs, nominal, n_valid
         )
         picks[c] = {}
         space = make_space(c, trajectories, cfg.band, res.fields)
+        labelled = {
+            t: candidates(c, t, res, extra.get(c, {}), space, constrained.get(c))
+            for t in trajectories
+        }
+        evaluator = search_evaluator(c, trajectories, cfg, res.fields)
+        judged = evaluate_all(c, labelled, val, nominal, substeps, cfg.duration,
+                              evaluator=evaluator)  # fmt: skip
         for t in trajectories:
-            cands = evaluate_candidates(
-                c, candidates(c, t, res, extra.get(c, {}), space, constrained.get(c)), t, val,
-                nominal, substeps, cfg.duration,
-            )  # fmt: skip
+            cands = judged[t]
             p = pick(cands)
             rows.append({"controller": c, "trajectory": t, "candidates": cands, "pick": p})
             picks[c][t] = cands[p.index].gains

@@ -34,13 +34,10 @@ from __future__ import annotations
 
 import dataclasses
 import io
-from functools import partial
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from pneujax import TS, programs, reference_arrays, tracking_metrics
+from pneujax import TS
 
 DEFAULT_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
 """Weights ``w`` of the front (0: nominal only, 1: risk only)."""
@@ -159,32 +156,6 @@ def _percentile90(r: np.ndarray) -> float:
     return float(np.percentile(r, 90, method="linear")) if np.all(np.isfinite(r)) else np.inf
 
 
-def _broadcast_plants(ensemble, nominal):
-    """Nominal plant first, then the ensemble's, every leaf batched ``(1 + n,)``."""
-    n = ensemble.n
-
-    def join(nom, ens, ax):
-        ens = jnp.broadcast_to(jnp.asarray(ens), (n,)) if ax is None else jnp.asarray(ens)
-        return jnp.concatenate([jnp.asarray(nom)[None], ens])
-
-    return jax.tree_util.tree_map(join, nominal, ensemble.params, ensemble.axes,
-                                  is_leaf=lambda x: x is None)  # fmt: skip
-
-
-@partial(programs.jit, name="front.metrics_grid", static_argnames=("controller", "substeps"))
-def _metrics_grid(controller, gains, ref, y0, plants, substeps):
-    """RMSE and Δu RMS of every candidate (leading axis of ``gains``) on every plant (leading
-    axis of every ``plants`` leaf): ``(C, E)`` each. Module-level and keyed on static
-    ``(controller, substeps)``, so it compiles once per shape and process."""
-
-    def one(g, p):
-        m = tracking_metrics(controller, g, ref, y0, p, substeps=substeps)
-        return m.rmse, m.du_rms
-
-    over_plants = jax.vmap(one, in_axes=(None, 0))
-    return jax.vmap(over_plants, in_axes=(0, None))(gains, plants)
-
-
 def evaluate_candidates(
     controller: str,
     labelled_gains: list[tuple[str, float | None, object]],
@@ -194,6 +165,8 @@ def evaluate_candidates(
     substeps: int = 2,
     duration: float | None = None,
     dt: float = TS,
+    *,
+    evaluator=None,
 ) -> list[Candidate]:
     """Judge gain sets on the nominal plant and on ``ensemble`` (validation plants), exactly.
 
@@ -205,33 +178,63 @@ def evaluate_candidates(
         nominal: Nominal :class:`~pneujax.params.PlantParams`.
         substeps: Integrator substeps (the report's accuracy).
         duration: Run length, s (None: the trajectory's own).
+        evaluator: The search's :class:`tuning.objective.Evaluator` (whose forward metrics
+            program to run the rows through; its trajectories must include ``trajectory``), or
+            None: one over this trajectory alone.
 
     Returns:
         One :class:`Candidate` per entry, in order.
     """
-    ref, y0 = reference_arrays(trajectory, dt, duration)
-    stacked = jax.tree_util.tree_map(
-        lambda *xs: jnp.asarray(xs), *[g for _, _, g in labelled_gains]
-    )
-    plants = _broadcast_plants(ensemble, nominal)
-    rmse, du = (np.asarray(x) for x in _metrics_grid(controller, stacked, ref, y0, plants,
-                                                      substeps))  # fmt: skip
-    out = []
-    for i, (label, w, g) in enumerate(labelled_gains):
-        r_val = rmse[i, 1:]
-        finite = np.isfinite(r_val)
-        out.append(
-            Candidate(
-                label=label,
-                weight=w,
-                gains=g,
-                nominal=float(rmse[i, 0]) if np.isfinite(rmse[i, 0]) else np.inf,
-                chatter=float(du[i, 0]) if np.isfinite(du[i, 0]) else np.inf,
-                val_mean=float(np.mean(r_val)) if finite.all() else np.inf,
-                val_p90=_percentile90(r_val),
-                val_worst=float(np.max(r_val)) if finite.all() else np.inf,
-            )
+    return evaluate_all(controller, {trajectory: labelled_gains}, ensemble, nominal, substeps,
+                        duration, dt, evaluator=evaluator)[trajectory]  # fmt: skip
+
+
+def evaluate_all(controller: str, labelled: dict, ensemble, nominal, substeps: int = 2,
+                 duration: float | None = None, dt: float = TS, *,
+                 evaluator=None) -> dict:  # fmt: skip
+    """:func:`evaluate_candidates` of every trajectory at once: ``labelled`` is
+    ``{trajectory: [(label, weight or None, gains)]}``, the result ``{trajectory:
+    [Candidate]}``. All rows (candidate × trajectory) go through the forward metrics program
+    together (:meth:`tuning.objective.Evaluator.plant_metrics`), so that its fixed row chunks
+    are filled across trajectories."""
+    from .objective import search_evaluator
+
+    if evaluator is None:
+        from .presets import preset
+
+        evaluator = dataclasses.replace(
+            search_evaluator(controller, tuple(labelled), preset(controller)), n_plants=None
         )
+    if dt != evaluator.spec.dt:
+        evaluator = dataclasses.replace(
+            evaluator, spec=dataclasses.replace(evaluator.spec, dt=float(dt))
+        )
+    index = {t: j for j, t in enumerate(evaluator.trajectories)}
+    missing = [t for t in labelled if t not in index]
+    if missing:
+        raise ValueError(f"trajectories {missing} are not among {list(index)}")
+    gains = [g for t, rows in labelled.items() for _, _, g in rows]
+    traj = [index[t] for t, rows in labelled.items() for _ in rows]
+    rmse, du = evaluator.plant_metrics(gains, traj, ensemble, nominal, substeps, duration)
+    out, i = {}, 0
+    for t, rows in labelled.items():
+        out[t] = []
+        for label, w, g in rows:
+            r_val = rmse[i, 1:]
+            finite = np.isfinite(r_val)
+            out[t].append(
+                Candidate(
+                    label=label,
+                    weight=w,
+                    gains=g,
+                    nominal=float(rmse[i, 0]) if np.isfinite(rmse[i, 0]) else np.inf,
+                    chatter=float(du[i, 0]) if np.isfinite(du[i, 0]) else np.inf,
+                    val_mean=float(np.mean(r_val)) if finite.all() else np.inf,
+                    val_p90=_percentile90(r_val),
+                    val_worst=float(np.max(r_val)) if finite.all() else np.inf,
+                )
+            )
+            i += 1
     return out
 
 

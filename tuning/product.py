@@ -471,14 +471,16 @@ def heldout_rows(plan: RobustPlan, results: dict, picks: dict | None = None) -> 
     pick)."""
     from pneujax.controllers import reference_gains
 
+    from .objective import search_evaluator
     from .robust import HELDOUT_SEED_OFFSET, draw_ensemble, heldout_table
 
     rows = []
     for c, r in results.items():
         cfg = plan.configs[c]
-        heldout = draw_ensemble(
-            plan.n_heldout, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, cfg.uncertainty, plan.params
-        )
+        heldout = draw_ensemble(  # unsharded: data of the search's metrics program (chunks)
+            plan.n_heldout, cfg.ensemble_seed + HELDOUT_SEED_OFFSET, cfg.uncertainty, plan.params,
+            shard=False,
+        )  # fmt: skip
         sets = {"thesis": {t: reference_gains(c, t) for t in plan.trajectories}}
         if plan.nominal_gains is not None:
             sets["tuned nominal"] = plan.nominal_gains[c]
@@ -487,8 +489,9 @@ def heldout_rows(plan: RobustPlan, results: dict, picks: dict | None = None) -> 
             sets["pick (gains.json)"] = picks[c]
         if r.shared is not None:
             sets["tuned robust shared"] = {t: r.shared for t in plan.trajectories}
+        evaluator = search_evaluator(c, plan.trajectories, cfg, r.fields)
         rows += heldout_table(c, sets, plan.trajectories, heldout, plan.params,
-                              duration=cfg.duration)  # fmt: skip
+                              duration=cfg.duration, evaluator=evaluator)  # fmt: skip
     return rows
 
 

@@ -39,7 +39,6 @@ naming both numbers) and, with one process, leaves the plants unsharded on the d
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -49,7 +48,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pneujax import programs
 from pneujax.params import PlantParams
 
 DEFAULT_RANGES = {
@@ -288,6 +286,8 @@ def heldout_table(
     nominal: PlantParams | None = None,
     substeps: int = 2,
     duration=None,
+    *,
+    evaluator=None,
 ):
     """Per trajectory and gain set: RMSE (m) on the nominal plant and mean, p90 and worst over
     ``ensemble`` (held-out draws).
@@ -296,53 +296,47 @@ def heldout_table(
         controller: Controller name.
         gain_sets: ``{label: {trajectory: gains}}``, e.g. thesis, nominally and robustly tuned.
         trajectories: Trajectory names.
-        ensemble: Held-out plants (:func:`draw_ensemble` with a fresh seed).
+        ensemble: Held-out plants (:func:`draw_ensemble` with a fresh seed; readable on this
+            host: unsharded, or sharded over this process's devices only).
         nominal: Nominal plant (default :func:`nominal_plant`).
+        substeps: Integrator substeps.
+        duration: Run length, s (None: each trajectory's own).
+        evaluator: The search's :class:`tuning.objective.Evaluator`, whose forward metrics
+            program runs every (gain set, trajectory) row on the plants, in chunks; None: one
+            of the controller's preset over ``trajectories``, the ensemble in one chunk.
 
     Returns:
         ``[{"controller", "trajectory", "gains", "nominal", "mean", "p90", "worst"}]`` (m).
     """
-    from pneujax import reference_arrays
+    from .objective import search_evaluator
 
     nominal = nominal_plant() if nominal is None else nominal
-    run, nom = _heldout_fns(controller, substeps, tuple(sorted(ensemble.factors)),
-                            ensemble.replicated)  # fmt: skip
-    rows = []
-    for t in trajectories:
-        ref, y0 = reference_arrays(t, duration=duration)
-        for label, sets in gain_sets.items():
-            if t not in sets:
-                continue
-            r = np.asarray(run(sets[t], ref, y0, ensemble.params))
-            r_nom = float(nom(sets[t], ref, y0, nominal))
-            rows.append(
-                {
-                    "controller": controller,
-                    "trajectory": t,
-                    "gains": label,
-                    "nominal": r_nom,
-                    "mean": float(np.mean(r)),
-                    "p90": float(np.percentile(r, 90)),
-                    "worst": float(np.max(r)),
-                }
-            )
-    return rows
+    trajectories = tuple(trajectories)
+    if evaluator is None:
+        from .presets import preset
 
-
-@functools.lru_cache(maxsize=32)
-def _heldout_fns(controller: str, substeps: int, uncertain: tuple, replicated):
-    """Jitted ``(gains, ref, y0, plants) -> RMSE (n,)`` over an ensemble and ``(gains, ref, y0,
-    plant) -> RMSE`` on one plant, cached on their static structure: one compilation per
-    controller and process, not one per call (every array is an argument)."""
-    from pneujax import tracking_rmse
-
-    def one(g, ref, y0, prm):
-        return tracking_rmse(controller, g, ref, y0, prm, substeps=substeps)
-
-    each = jax.vmap(one, (None, None, None, PlantParams.axes(None, **{f: 0 for f in uncertain})))
-    name = f"robust.heldout[{controller}]"
-    if replicated is None:
-        run = programs.jit(each, name=name)
-    else:
-        run = programs.jit(each, name=name, out_shardings=replicated)
-    return run, programs.jit(one, name=f"robust.heldout_one[{controller}]")
+        evaluator = dataclasses.replace(
+            search_evaluator(controller, trajectories, preset(controller)), n_plants=None
+        )
+    index = {t: j for j, t in enumerate(evaluator.trajectories)}
+    missing = [t for t in trajectories if t not in index]
+    if missing:
+        raise ValueError(f"trajectories {missing} are not among {list(index)}")
+    cells = [(t, label, sets[t]) for t in trajectories for label, sets in gain_sets.items()
+             if t in sets]  # fmt: skip
+    if not cells:
+        return []
+    rmse, _ = evaluator.plant_metrics([g for _, _, g in cells], [index[t] for t, _, _ in cells],
+                                      ensemble, nominal, substeps, duration)  # fmt: skip
+    return [
+        {
+            "controller": controller,
+            "trajectory": t,
+            "gains": label,
+            "nominal": float(rmse[i, 0]),
+            "mean": float(np.mean(rmse[i, 1:])),
+            "p90": float(np.percentile(rmse[i, 1:], 90)),
+            "worst": float(np.max(rmse[i, 1:])),
+        }
+        for i, (t, label, _) in enumerate(cells)
+    ]

@@ -45,12 +45,14 @@ DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
 DEFAULT_HELDOUT = 32
 """Plants of the held-out report (fresh draws, ``--heldout``)."""
 
-PROGRAM_BUDGET = 11
+PROGRAM_BUDGET = 7
 """Most programs a robust run may use per controller (:class:`pneujax.programs.Recorder`
-``used``): the forward metrics program at the search's and the report's substeps, the two
-jobs' gradient ``update`` and ``restart`` programs, the nominal run, the pick's grid, the
-held-out report's two and the figures' rollout. Measured: 33 for the default three-controller
-run (its ``programs.json``). A ceiling, checked by the suite, so that a new shape cannot creep
+``used``): the forward metrics program at the search's and the report's substeps (every
+forward run: the searches' exact evaluations, the nominal caps, the report, the validation pick
+and the held-out report), the two jobs' gradient ``update`` and ``restart`` programs and the
+figures' rollout. Measured: 21 for the default three-controller run (its ``programs.json``;
+33 before the pick, the held-out report and the nominal caps went through the metrics program).
+A ceiling, checked by the suite, so that a new shape cannot creep
 in unseen; it is not the target of 3 per controller plus 3 shared (not reached yet)."""
 
 

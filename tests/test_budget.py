@@ -56,13 +56,31 @@ class FakePhase:
         return np.zeros((1, 1)), np.zeros(1)
 
 
-def _run(count, deadline, open_ended, seconds=1.0):
+class FakeDispatches(FakePhase):
+    """A phase that takes several steps per dispatch (as the gradient phase does): up to
+    ``per`` and the driver's ``limit``."""
+
+    def __init__(self, count, clock, per, seconds=1.0):
+        super().__init__(count, clock, seconds)
+        self.per, self.limits = per, []
+
+    def advance(self, s, limit=None):
+        self.limits.append(limit)
+        recs = []
+        for _ in range(self.per if limit is None else min(self.per, limit)):
+            s, rec = self.step(s)
+            recs.append(rec)
+        return s, recs
+
+
+def _run(count, deadline, open_ended, seconds=1.0, phase=None, on_state=None):
     clock = FakeClock()
-    ph = FakePhase(count, clock, seconds)
+    ph = phase(clock) if phase else FakePhase(count, clock, seconds)
     state = TuneState(0, (0,), [])
     out, status = run_phases(
-        [ph], state, deadlines=[deadline], open_ended=[open_ended], clock=clock, t_call=0.0
-    )
+        [ph], state, deadlines=[deadline], open_ended=[open_ended], clock=clock, t_call=0.0,
+        on_state=on_state,
+    )  # fmt: skip
     return out, status, clock.now
 
 
@@ -87,6 +105,40 @@ def test_bounded_phase_stops_at_its_count_and_no_step_ends_past_the_deadline():
 def test_open_ended_without_a_deadline_keeps_the_count():
     out, status, _ = _run(count=3, deadline=None, open_ended=True)
     assert len(out.history) == 3 and status == RESULTS.successful
+
+
+def test_dispatches_of_several_steps_fit_the_deadline_at_the_last_pace():
+    made, saved = [], []
+
+    def phase(count):
+        def make(clock):
+            made.append(FakeDispatches(count, clock, per=4))
+            return made[-1]
+
+        return make
+
+    out, status, now = _run(2, 10.0, True, phase=phase(2), on_state=saved.append)
+    # Pace unknown: one step (to t = 1); then 1 s a step: 4 (its own most), to t = 5; then the
+    # 4 that end before 10 (to t = 9); a 10th would end at the deadline.
+    assert made[-1].limits == [1, 8, 4]
+    assert now == 9.0 and status == RESULTS.time_budget
+    assert [r["phase_step"] for r in out.history] == list(range(1, 10))
+    assert [r["seconds"] for r in out.history] == [1.0] + [5.0] * 4 + [9.0] * 4
+    assert [len(s.history) for s in saved] == [1, 5, 9, 9]  # per dispatch, and at the end
+    # Bounded by its count and no deadline: the phase's own dispatches, cut at the count.
+    out, status, _ = _run(6, None, False, phase=phase(6))
+    assert made[-1].limits == [6, 2] and len(out.history) == 6 and status == RESULTS.successful
+
+
+def test_open_ended_phase_stops_at_its_capacity():
+    def phase(clock):
+        ph = FakePhase(2, clock)
+        ph.capacity = 5
+        return ph
+
+    out, status, _ = _run(2, 100.0, True, phase=phase)
+    assert len(out.history) == 5 and status == RESULTS.successful
+    assert {r["phase_steps"] for r in out.history} == {None}
 
 
 def test_budgeted_call_returns_in_time_and_uses_its_budget():
@@ -136,3 +188,21 @@ def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():
     assert res.status == RESULTS.time_budget and res.heldout and res.front
     assert list(res.jobs) == list(plain.jobs)
     assert all(r.steps_done > 1 for r in res.jobs.values())
+
+
+def test_budgeted_cmaes_runs_past_its_generation_count():
+    """``method="cmaes"`` under a budget: CMA-ES is the last phase, so its generations are
+    open-ended too (up to CMA_BUDGET_CAPACITY times the count); the first generations are
+    those of a run without a budget."""
+    from tuning.autotune import CMA_BUDGET_CAPACITY
+
+    kw = dict(method="cmaes", cma_generations=2, n_starts=2, duration=0.3, seed=3)
+    cfg = TuneConfig(**kw)
+    plain = autotune("pid", TRAJS, mode="both", config=cfg)
+    budget = 6.0
+    t0 = time.perf_counter()
+    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
+    wall = time.perf_counter() - t0
+    assert wall <= budget + 1.0, wall
+    assert cfg.cma_generations < res.steps_done <= CMA_BUDGET_CAPACITY * cfg.cma_generations
+    assert [r["best"] for r in res.history[:2]] == [r["best"] for r in plain.history]

@@ -25,8 +25,12 @@ def _state(method="gradient"):
     rng = np.random.default_rng(0)
     grad = s.states[-1]
     shape = grad.carry.theta.shape
-    adam = grad.carry.opt_state.inner[0]
-    inner = (adam._replace(mu=rng.normal(size=shape)), *grad.carry.opt_state.inner[1:])
+    injected = grad.carry.opt_state.inner  # optax.inject_hyperparams(adam): the rate is state
+    adam = injected.inner_state[0]
+    inner = injected._replace(
+        inner_state=(adam._replace(mu=rng.normal(size=shape)), *injected.inner_state[1:]),
+        hyperparams={**injected.hyperparams, "learning_rate": np.asarray(0.125)},
+    )
     carry = grad.carry._replace(
         theta=rng.normal(size=shape),
         opt_state=grad.carry.opt_state._replace(inner=inner),

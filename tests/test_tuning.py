@@ -17,8 +17,18 @@ from pneujax.status import RESULTS
 from tuning import TuneConfig, autotune, make_space
 from tuning.autotune import best_summary, state_template
 from tuning.checkpoint import load_state, save_state
+from tuning.driver import TuneState
 from tuning.objective import Problem, make_layout
-from tuning.phases import Explore, init_carry, make_optimizer, update_fn
+from tuning.phases import (
+    MAX_STEPS,
+    Explore,
+    Gradient,
+    init_carry,
+    initial_theta,
+    make_optimizer,
+    steps_fn,
+    update_fn,
+)
 from tuning.rollback import rollback_nonfinite
 
 TRAJS = ("yd1", "yd3")
@@ -204,8 +214,9 @@ def test_same_seed_same_result_and_resume_equals_uninterrupted(tmp_path):
     key = {"test": "resume"}
     path = tmp_path / "pid.npz"
 
-    def keep(s):  # the state after 4 of 6 steps, through the data-only checkpoint file
-        if len(s.history) == 4:
+    def keep(s):  # the state after the first dispatch (steps 1-2 of 6: the reseed is before
+        # step 3), through the data-only checkpoint file
+        if len(s.history) == 2:
             save_state(path, s, key)
 
     b = autotune("pid", TRAJS, config=cfg, on_state=keep)
@@ -214,6 +225,79 @@ def test_same_seed_same_result_and_resume_equals_uninterrupted(tmp_path):
     resumed = autotune("pid", TRAJS, config=cfg, resume=load_state(path, key, template))
     assert resumed.steps_done == 6 and resumed.status == RESULTS.successful
     assert resumed.per_trajectory == a.per_trajectory and resumed.shared == a.shared
+
+
+def _grad_phase(**kw):
+    """The gradient phase of an autotune call of this file's shapes (TRAJS, 0.3 s, 2 starts,
+    both modes: their programs are shared)."""
+    cfg = TuneConfig(n_starts=2, duration=0.3, **kw)
+    space = make_space("pid", TRAJS, cfg.band)
+    return Gradient(Problem.from_config(space, TRAJS, make_layout(2, 2, 2), cfg), cfg)
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+def test_a_run_gives_the_same_bits_whatever_its_dispatch_split(tmp_path):
+    # 8 steps, 5 smoothed: exact evaluations (inside the program) before steps 0, 1 and 3, the
+    # reseed (on the host) before step 3, so the phase's own dispatches (limited to the count,
+    # as the driver does) are steps 0-2 | 3-7.
+    ph = _grad_phase(steps=8, eval_every=2, seed=7)
+
+    def run(s, limit):
+        recs, spans = [], []
+        while ph.done(s) < ph.count:
+            s, r = ph.advance(s, min(limit or ph.count, ph.count - ph.done(s)))
+            recs, spans = recs + r, spans + [len(r)]
+        return s, recs, spans
+
+    whole, recs, spans = run(ph.init(None), None)
+    assert spans == [3, 5]
+    single, recs_1, spans_1 = run(ph.init(None), 1)
+    assert spans_1 == [1] * 8
+    assert _leaves_equal(whole, single) and recs == recs_1
+    # Stopped inside the last dispatch (after step 5 of 8), through a checkpoint file, resumed.
+    s, head = ph.init(None), []
+    while ph.done(s) < 6:
+        s, r = ph.advance(s, 1)
+        head += r
+    key = {"test": "split"}
+    save_state(tmp_path / "g.npz", TuneState(0, (s,), head), key)
+    back = load_state(tmp_path / "g.npz", key, TuneState(0, (ph.template(),), []))
+    rest, tail, spans_r = run(back.states[0], None)
+    assert spans_r == [2]
+    assert _leaves_equal(ph.finish(rest), ph.finish(whole)) and back.history + tail == recs
+    assert any(r["restarts"] for r in recs)  # the reseed is part of what was compared
+
+
+def test_one_steps_program_serves_every_learning_rate_and_step_count():
+    ph = _grad_phase(steps=2)
+    p, fn = ph.problem, steps_fn(ph.problem.spec)
+    theta = initial_theta(p, seed=0)
+    n_m = theta.shape[0]
+    none = (np.arange(n_m), np.zeros(n_m, bool), np.zeros(n_m))
+    sizes = set()
+    for lr, n, eps0 in ((0.05, 1, 0.2), (0.2, 1, 0.0), (0.2, 3, 0.0)):
+        eps = np.zeros(MAX_STEPS)
+        eps[0] = eps0  # smoothed: the step's loss is not exact; an exact evaluation before it
+        carry = jax.device_get(init_carry(make_optimizer(lr), theta))
+        new, info = fn(carry, np.asarray(n, np.int64), eps, eps > 0, none, p.data, ph.box)
+        sizes.add(fn._cache_size())
+        if eps0 > 0:  # a smoothed step leaves the best (inf) alone; the exact evaluation
+            # before it sets it, to what the forward metrics program gives
+            np.testing.assert_allclose(np.asarray(info["best"])[0], p.exact_loss(theta), rtol=1e-10)
+        assert np.isfinite(np.asarray(info["loss"])[:n]).all()
+        assert np.isnan(np.asarray(info["loss"])[n:]).all()  # the steps past n are skipped
+        assert int(new.opt_state.inner.inner_state[0].count) == n
+        if n == 1:  # Adam's first step is lr·g/(|g| + 1e-8): lr per gain, off the box
+            d = np.abs(np.asarray(new.theta) - theta)
+            free = (np.asarray(new.theta) > p.space.log_lo) & (
+                np.asarray(new.theta) < p.space.log_hi
+            )
+            np.testing.assert_allclose(d[free], lr, rtol=1e-4)
+    assert sizes == {1}
 
 
 def test_bad_configuration_names_the_value():
@@ -333,7 +417,8 @@ def test_random_starts_keep_the_best_point_of_each_member_and_its_true_loss():
 
 
 # The resume tests: one short hybrid run with every phase (2 explore batches, 3 CMA-ES
-# generations, 3 gradient steps: records 1-2, 3-5, 6-8).
+# generations, 3 gradient steps: records 1-2, 3-5, 6-8; the gradient's dispatches are steps 1
+# and 2-3, since the reseed falls before step 2).
 HYBRID = TuneConfig(
     method="hybrid", n_starts=2, steps=3, cma_generations=3, explore_samples=14, duration=0.3,
     eval_every=2, seed=5,
@@ -376,7 +461,7 @@ def test_a_second_identical_call_compiles_nothing(hybrid_run):
     assert 0 < again.wall_s and again.status == RESULTS.successful
 
 
-@pytest.mark.parametrize("stop_at", [1, 4, 7])  # in the explore, CMA-ES and gradient phases
+@pytest.mark.parametrize("stop_at", [1, 4, 6])  # in the explore, CMA-ES and gradient phases
 def test_interrupt_in_any_phase_then_resume_gives_the_uninterrupted_gains(
     tmp_path, hybrid_run, stop_at
 ):

@@ -32,6 +32,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 import numpy as np
 
+from pneujax import programs
 from pneujax.controllers import get_controller
 from pneujax.params import PlantParams
 from pneujax.references import THESIS_TRAJECTORIES, get_reference
@@ -90,16 +91,19 @@ class TuneConfig:
         time_budget: Optional wall-clock cap, s, from the call of :func:`autotune` to its
             return (None, the default: no clock; the run stops by its counts and gives the same
             gains on every machine). With a cap the result depends on the machine's speed and
-            load: no step starts that would end after the cap at the last step's pace, less
-            the time the final exact evaluation is estimated to need, and the best so far is
-            returned (``status`` ``time_budget``). Under a cap the gradient phase has no step
-            count: it steps until the clock stops it, so the run uses its budget (``steps``
-            is then the length of the smoothing schedule, exact steps after it);
-            ``cma_generations`` and ``explore_samples`` stay maximums. Compilation counts in
+            load: no step starts that would end after the cap at the pace of the last
+            dispatch (the gradient phase takes several steps per dispatch, as many as fit),
+            less the time the final exact evaluation is estimated to need, and the best so
+            far is returned (``status`` ``time_budget``). Under a cap the gradient phase has
+            no step count: it steps until the clock stops it, so the run uses its budget (``steps``
+            is then the length of the smoothing schedule, exact steps after it), and so has
+            the CMA-ES of ``method="cmaes"`` (up to ``CMA_BUDGET_CAPACITY`` = 20 times
+            ``cma_generations``); ``explore_samples`` and a hybrid's ``cma_generations`` stay
+            maximums (the time they leave goes to the next phase). Compilation counts in
             the budget: every program the run may call is compiled (and run once) before
             the clock-bound loop starts, so what is compiled does not depend on where the
             clock stops. In a ``jax.distributed`` run process 0's clock decides for all
-            processes (:func:`tuning.collective.stop_together`).
+            processes (:func:`tuning.collective.agree`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :class:`tuning.phases.Explore`), in batches of the
@@ -290,6 +294,11 @@ class TuneResult:
         chatter_thesis: ``{trajectory: Δu_RMS V}`` of the thesis' gains (:mod:`tuning.metrics`).
         chatter_per_trajectory: ``{trajectory: Δu_RMS V}`` of the tuned per-trajectory gains.
         chatter_shared: ``{trajectory: Δu_RMS V}`` of the tuned shared gains.
+        build_s: Seconds of the call spent building programs (tracing, lowering and XLA
+            compilation, :func:`pneujax.programs.recording`; 0 on a warm process). Under a
+            ``time_budget`` they are part of the budget: a cold call whose programs take
+            longer than its budget returns the start's gains (``status`` ``time_budget``, no
+            step taken) once they are built.
     """
 
     controller: str
@@ -311,6 +320,7 @@ class TuneResult:
     chatter_thesis: dict = dataclasses.field(default_factory=dict)
     chatter_per_trajectory: dict = dataclasses.field(default_factory=dict)
     chatter_shared: dict = dataclasses.field(default_factory=dict)
+    build_s: float = 0.0
 
 
 def best_summary(best, n_traj: int, n_per: int, n_shared: int) -> tuple[float, float]:
@@ -381,9 +391,9 @@ def build_phases(space, trajectories, mode: str, config: TuneConfig, params=None
         if config.explore_samples:
             phases.append(Explore(pop, config.explore_samples, config.seed + 7919, n_one))
         diagonal = plan["cma"] == "separable"
-        phases.append(
-            CMAES(pop, config.cma_generations, config.cma_sigma, config.seed, n_one, diagonal)
-        )
+        cap = config.cma_generations * CMA_BUDGET_CAPACITY if _cma_open(config, plan) else None
+        phases.append(CMAES(pop, config.cma_generations, config.cma_sigma, config.seed, n_one,
+                            diagonal, capacity=cap))  # fmt: skip
         if plan["method"] == "cmaes":
             final = None if shapes_only else problem(*one)
     if plan["method"] in ("gradient", "hybrid"):
@@ -459,20 +469,23 @@ def autotune(
     if config.ensemble:
         params = nominal_plant() if params is None else params
         ensemble = draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
-    phases, final = build_phases(space, trajectories, mode, config, params, ensemble)
-    state = initial_state(phases) if resume is None else _checked(resume, phases)
-    deadlines = _deadlines(config, phases, final, t_call)
-    if config.time_budget is not None:
-        _warm_up(phases, deadlines)
-    state, status = run_phases(
-        phases, state, deadlines=deadlines, callback=callback, on_state=on_state, t_call=t_call,
-        open_ended=_open_ended(config, phases),
-    )  # fmt: skip
-    last = min(state.phase, len(phases) - 1)
-    best = phases[last].best(state.states[last])
-    if last < len(phases) - 1:  # stopped before the last phase: into its layout
-        best = phases[-1].best(phases[-1].init(best))
-    return _result(final, np.asarray(best[0]), state, status, t_call, config.report_substeps)
+    with programs.recording() as built:
+        phases, final = build_phases(space, trajectories, mode, config, params, ensemble)
+        state = initial_state(phases) if resume is None else _checked(resume, phases)
+        deadlines = _deadlines(config, phases, final, t_call)
+        if config.time_budget is not None:
+            _warm_up(phases, deadlines)
+        state, status = run_phases(
+            phases, state, deadlines=deadlines, callback=callback, on_state=on_state,
+            t_call=t_call, open_ended=_open_ended(config, phases),
+        )  # fmt: skip
+        last = min(state.phase, len(phases) - 1)
+        best = phases[last].best(state.states[last])
+        if last < len(phases) - 1:  # stopped before the last phase: into its layout
+            best = phases[-1].best(phases[-1].init(best))
+        res = _result(final, np.asarray(best[0]), state, status, t_call, config.report_substeps)
+    res.build_s = float(sum(r.total_s for r in built.records))
+    return res
 
 
 def _checked(state: TuneState, phases) -> TuneState:
@@ -502,27 +515,43 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
     return [search] * (len(phases) - 1) + [end]
 
 
+CMA_BUDGET_CAPACITY = 20
+"""A budgeted ``method="cmaes"`` run's CMA-ES takes up to this many times
+``cma_generations`` generations (the size of its log, :class:`tuning.phases.CMAES`)."""
+
+
+def _cma_open(config: TuneConfig, plan: dict) -> bool:
+    """Whether CMA-ES steps past its count until the clock stops it: under a budget (not
+    ``budget_caps_only``) when it is the last phase (``method="cmaes"``; in a hybrid its time
+    goes to the gradient phase)."""
+    return (config.time_budget is not None and not config.budget_caps_only
+            and plan["method"] == "cmaes")  # fmt: skip
+
+
 def _open_ended(config: TuneConfig, phases) -> list[bool]:
     """Which phases of a budgeted run step until the clock stops them rather than at their
     count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
-    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps). Explore and
-    CMA-ES keep their counts as maximums (CMA-ES's state logs every generation, an array sized
-    by its count); in a hybrid the time they leave goes to the gradient phase. None with
-    ``budget_caps_only``."""
+    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps), and CMA-ES
+    where it is the last phase (up to :data:`CMA_BUDGET_CAPACITY` times its count: its state
+    logs every generation). Explore keeps its count as a maximum, and so does a hybrid's
+    CMA-ES: the time they leave goes to the next phase. None with ``budget_caps_only``."""
     on = config.time_budget is not None and not config.budget_caps_only
-    return [on and isinstance(ph, Gradient) for ph in phases]
+    last = len(phases) - 1
+    return [on and (isinstance(ph, Gradient) or (isinstance(ph, CMAES) and i == last))
+            for i, ph in enumerate(phases)]  # fmt: skip
 
 
 def _warm_up(phases, deadlines) -> None:
     """Compile (and run once, on throwaway states) every program a budgeted run may call, so
     that what is compiled does not depend on where its clock stops: one step and the finish of
-    each phase in turn, and the gradient phase's reseeding step (``cross_rmse`` and the
-    restart, which a run reaches only at ``reseed_at`` of its steps). The time this takes is
-    part of the budget (the clock starts at the call). The run itself starts from its own
-    state: the phases are pure functions of their states (CMA-ES rebuilds its strategies from
-    its log), so a budgeted run takes the same steps as one without the warm-up. A phase
-    whose deadline has passed (a cold compile ate the budget) is not warmed: it takes no
-    step."""
+    each phase in turn. For the gradient phase that is every program it has: its one
+    :func:`tuning.phases.steps_fn` program serves any number of steps per dispatch and holds
+    the reseed's restart, and the reseed's ``cross_rmse`` runs the forward metrics program
+    its exact evaluations use. The time this takes is part of the budget (the clock starts
+    at the call). The run itself starts from its own state: the phases are pure functions of
+    their states (CMA-ES rebuilds its strategies from its log), so a budgeted run takes the
+    same steps as one without the warm-up. A phase whose deadline has passed (a cold compile
+    ate the budget) is not warmed: it takes no step."""
     prev = None
     for ph, end in zip(phases, deadlines, strict=True):
         s = ph.init(prev)
@@ -530,8 +559,6 @@ def _warm_up(phases, deadlines) -> None:
             prev = ph.best(s)
             continue
         s, _ = ph.step(s)
-        if isinstance(ph, Gradient) and ph.reseed_step > 0:
-            s, _ = ph.step(s._replace(done=np.asarray(ph.reseed_step, np.int64)))
         s = ph.finish(s)
         prev = ph.best(s)
 

@@ -26,3 +26,14 @@ def stop_together(stop: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(multihost_utils.broadcast_one_to_all(np.bool_(stop)))
+
+
+def agree(value: int) -> int:
+    """Process 0's non-negative integer ``value`` in every process (how many steps a dispatch
+    takes when the clock chose it); with one process, ``value`` itself. A collective, like
+    :func:`stop_together`."""
+    if jax.process_count() == 1:
+        return int(value)
+    from jax.experimental import multihost_utils
+
+    return int(multihost_utils.broadcast_one_to_all(np.int64(value)))

@@ -3,10 +3,18 @@
 The driver alone owns what is not the search itself: the counts (each phase's ``count``), the
 optional wall-clock cap (a deadline per phase, off by default; a phase marked open-ended runs
 past its count until its deadline, so a budgeted run uses its budget), progress
-(``callback(record)`` after every step), checkpoints (``on_state(state)`` after every step and
-at the end), the collective stop of a ``jax.distributed`` run
-(:func:`tuning.collective.stop_together`, process 0's clock decides) and ``KeyboardInterrupt``
-(the state so far is kept, and the run says :data:`pneujax.status.RESULTS.interrupted`).
+(``callback(record)`` after every step), checkpoints (``on_state(state)`` after every
+dispatch and at the end), the collective decisions of a ``jax.distributed`` run
+(:func:`tuning.collective.agree`, process 0's clock decides) and ``KeyboardInterrupt`` (the
+state of the last complete dispatch is kept, and the run says
+:data:`pneujax.status.RESULTS.interrupted`).
+
+A *dispatch* is one call of a phase: ``advance(state, limit)`` where the phase has it (the
+gradient phase: several steps as one device program, one record per step), else ``step``.
+The phase chooses how many steps a dispatch takes from its counts and schedule; the driver
+only lowers that with ``limit``: the steps left of the count, and under a deadline the steps
+that fit before it at the pace of the phase's last dispatch (one step when there was none
+yet).
 
 :class:`TuneState` is all of a run: the index of the running phase, one state per phase (a
 phase not yet started holds its zero template) and the history of records. It is data only
@@ -16,6 +24,7 @@ phase not yet started holds its zero template) and the history of records. It is
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 
@@ -23,7 +32,7 @@ import numpy as np
 
 from pneujax.status import RESULTS
 
-from .collective import stop_together
+from .collective import agree
 
 
 @dataclasses.dataclass
@@ -76,19 +85,22 @@ def run_phases(
         state: Where to start (:func:`initial_state`, or a resumed state).
         deadlines: Per phase, a ``time.perf_counter()`` value by which its last step should end
             (None: no clock). No step starts that would end after it at the pace of the phase's
-            last step; the next phase then starts from the best so far.
-        callback: ``callback(record)`` after every step (progress).
-        on_state: ``on_state(state)`` after every step and once at the end (checkpoints).
+            last dispatch (:func:`steps_that_fit`); the next phase then starts from the best
+            so far.
+        callback: ``callback(record)`` after every step (progress; a dispatch's records come
+            together after it).
+        on_state: ``on_state(state)`` after every dispatch and once at the end (checkpoints).
         t_call: Time origin of the records' ``seconds``.
         open_ended: Per phase, True: its ``count`` is no limit when it has a deadline; it steps
-            until the deadline stops it (its records' ``phase_steps`` is then None; the run
-            says ``time_budget``). A phase without a deadline always stops at its count.
+            until the deadline stops it, or at its ``capacity`` where it has one (its records'
+            ``phase_steps`` is then None; the run says ``time_budget``). A phase without a
+            deadline always stops at its count.
         clock: The time source of the deadlines and records (``time.perf_counter``; tests
             inject a fake one).
 
     Returns:
         ``(state, status)``: ``successful``, ``time_budget`` (a deadline cut a phase short) or
-        ``interrupted`` (``KeyboardInterrupt``; the state is the last complete step's).
+        ``interrupted`` (``KeyboardInterrupt``; the state is the last complete dispatch's).
     """
     t_call = clock() if t_call is None else t_call
     deadlines = list(deadlines or [None] * len(phases))
@@ -98,29 +110,39 @@ def run_phases(
         while state.phase < len(phases):
             i = state.phase
             ph, s = phases[i], state.states[i]
-            t_step = 0.0  # the last step's duration (the first one may include compilation)
+            pace = 0.0  # seconds per step of the last dispatch (the first may compile)
             end = deadlines[i]
             unbounded = end is not None and open_ended[i]
-            while unbounded or ph.done(s) < ph.count:
-                if end is not None and stop_together(clock() + t_step >= end):
-                    status = RESULTS.time_budget
-                    break
+            cap = getattr(ph, "capacity", None) if unbounded else ph.count
+            while cap is None or ph.done(s) < cap:
+                limit = None if cap is None else cap - ph.done(s)
+                if end is not None:
+                    fit = agree(steps_that_fit(end - clock(), pace))
+                    if fit < 1:
+                        status = RESULTS.time_budget
+                        break
+                    limit = fit if limit is None else min(limit, fit)
                 t0 = clock()
-                s, rec = ph.step(s)
-                rec = {
-                    "step": len(state.history) + 1,
-                    **rec,
-                    "phase": ph.name,
-                    "phase_step": ph.done(s),
-                    "phase_steps": None if unbounded else ph.count,
-                    "seconds": clock() - t_call,
-                }
-                state = _with(state, i, s, state.history + [rec])
+                s, recs = _dispatch(ph, s, limit)
+                now = clock()
+                recs = [
+                    {
+                        "step": len(state.history) + j + 1,
+                        **rec,
+                        "phase": ph.name,
+                        "phase_step": ph.done(s) - len(recs) + j + 1,
+                        "phase_steps": None if unbounded else ph.count,
+                        "seconds": now - t_call,
+                    }
+                    for j, rec in enumerate(recs)
+                ]
+                state = _with(state, i, s, state.history + recs)
                 if callback is not None:
-                    callback(rec)
+                    for rec in recs:
+                        callback(rec)
                 if on_state is not None:
                     on_state(state)
-                t_step = clock() - t0
+                pace = (clock() - t0) / max(len(recs), 1)
             s = ph.finish(s)
             nxt = list(state.states)
             nxt[i] = s
@@ -132,6 +154,25 @@ def run_phases(
     if on_state is not None:
         on_state(state)
     return state, status
+
+
+def steps_that_fit(left: float, pace: float) -> int:
+    """How many steps at ``pace`` seconds each end strictly before ``left`` seconds from now
+    (``pace`` 0, unknown: one step if any time is left). No step starts that would end at or
+    after the deadline at the pace of the last dispatch."""
+    if left <= 0:
+        return 0
+    if pace <= 0:
+        return 1
+    return max(0, math.ceil(left / pace) - 1)
+
+
+def _dispatch(ph, s, limit):
+    """One call of phase ``ph``: ``(state, records)``."""
+    if hasattr(ph, "advance"):
+        return ph.advance(s, limit)
+    s, rec = ph.step(s)
+    return s, [rec]
 
 
 def _with(state: TuneState, i: int, s, history: list) -> TuneState:

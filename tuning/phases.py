@@ -11,6 +11,9 @@ and exact losses inside its state. Its interface:
 * ``count``: steps the phase takes; ``done(state)``: steps taken.
 * ``step(state) -> (state, record)``: one batch, generation or optimiser step; ``record`` is a
   JSON-able dict (``loss``, ``best``, ``nan_events``, ``smoothing``, ``restarts``).
+* ``advance(state, limit) -> (state, records)`` (optional; the gradient phase): several steps
+  in one dispatch, at most ``limit``, one record per step; the driver calls it where a phase
+  has it.
 * ``finish(state) -> state``: what follows the last step (the gradient's final exact
   evaluation); idempotent.
 * ``best(state) -> (theta (M, P), loss (M,))``: the best exact points per member.
@@ -34,7 +37,7 @@ import numpy as np
 import optax
 
 from .cmaes import BAD, member_rows
-from .objective import Problem, Spec, _jit, value_and_grad_fn
+from .objective import Problem, Spec, _jit, _member_loss, _sim_metrics, value_and_grad_fn
 from .rollback import RollbackState, member_finite, reset_members, rollback_nonfinite
 
 
@@ -159,15 +162,19 @@ class CMAES:
     about ``n/3`` times faster than a full one, at ``O(n)`` cost per sample instead of
     ``O(n²)``); what :func:`tuning.autotune.build_phases` picks above
     ``TuneConfig.cma_full_max`` parameters.
+
+    ``capacity``: generations the log holds (default ``generations``); an open-ended run (a
+    budget, :mod:`tuning.driver`) steps past ``generations`` up to it.
     """
 
     name = "cmaes"
 
     def __init__(
         self, pop: Problem, generations: int, sigma0: float, seed: int, n_members: int,
-        diagonal: bool = False,
+        diagonal: bool = False, capacity: int | None = None,
     ):  # fmt: skip
         self.pop, self.count, self.sigma0 = pop, int(generations), float(sigma0)
+        self.capacity = max(self.count, int(capacity or 0))
         self.diagonal = bool(diagonal)
         self.seed, self.n_members = int(seed), n_members
         self.popsize = max(pop.layout.n_per, pop.layout.n_shared)
@@ -176,7 +183,7 @@ class CMAES:
 
     def template(self) -> CMAState:
         m, p = self.n_members, self.pop.space.size
-        n, g, z = self.pop.layout.n_members, self.count, np.zeros
+        n, g, z = self.pop.layout.n_members, self.capacity, np.zeros
         return CMAState(_count(0), z((m, p)), z((g, n, p)), z((g, n)), z((m, p)), z(m))
 
     def init(self, prev) -> CMAState:
@@ -276,6 +283,29 @@ class GradState(NamedTuple):
     carry: TuneCarry
 
 
+MAX_STEPS = 8
+"""Most optimiser steps per dispatch of the gradient phase (the length of its scan,
+:func:`steps_fn`; fewer are taken as data, so every dispatch is the same program)."""
+
+DISPATCH_WORK = 150_000
+"""Simulated plant samples (simulations × plants × samples × substeps) of a dispatch's
+reverse-mode steps that :func:`steps_per_dispatch` aims at: about 0.75 s on the project's
+2-core CPU (a reverse-mode step of the 80-parameter NPID, 2 simulations of 10 s, 13,334
+samples, took 33-180 ms idle to loaded; benchmarks/gradient_step_cost.py)."""
+
+
+def steps_per_dispatch(problem: Problem) -> int:
+    """Steps a gradient dispatch takes at most on ``problem``: :data:`DISPATCH_WORK` over the
+    work of one step, in ``[1, MAX_STEPS]``. A function of the problem's shapes only (never of
+    the clock), so a run's dispatches are the same on every machine; a default robust problem
+    (24 simulations × 8 plants × 6,667 samples) takes one step per dispatch, the 80-parameter
+    NPID above 8."""
+    plants = 1 if problem.ensemble is None else int(problem.ensemble.n)
+    samples = int(np.shape(problem.data[0])[1]) * int(problem.substeps)
+    work = problem.layout.sim_traj.shape[0] * plants * samples
+    return int(min(MAX_STEPS, max(1, DISPATCH_WORK // max(work, 1))))
+
+
 def make_optimizer(learning_rate: float) -> optax.GradientTransformationExtraArgs:
     """Adam on log-gains at ``learning_rate`` (:func:`inner_optimizer`), wrapped in the
     per-member NaN rollback (:func:`tuning.rollback.rollback_nonfinite`, half step per
@@ -284,8 +314,17 @@ def make_optimizer(learning_rate: float) -> optax.GradientTransformationExtraArg
 
 
 def inner_optimizer(learning_rate: float) -> optax.GradientTransformation:
-    """The optimiser the rollback wraps: ``optax.adam(learning_rate)``."""
-    return optax.adam(learning_rate)
+    """The optimiser the rollback wraps: ``optax.adam(learning_rate)`` with the learning rate
+    in its state (``optax.inject_hyperparams``), so that one compiled update serves every
+    learning rate: the programs built from it (:func:`steps_fn`) read the rate from the carry,
+    never from this argument."""
+    static = ("b1", "b2", "eps", "eps_root")
+    return optax.inject_hyperparams(optax.adam, static_args=static)(learning_rate=learning_rate)
+
+
+_ANY_LR = 1.0
+"""The learning rate the compiled programs' optimiser is built with: a placeholder, since the
+rate they use is the one in the carry's state (:func:`inner_optimizer`)."""
 
 
 def init_carry(tx, theta0, loss0=None) -> TuneCarry:
@@ -298,13 +337,9 @@ def init_carry(tx, theta0, loss0=None) -> TuneCarry:
     return TuneCarry(theta0, tx.init(theta0), theta0, loss0, jnp.zeros(m, jnp.asarray(0).dtype))
 
 
-@lru_cache(maxsize=64)
-def update_fn(spec: Spec, learning_rate: float):
-    """Jitted ``update(carry, smoothing, data, box) -> (carry, info)``: one Adam step of every
-    member (rolled back where non-finite), projected onto ``box = (log_lo, log_hi)``; at
-    ``smoothing == 0`` the evaluated loss is exact and updates the best-so-far. ``info``: the
-    member losses ``loss`` and whether they were finite, ``ok`` ``(M,)``."""
-    tx = make_optimizer(learning_rate)
+def _update_step(spec: Spec, tx):
+    """The traceable ``(carry, smoothing, data, box) -> (carry, (loss, ok))`` of one Adam step
+    of every member (:func:`update_fn`)."""
     vg = value_and_grad_fn(spec)
 
     def update(carry: TuneCarry, smoothing, data, box):
@@ -315,22 +350,74 @@ def update_fn(spec: Spec, learning_rate: float):
         exact = jnp.where((smoothing == 0) & ok, loss, jnp.inf)
         best_theta, best_loss = _improve(carry.best_theta, carry.best_loss, carry.theta, exact)
         nan = carry.nan_count + (~ok).astype(carry.nan_count.dtype)
-        return TuneCarry(theta, opt_state, best_theta, best_loss, nan), {"loss": loss, "ok": ok}
+        return TuneCarry(theta, opt_state, best_theta, best_loss, nan), (loss, ok)
+
+    return update
+
+
+@lru_cache(maxsize=64)
+def update_fn(spec: Spec, learning_rate: float = _ANY_LR):
+    """Jitted ``update(carry, smoothing, data, box) -> (carry, info)``: one Adam step of every
+    member (rolled back where non-finite), projected onto ``box = (log_lo, log_hi)``; at
+    ``smoothing == 0`` the evaluated loss is exact and updates the best-so-far. ``info``: the
+    member losses ``loss`` and whether they were finite, ``ok`` ``(M,)``. The learning rate is
+    the carry's (:func:`inner_optimizer`; ``learning_rate`` is kept for old callers and
+    ignored). The tuner itself runs :func:`steps_fn`; this one step is for experiments."""
+    del learning_rate
+    step = _update_step(spec, make_optimizer(_ANY_LR))
+
+    def update(carry, smoothing, data, box):
+        carry, (loss, ok) = step(carry, smoothing, data, box)
+        return carry, {"loss": loss, "ok": ok}
 
     return _jit(spec, update, "update")
 
 
-def _improve_exact(problem: Problem, carry: TuneCarry) -> TuneCarry:
-    """The exact loss at the current gains, into the best (through the problem's forward metrics
-    program, :meth:`tuning.objective.Problem.exact_loss`; the best-so-far update on the host)."""
-    theta = np.asarray(carry.theta)
-    loss = problem.exact_loss(theta)
-    best_theta, best_loss = np.asarray(carry.best_theta), np.asarray(carry.best_loss)
-    better = np.isfinite(loss) & (loss < best_loss)
-    return carry._replace(
-        best_theta=np.where(better[:, None], theta, best_theta),
-        best_loss=np.where(better, loss, best_loss).astype(best_loss.dtype),
-    )
+@lru_cache(maxsize=64)
+def steps_fn(spec: Spec, max_steps: int = MAX_STEPS):
+    """Jitted ``run(carry, n, smoothing (K,), exact (K,), restart, data, box) -> (carry,
+    info)``: the first ``n`` (``()`` int, ``0 <= n <= K = max_steps``) of ``K`` optimiser steps
+    of :func:`update_fn`'s update, as one ``lax.scan`` over the carry (``smoothing[i]``: step
+    ``i``'s smoothing; the steps past ``n`` are skipped by an unbatched ``lax.cond``, so every
+    ``n`` shares this program). Where ``exact[i]``, the exact loss of the current gains (a
+    forward run of every member at smoothing 0, under a ``lax.cond``) goes into the best before
+    step ``i``. ``restart = (src (M,), mask (M,), loss (M,))`` is applied before the first step
+    (:func:`_restarted`; ``mask`` all False: none). ``info``: per step ``loss`` and ``ok``
+    ``(K, M)`` and the best-so-far ``best`` ``(K, M)`` after it (NaN, False and the carry's
+    best past ``n``)."""
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
+    tx = make_optimizer(_ANY_LR)
+    inner = inner_optimizer(_ANY_LR)
+    step = _update_step(spec, tx)
+    m = spec.layout.n_members
+
+    def run(carry: TuneCarry, n, smoothing, exact, restart, data, box):
+        carry = _restarted(inner, carry, *restart)
+
+        def improve(c):  # the exact loss at the current gains, into the best
+            loss = _member_loss(spec, data, *_sim_metrics(spec, c.theta, 0.0 * smoothing[0], data))
+            best_theta, best_loss = _improve(c.best_theta, c.best_loss, c.theta, loss)
+            return c._replace(best_theta=best_theta, best_loss=best_loss)
+
+        def body(c, x):
+            i, eps, ex = x
+
+            def take(c):
+                c = jax.lax.cond(ex, improve, lambda c: c, c)
+                c, (loss, ok) = step(c, eps, data, box)
+                return c, (loss, ok, c.best_loss)
+
+            def skip(c):
+                return c, (jnp.full(m, jnp.nan, c.best_loss.dtype), jnp.zeros(m, bool), c.best_loss)
+
+            return jax.lax.cond(i < n, take, skip, c)
+
+        idx = jnp.arange(smoothing.shape[0], dtype=jnp.asarray(n).dtype)
+        carry, (loss, ok, best) = jax.lax.scan(body, carry, (idx, smoothing, exact))
+        return carry, {"loss": loss, "ok": ok, "best": best}
+
+    return _jit(spec, run, f"steps{max_steps}")
 
 
 def initial_theta(problem: Problem, seed: int, spread: float = 3.0) -> np.ndarray:
@@ -356,8 +443,17 @@ class Gradient:
     ones around them (:func:`initial_theta`), and the previous phase's best as start 1 (start
     0 if there is one start). Smoothing of sign/saturation annealed by
     :meth:`tuning.autotune.TuneConfig.smoothing_at`; exact evaluations of the current gains
-    every ``eval_every`` steps while smoothed, on every step once exact, and after the last
-    step; reseeding at ``reseed_at`` of the steps (:func:`reseed`)."""
+    before step 0 and before every step ``k`` with ``(k + 1) % eval_every == 0`` while smoothed
+    (a forward run of the members inside the step program), on every step once exact (the
+    step's own loss is exact there), and after the last step (on the host, through the
+    forward metrics program); reseeding before step ``reseed_at · steps`` (:func:`reseed`).
+
+    Whole steps on the device: :meth:`advance` runs up to :func:`steps_per_dispatch` steps in
+    one dispatch of one program (:func:`steps_fn`), as many as there are until the reseed (the
+    one host event) or the caller's limit. The number of steps of a dispatch is data, the same
+    program runs every dispatch, and the reseed falls on the same step however a run is split
+    into dispatches, so a run gives the same bits whatever its split (and a run resumed from a
+    checkpoint those of an uninterrupted one)."""
 
     name = "gradient"
 
@@ -384,32 +480,64 @@ class Gradient:
     def done(self, s: GradState) -> int:
         return int(s.done)
 
-    def step(self, s: GradState):
+    def _exact_before(self, k: int) -> bool:
+        """Whether the current gains are evaluated exactly (on the host) before step ``k``."""
+        cfg = self.config
+        return k == 0 or (cfg.smoothing_at(k) > 0 and (k + 1) % cfg.eval_every == 0)
+
+    def span(self, k: int, limit: int | None = None) -> int:
+        """Steps of a dispatch from step ``k``: up to the reseed (a host event: the next
+        dispatch starts there), at most :func:`steps_per_dispatch` and ``limit``. A function
+        of the counts, the schedule and the shapes only (no clock)."""
+        most = steps_per_dispatch(self.problem)
+        n = most if limit is None else max(1, min(most, int(limit)))
+        return n if not (k < self.reseed_step < k + n) else self.reseed_step - k
+
+    def advance(self, s: GradState, limit: int | None = None):
+        """``(state, records)``: :meth:`span` steps from ``s`` in one dispatch of
+        :func:`steps_fn`, one record per step."""
         cfg, p = self.config, self.problem
-        k = int(s.done)
-        carry = jax.tree_util.tree_map(jnp.asarray, s.carry)
-        eps = cfg.smoothing_at(k)
-        restarts = []
+        k, carry, n_m = int(s.done), s.carry, p.layout.n_members
+        restart, restarts = (np.arange(n_m), np.zeros(n_m, bool), np.zeros(n_m)), []
         if k == self.reseed_step:
             moves = reseed(p, np.asarray(carry.best_theta), np.asarray(carry.best_loss))
-            if moves:
-                carry = _restart(p.spec, float(cfg.learning_rate), moves, carry)
-                restarts = [[m, c] for m, c, _ in moves]
-        if k == 0 or (eps > 0 and (k + 1) % cfg.eval_every == 0):
-            carry = _improve_exact(p, carry)
-        carry, info = update_fn(p.spec, float(cfg.learning_rate))(
-            carry, jnp.asarray(eps), p.data, self.box
-        )
-        carry = jax.device_get(carry)
-        loss, ok = np.asarray(info["loss"]), np.asarray(info["ok"])
-        rec = _record(loss, carry.best_loss, int(np.sum(~ok)), eps, restarts)
-        return GradState(_count(k + 1), carry), rec
+            restart, restarts = _restart_args(n_m, moves), [[m, c] for m, c, _ in moves]
+        n = self.span(k, limit)
+        eps = np.array([cfg.smoothing_at(k + i) if i < n else 0.0 for i in range(MAX_STEPS)])
+        exact = np.array([i < n and self._exact_before(k + i) for i in range(MAX_STEPS)])
+        run = steps_fn(p.spec)
+        carry, info = run(carry, _count(n), eps, exact, restart, p.data, self.box)
+        carry, info = jax.device_get((carry, info))
+        bad = np.sum(~info["ok"], axis=1)
+        recs = [
+            _record(info["loss"][i], info["best"][i], int(bad[i]), eps[i], restarts * (i == 0))
+            for i in range(n)
+        ]
+        return GradState(_count(k + n), carry), recs
+
+    def step(self, s: GradState):
+        """One step (:meth:`advance` with limit 1): ``(state, record)``."""
+        s, (rec,) = self.advance(s, 1)
+        return s, rec
 
     def finish(self, s: GradState) -> GradState:
         return s._replace(carry=jax.device_get(_improve_exact(self.problem, s.carry)))
 
     def best(self, s: GradState):
         return np.asarray(s.carry.best_theta), np.asarray(s.carry.best_loss)
+
+
+def _improve_exact(problem: Problem, carry: TuneCarry) -> TuneCarry:
+    """The exact loss at the current gains, into the best (through the problem's forward metrics
+    program, :meth:`tuning.objective.Problem.exact_loss`; the best-so-far update on the host)."""
+    theta = np.asarray(carry.theta)
+    loss = problem.exact_loss(theta)
+    best_theta, best_loss = np.asarray(carry.best_theta), np.asarray(carry.best_loss)
+    better = np.isfinite(loss) & (loss < best_loss)
+    return carry._replace(
+        best_theta=np.where(better[:, None], theta, best_theta),
+        best_loss=np.where(better, loss, best_loss).astype(best_loss.dtype),
+    )
 
 
 def reseed(problem: Problem, best_theta: np.ndarray, best_loss: np.ndarray) -> list:
@@ -439,34 +567,28 @@ def reseed(problem: Problem, best_theta: np.ndarray, best_loss: np.ndarray) -> l
     return moves
 
 
-def _restart(spec: Spec, learning_rate: float, moves, carry: TuneCarry) -> TuneCarry:
-    """Restart members from candidates: new gains, fresh optimiser rows, full step size (one
-    jitted program per spec: the moves arrive as fixed-shape arrays)."""
-    n = carry.theta.shape[0]
-    src, mask, loss = np.arange(n), np.zeros(n, bool), np.zeros(n)
+def _restart_args(n_members: int, moves):
+    """``(src, mask, loss)`` ``(M,)`` arrays of :func:`steps_fn`'s restart from ``moves``."""
+    src, mask, loss = np.arange(n_members), np.zeros(n_members, bool), np.zeros(n_members)
     for m, c, cand_loss in moves:
         src[m], mask[m], loss[m] = c, True, cand_loss
-    return restart_fn(spec, learning_rate)(carry, src, mask, loss)
+    return src, mask, loss
 
 
-@lru_cache(maxsize=64)
-def restart_fn(spec: Spec, learning_rate: float):
-    """Jitted ``(carry, src (M,), mask (M,), loss (M,)) -> carry``: member ``m`` with
-    ``mask[m]`` restarts at the best gains of member ``src[m]``, whose loss is ``loss[m]``."""
-    inner = inner_optimizer(learning_rate)
-
-    def restart(carry: TuneCarry, src, mask, loss):
-        rows = carry.best_theta[src]
-        theta = jnp.where(mask[:, None], rows, carry.theta)
-        opt_state = reset_members(inner, carry.opt_state, mask, theta)
-        return carry._replace(
-            theta=theta,
-            opt_state=opt_state,
-            best_theta=jnp.where(mask[:, None], rows, carry.best_theta),
-            best_loss=jnp.where(mask, loss, carry.best_loss),
-        )
-
-    return _jit(spec, restart, "restart")
+def _restarted(inner, carry: TuneCarry, src, mask, loss) -> TuneCarry:
+    """Traceable restart: member ``m`` with ``mask[m]`` restarts at the best gains of member
+    ``src[m]``, whose loss is ``loss[m]``: new gains, fresh rows of ``inner``'s state (the
+    optimiser the rollback wraps; its shared leaves, the learning rate among them, are kept),
+    full step size. ``mask`` all False leaves the carry as it is."""
+    rows = carry.best_theta[src]
+    theta = jnp.where(mask[:, None], rows, carry.theta)
+    opt_state = reset_members(inner, carry.opt_state, mask, theta)
+    return carry._replace(
+        theta=theta,
+        opt_state=opt_state,
+        best_theta=jnp.where(mask[:, None], rows, carry.best_theta),
+        best_loss=jnp.where(mask, loss, carry.best_loss),
+    )
 
 
 def _record(loss, best, nan_events: int, smoothing: float = 0.0, restarts=()) -> dict:

@@ -16,8 +16,9 @@ nominal plant, 1 substep, ``--starts`` members (2). In one process, per optimise
 * ``autotune``: one record of a warm ``tuning.autotune(..., method="gradient")`` of the same
   problem and ``--steps`` (the wall of its gradient records, first to last, per record).
 
-Each is printed with its ratio to ``value_and_grad``; the issue's target is ``autotune`` <=
-1.5x. The rows are timed interleaved, one of each per round, best of ``--repeats`` rounds
+Each is printed with its best time's ratio to the best ``value_and_grad``, and the median over
+rounds of its ratio to the same round's ``value_and_grad``; the issue's target is ``autotune``
+<= 1.5x. The rows are timed interleaved, one of each per round, best of ``--repeats`` rounds
 after a compiling one. Timings on a loaded machine: read the ratios, measured in the same run.
 
 ``--budgets 10,20``: the overrun of ``tuning.autotune(..., time_budget=B)`` on the same
@@ -162,6 +163,7 @@ def main() -> None:
     # Interleaved rounds (one of each per round, best over rounds): a slow spell of a loaded
     # machine hits every row alike. The first round compiles and is dropped.
     best = {k: float("inf") for k in ("value_and_grad", "update", "phase_1", "phase", "autotune")}
+    ratios = {k: [] for k in best}  # per round, to that round's value_and_grad
     dispatches = 0
     for r in range(args.repeats + 1):
         t = {  # each the mean of 5 calls, as the phase rows are means over their steps
@@ -177,6 +179,8 @@ def main() -> None:
         t["autotune"] = autotune_step()
         if r:
             best = {k: min(v, t[k]) for k, v in best.items()}
+            for k in ratios:
+                ratios[k].append(t[k] / t["value_and_grad"])
     t_vg = best["value_and_grad"]
 
     rows = best
@@ -185,9 +189,9 @@ def main() -> None:
     print(f"{name} (n = {space.size}), {args.trajectory}, {args.duration:g} s, "
           f"{args.starts} members, {args.steps} steps; phase in {dispatches} dispatches "
           f"({'advance' if many else 'step'})")  # fmt: skip
-    print(f"{'what':<16}{'ms/step':>10}{'x value_and_grad':>18}")
+    print(f"{'what':<16}{'ms/step':>10}{'x value_and_grad':>18}{'median of rounds':>18}")
     for k, v in rows.items():
-        print(f"{k:<16}{1e3 * v:>10.1f}{v / t_vg:>18.2f}")
+        print(f"{k:<16}{1e3 * v:>10.1f}{v / t_vg:>18.2f}{float(np.median(ratios[k])):>18.2f}")
     if args.json:
         out = {k: v for k, v in rows.items()} | {"dispatches": dispatches, "n": space.size}
         with open(args.json, "w") as f:

@@ -206,3 +206,36 @@ def test_budgeted_cmaes_runs_past_its_generation_count():
     assert wall <= budget + 1.0, wall
     assert cfg.cma_generations < res.steps_done <= CMA_BUDGET_CAPACITY * cfg.cma_generations
     assert [r["best"] for r in res.history[:2]] == [r["best"] for r in plain.history]
+
+
+def test_warm_up_stops_waiting_at_the_deadline_and_a_later_call_waits_for_it():
+    """A cold compile longer than the budget: the call stops waiting for the phase's warm-up at
+    its deadline (the phase then takes no step) and the warm-up goes on; the next call of the
+    same problem waits for it rather than starting a second one."""
+    import threading
+
+    from tuning.autotune import _warm_up
+
+    class Slow(FakePhase):
+        warm_key = ("slow", 1)
+
+        def __init__(self):
+            super().__init__(3, FakeClock())
+            self.calls, self.running, self.most = 0, 0, 0
+            self.lock = threading.Lock()
+
+        def step(self, s):
+            with self.lock:
+                self.calls, self.running = self.calls + 1, self.running + 1
+                self.most = max(self.most, self.running)
+            time.sleep(1.0)  # a compilation
+            with self.lock:
+                self.running -= 1
+            return s + 1, {}
+
+    ph = Slow()
+    t0 = time.perf_counter()
+    _warm_up([ph], [t0 + 0.2])
+    assert time.perf_counter() - t0 < 0.7 and ph.calls == 1
+    _warm_up([ph], [time.perf_counter() + 10.0])
+    assert ph.calls == 2 and ph.most == 1 and ph.running == 0

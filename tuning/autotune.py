@@ -26,6 +26,7 @@ the budget). A ``KeyboardInterrupt`` returns the best so far (``status`` ``inter
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
 
@@ -541,6 +542,57 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
             for i, ph in enumerate(phases)]  # fmt: skip
 
 
+class _Warming:
+    """A phase's warm-up (compile, one step, finish) on a thread of its own, so that a budgeted
+    call can stop waiting for it at its deadline while the compilation goes on (its programs
+    then serve the next call). Not a daemon thread: the process waits for it at exit."""
+
+    def __init__(self, fn):
+        self._out, self._done = None, threading.Event()
+
+        def run():
+            try:
+                self._out = (True, fn())
+            except BaseException as err:  # handed to the waiter
+                self._out = (False, err)
+            finally:
+                self._done.set()
+
+        threading.Thread(target=run, name="pneujax-warm-up").start()
+
+    def wait(self, end: float) -> bool:
+        """Whether it finished by ``end`` (a ``time.perf_counter()`` value)."""
+        return self._done.wait(max(0.0, end - time.perf_counter()))
+
+    def result(self):
+        ok, out = self._out
+        if not ok:
+            raise out
+        return out
+
+
+_WARMING: dict = {}
+"""Warm-ups a budgeted call stopped waiting for, by the phase's ``warm_key``: a later call of
+the same problem waits for the one in flight instead of compiling its programs again."""
+
+
+def _warm_phase(ph, s, end: float):
+    """``ph``'s warm-up from state ``s``: the state after one step and the finish, or None when
+    it had not finished by ``end`` (it goes on in the background)."""
+    key = getattr(ph, "warm_key", None)
+    pending = _WARMING.get(key) if key is not None else None
+    if pending is not None and not pending.wait(end):
+        return None
+    job = _Warming(lambda: ph.finish(ph.step(s)[0]))
+    if key is not None:
+        _WARMING[key] = job
+    if not job.wait(end):
+        return None
+    if key is not None:
+        _WARMING.pop(key, None)
+    return job.result()
+
+
 def _warm_up(phases, deadlines) -> None:
     """Compile (and run once, on throwaway states) every program a budgeted run may call, so
     that what is compiled does not depend on where its clock stops: one step and the finish of
@@ -550,17 +602,19 @@ def _warm_up(phases, deadlines) -> None:
     its exact evaluations use. The time this takes is part of the budget (the clock starts
     at the call). The run itself starts from its own state: the phases are pure functions of
     their states (CMA-ES rebuilds its strategies from its log), so a budgeted run takes the
-    same steps as one without the warm-up. A phase whose deadline has passed (a cold compile
-    ate the budget) is not warmed: it takes no step."""
+    same steps as one without the warm-up.
+
+    Each warm-up runs on a thread (:class:`_Warming`) that the call waits for until the
+    phase's deadline: a phase whose programs are not built by then (a cold compile longer
+    than the budget) takes no step, and its compilation goes on in the background for the
+    next call (which waits for it rather than compiling again). So a cold call keeps its
+    budget where the programs it cannot do without (the forward metrics programs of the
+    problem's normalisers and report) fit in it."""
     prev = None
     for ph, end in zip(phases, deadlines, strict=True):
         s = ph.init(prev)
-        if time.perf_counter() >= end:
-            prev = ph.best(s)
-            continue
-        s, _ = ph.step(s)
-        s = ph.finish(s)
-        prev = ph.best(s)
+        warmed = None if time.perf_counter() >= end else _warm_phase(ph, s, end)
+        prev = ph.best(s if warmed is None else warmed)
 
 
 def _widen(history: list, layout) -> list:

@@ -480,6 +480,12 @@ class Gradient:
     def done(self, s: GradState) -> int:
         return int(s.done)
 
+    @property
+    def warm_key(self):
+        """What the programs of this phase are keyed by (:func:`tuning.autotune._warm_up`: one
+        warm-up in flight per key)."""
+        return ("gradient", self.problem.spec, np.shape(self.problem.data[0]))
+
     def _exact_before(self, k: int) -> bool:
         """Whether the current gains are evaluated exactly (on the host) before step ``k``."""
         cfg = self.config

@@ -101,10 +101,14 @@ class TuneConfig:
             the CMA-ES of ``method="cmaes"`` (up to ``CMA_BUDGET_CAPACITY`` = 20 times
             ``cma_generations``); ``explore_samples`` and a hybrid's ``cma_generations`` stay
             maximums (the time they leave goes to the next phase). Compilation counts in
-            the budget: every program the run may call is compiled (and run once) before
-            the clock-bound loop starts, so what is compiled does not depend on where the
-            clock stops. In a ``jax.distributed`` run process 0's clock decides for all
-            processes (:func:`tuning.collective.agree`).
+            the budget (:attr:`TuneResult.build_s` says how much of it): every program the
+            run may call is compiled (and run once) before the clock-bound loop starts, so
+            what is compiled does not depend on where the clock stops; a phase whose
+            programs are not built by its deadline takes no step, and their compilation goes
+            on in the background for the next call. The forward metrics programs of the
+            problem's normalisers and report come first: a cold call whose budget they
+            exceed returns late, with the start's gains. In a ``jax.distributed`` run
+            process 0's clock decides for all processes (:func:`tuning.collective.agree`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :class:`tuning.phases.Explore`), in batches of the

@@ -289,9 +289,11 @@ MAX_STEPS = 8
 
 DISPATCH_WORK = 150_000
 """Simulated plant samples (simulations × plants × samples × substeps) of a dispatch's
-reverse-mode steps that :func:`steps_per_dispatch` aims at: about 0.75 s on the project's
-2-core CPU (a reverse-mode step of the 80-parameter NPID, 2 simulations of 10 s, 13,334
-samples, took 33-180 ms idle to loaded; benchmarks/gradient_step_cost.py)."""
+reverse-mode steps that :func:`steps_per_dispatch` aims at, for dispatches of about 0.5-1 s on
+the project's 2-core CPU: the issue measured 33 ms idle for one 10 s ``value_and_grad`` of the
+80-parameter NPID (6,667 samples), about 5 µs a sample; its 2 members' took 145-250 ms
+per step on the loaded CPU (benchmarks/gradient_step_cost.py), so its 8 steps a dispatch
+take 0.5 s idle and 1-2 s loaded."""
 
 
 def steps_per_dispatch(problem: Problem) -> int:

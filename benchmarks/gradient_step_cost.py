@@ -23,9 +23,10 @@ after a compiling one. Timings on a loaded machine: read the ratios, measured in
 
 ``--budgets 10,20``: the overrun of ``tuning.autotune(..., time_budget=B)`` on the same
 problem instead, for each ``B``: a cold call (a fresh process, no persistent compilation cache:
-every program compiled in the budget) and then a warm one in that process. It prints each
-call's wall time, its overrun ``wall − B`` (the target: <= 1 s), the gradient steps it took,
-and the programs it compiled (``programs.recording()``) with their seconds.
+every program compiled in the budget), a count-bounded call that waits for what the cold one
+left compiling (``primed``, cap 600 s as a safety stop only), and a warm budgeted call. It
+prints each call's wall time, its overrun ``wall − B`` (the target: <= 1 s), the gradient
+steps it took, and the programs it compiled (``programs.recording()``) with their seconds.
 
 Run: ``python benchmarks/gradient_step_cost.py [--n 80] [--duration 10] [--steps 30]
 [--budgets 10,20]``
@@ -63,15 +64,18 @@ def one_budget(args) -> None:
     from tuning import autotune
 
     name, fields, trajs, cfg = problem(args)
-    for call in ("cold", "warm"):
+    for call in ("cold", "primed", "warm"):
+        # primed: the counts' run, its cap only a safety stop; it waits for what the cold call
+        # left compiling, so that the warm call finds every program built
+        budget = 600.0 if call == "primed" else args.one_budget
         with programs.recording() as rec:
             t0 = time.perf_counter()
             res = autotune(name, trajs, mode="per_trajectory", config=cfg, fields=fields,
-                           time_budget=args.one_budget)  # fmt: skip
+                           time_budget=budget, budget_caps_only=call == "primed")  # fmt: skip
             wall = time.perf_counter() - t0
         built = [r for r in rec.records]
         print(json.dumps({
-            "call": call, "budget": args.one_budget, "wall": wall, "status": res.status.name,
+            "call": call, "budget": budget, "wall": wall, "status": res.status.name,
             "steps": res.steps_done, "programs": len(built),
             "build_s": sum(r.trace_s + r.lower_s + r.compile_s for r in built),
             "names": sorted({r.name for r in built}),

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -565,7 +566,9 @@ class _Warming:
         threading.Thread(target=run, name="pneujax-warm-up").start()
 
     def wait(self, end: float) -> bool:
-        """Whether it finished by ``end`` (a ``time.perf_counter()`` value)."""
+        """Whether it finished by ``end`` (a ``time.perf_counter()`` value; inf: wait)."""
+        if end == float("inf"):
+            return self._done.wait()
         return self._done.wait(max(0.0, end - time.perf_counter()))
 
     def result(self):
@@ -582,7 +585,11 @@ the same problem waits for the one in flight instead of compiling its programs a
 
 def _warm_phase(ph, s, end: float):
     """``ph``'s warm-up from state ``s``: the state after one step and the finish, or None when
-    it had not finished by ``end`` (it goes on in the background)."""
+    it had not finished by ``end`` (it goes on in the background). In a ``jax.distributed``
+    run it is always waited for: each process has its own clock, and a warm-up's step runs
+    the collectives every process must run alike."""
+    if jax.process_count() > 1:
+        end = float("inf")
     key = getattr(ph, "warm_key", None)
     pending = _WARMING.get(key) if key is not None else None
     if pending is not None and not pending.wait(end):

@@ -28,8 +28,12 @@ left compiling (``primed``, cap 600 s as a safety stop only), and a warm budgete
 prints each call's wall time, its overrun ``wall − B`` (the target: <= 1 s), the gradient
 steps it took, and the programs it compiled (``programs.recording()``) with their seconds.
 
+``--programs``: the programs a default ``tuning.autotune`` builds (the PID's preset: robust,
+hybrid, 2 starts, both modes; on y_d1 and y_d3, 0.5 s runs and 2 plants to keep it short), from
+``programs.recording()``, with their build seconds.
+
 Run: ``python benchmarks/gradient_step_cost.py [--n 80] [--duration 10] [--steps 30]
-[--budgets 10,20]``
+[--budgets 10,20 | --programs]``
 """
 
 from __future__ import annotations
@@ -82,6 +86,23 @@ def one_budget(args) -> None:
         }), flush=True)  # fmt: skip
 
 
+def default_programs() -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import tuning
+    from pneujax import programs
+
+    with programs.recording() as rec:
+        t0 = time.perf_counter()
+        res = tuning.autotune("pid", ("yd1", "yd3"), duration=0.5, ensemble=2)
+        wall = time.perf_counter() - t0
+    print(f"pid preset, yd1+yd3, 0.5 s, 2 plants: {res.steps_done} steps, {res.status.name}")
+    for r in rec.records:
+        print(f"  {r.name:<28}{r.total_s:>8.1f} s")
+    print(programs.summary(wall, rec.records))
+
+
 def overruns(args) -> None:
     import subprocess
     import sys
@@ -111,10 +132,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", default=None, help="also write the numbers to this file")
     ap.add_argument("--budgets", default=None, help="comma-separated budgets, s (overrun mode)")
+    ap.add_argument("--programs", action="store_true", help="a default autotune's programs")
     ap.add_argument("--one-budget", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.budgets:
         return overruns(args)
+    if args.programs:
+        return default_programs()
 
     if args.one_budget is not None:
         return one_budget(args)

@@ -40,6 +40,7 @@ from pneujax.status import RESULTS
 from .cmaes import popsize_for
 from .driver import TuneState, initial_state, run_phases, template_state
 from .objective import GRAD_METHODS, Problem, make_layout, normalised_loss
+from .optim import check_method, method_of
 from .phases import CMAES, Explore, Gradient, initial_theta
 from .robust import check_risk, draw_ensemble, nominal_plant, validate_ranges
 from .space import DEFAULT_BAND, make_space
@@ -152,6 +153,13 @@ class TuneConfig:
             step count and the run uses its budget; True, every count stays a maximum and the
             budget only caps the run (a count-bounded run with a safety stop: same seed, same
             gains as without it while the cap is not reached).
+        step_cap: Largest L2 norm of one member's gradient step in ``θ`` (None, the default:
+            no cap; :mod:`tuning.optim`). Adam's first step has norm ``learning_rate·√n``.
+        lr_schedule: ``"constant"`` (default) or ``"cosine"``: a linear warm-up over
+            ``lr_warmup_steps`` steps, then a cosine decay to ``lr_final_fraction`` of
+            ``learning_rate`` at ``steps`` (:func:`tuning.optim.build`).
+        lr_warmup_steps: Warm-up steps of ``"cosine"`` (>= 0, below ``steps``).
+        lr_final_fraction: End of ``"cosine"``'s decay, a fraction of ``learning_rate``.
     """
 
     steps: int = 60
@@ -188,6 +196,10 @@ class TuneConfig:
     cma_full_max: int = 32
     hybrid_gradient_min: int = 64
     budget_caps_only: bool = False
+    step_cap: float | None = None
+    lr_schedule: str = "constant"
+    lr_warmup_steps: int = 0
+    lr_final_fraction: float = 0.1
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -239,6 +251,7 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        check_method(method_of(self))
         if not isinstance(self.budget_caps_only, bool):
             bad("budget_caps_only", self.budget_caps_only, "True or False")
         for name in ("cma_full_max", "hybrid_gradient_min"):

@@ -35,6 +35,8 @@ import optax
 
 from .cmaes import BAD, member_rows
 from .objective import Problem, Spec, _jit, value_and_grad_fn
+from .optim import build as build_method
+from .optim import method_of
 from .rollback import RollbackState, member_finite, reset_members, rollback_nonfinite
 
 
@@ -283,9 +285,11 @@ def make_optimizer(learning_rate: float) -> optax.GradientTransformationExtraArg
     return rollback_nonfinite(inner_optimizer(learning_rate), shrink=0.5)
 
 
-def inner_optimizer(learning_rate: float) -> optax.GradientTransformation:
-    """The optimiser the rollback wraps: ``optax.adam(learning_rate)``."""
-    return optax.adam(learning_rate)
+def inner_optimizer(learning_rate) -> optax.GradientTransformation:
+    """The optimiser the rollback wraps (:func:`tuning.optim.build`): ``learning_rate`` a float,
+    ``optax.adam(learning_rate)``; a :class:`tuning.optim.Method` (the config's
+    :func:`tuning.optim.method_of`), Adam with its schedule and step cap."""
+    return build_method(learning_rate)
 
 
 def init_carry(tx, theta0, loss0=None) -> TuneCarry:
@@ -364,7 +368,8 @@ class Gradient:
     def __init__(self, problem: Problem, config):
         self.problem, self.config, self.count = problem, config, int(config.steps)
         self.box = (problem.space.log_lo, problem.space.log_hi)
-        self.tx = make_optimizer(config.learning_rate)
+        self.method = method_of(config)
+        self.tx = make_optimizer(self.method)
         self.reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at else -1
 
     def template(self) -> GradState:
@@ -393,13 +398,11 @@ class Gradient:
         if k == self.reseed_step:
             moves = reseed(p, np.asarray(carry.best_theta), np.asarray(carry.best_loss))
             if moves:
-                carry = _restart(p.spec, float(cfg.learning_rate), moves, carry)
+                carry = _restart(p.spec, self.method, moves, carry)
                 restarts = [[m, c] for m, c, _ in moves]
         if k == 0 or (eps > 0 and (k + 1) % cfg.eval_every == 0):
             carry = _improve_exact(p, carry)
-        carry, info = update_fn(p.spec, float(cfg.learning_rate))(
-            carry, jnp.asarray(eps), p.data, self.box
-        )
+        carry, info = update_fn(p.spec, self.method)(carry, jnp.asarray(eps), p.data, self.box)
         carry = jax.device_get(carry)
         loss, ok = np.asarray(info["loss"]), np.asarray(info["ok"])
         rec = _record(loss, carry.best_loss, int(np.sum(~ok)), eps, restarts)

@@ -1,0 +1,125 @@
+"""The gradient phase's inner optimiser (tuning.optim): the default is optax.adam bit for bit, the
+step cap bounds each member's step and keeps its direction, the cosine schedule follows its
+formula, both work inside the per-member rollback, bad settings name the value, and the cap
+reaches a tuning.autotune run."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from pneujax import thesis_gains
+from tuning import TuneConfig, autotune, make_space
+from tuning.optim import Method, build, method_of
+from tuning.phases import inner_optimizer
+from tuning.rollback import reset_members, rollback_nonfinite
+
+
+def _run(tx, grads, params):
+    """Updates of ``tx`` for the successive ``grads``, params moving along (optax mixes its int32
+    step count with floats: standard promotion, as the rollback calls it)."""
+    state, out = tx.init(params), []
+    for g in grads:
+        with jax.numpy_dtype_promotion("standard"):
+            u, state = tx.update(g, state, params)
+        params = optax.apply_updates(params, u)
+        out.append(np.asarray(u))
+    return out
+
+
+def _grads(k, m, p, seed=0):
+    rng = np.random.default_rng(seed)
+    return [jnp.asarray(rng.normal(size=(m, p)) * 10.0 ** rng.uniform(-3, 3, (m, 1)))
+            for _ in range(k)]  # fmt: skip
+
+
+def test_default_method_and_an_unbinding_cap_are_optax_adam_bit_for_bit():
+    grads, params = _grads(6, 3, 7), jnp.zeros((3, 7))
+    want = _run(optax.adam(0.2), grads, params)
+    for method in (0.2, Method(0.2), Method(0.2, step_cap=1e9)):
+        got = _run(build(method), grads, params)
+        for w, g in zip(want, got, strict=True):
+            np.testing.assert_array_equal(g, w)
+    got = _run(inner_optimizer(method_of(TuneConfig(learning_rate=0.2))), grads, params)
+    np.testing.assert_array_equal(got[-1], want[-1])
+
+
+def test_step_cap_bounds_each_member_and_keeps_its_direction():
+    # Adam's first step is about lr per entry: norm lr*sqrt(P) = 2 at P = 100 (rows 0, 1); row 2
+    # has one non-zero gradient entry, a step of norm 0.2, under the cap: unchanged.
+    m, p, lr, cap = 3, 100, 0.2, 0.3
+    grads = _grads(4, m, p, seed=1)
+    grads = [g.at[2, 1:].set(0.0) for g in grads]
+    ref = _run(optax.adam(lr), grads, jnp.zeros((m, p)))
+    got = _run(build(Method(lr, step_cap=cap)), grads, jnp.zeros((m, p)))
+    assert np.linalg.norm(ref[0][0]) == pytest.approx(lr * math.sqrt(p), rel=1e-3)
+    for r, g in zip(ref, got, strict=False):
+        norms = np.linalg.norm(r, axis=1)
+        np.testing.assert_allclose(g, r * np.minimum(1.0, cap / norms)[:, None], rtol=1e-12)
+        assert np.all(np.linalg.norm(g, axis=1) <= cap * (1 + 1e-12))
+    np.testing.assert_array_equal(got[0][2], ref[0][2])  # under the cap: Adam's own step
+
+
+def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
+    lr, warm, decay, final = 0.5, 3, 10, 0.1
+    grads, params = _grads(14, 2, 5, seed=2), jnp.zeros((2, 5))
+    direction = _run(optax.scale_by_adam(), grads, params)  # the un-scaled Adam direction
+    got = _run(build(Method(lr, schedule="cosine", warmup_steps=warm, decay_steps=decay,
+                            final_fraction=final)), grads, params)  # fmt: skip
+    for k, (d, g) in enumerate(zip(direction, got, strict=True)):
+        if k < warm:
+            rate = lr * k / warm
+        elif k <= decay:
+            c = 0.5 * (1 + math.cos(math.pi * (k - warm) / (decay - warm)))
+            rate = lr * (final + (1 - final) * c)
+        else:
+            rate = lr * final
+        # optax evaluates its schedules in float32 (its int32 step count): a relative 1e-7.
+        np.testing.assert_allclose(g, -rate * d, rtol=1e-6, atol=1e-300)
+
+
+def test_cap_and_schedule_work_inside_the_per_member_rollback():
+    inner = build(Method(0.2, step_cap=0.3, schedule="cosine", warmup_steps=1, decay_steps=5))
+    tx = rollback_nonfinite(inner, shrink=0.5)
+    params = jnp.zeros((3, 50))
+    state = tx.init(params)
+    g = jnp.ones((3, 50)).at[1, 0].set(jnp.nan)
+    for _ in range(3):
+        u, state = tx.update(g, state, params, value=jnp.zeros(3))
+        params = optax.apply_updates(params, u)
+    norms = np.linalg.norm(np.asarray(params), axis=1)
+    assert norms[1] == 0.0  # the NaN member never moved
+    assert 0.0 < norms[0] <= 2 * 0.3 * (1 + 1e-12)  # two steps after the zero warm-up one
+    np.testing.assert_array_equal(params[0], params[2])
+    state = reset_members(inner, state, jnp.asarray([False, True, False]), params)
+    assert float(state.scale[1]) == 1.0
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("step_cap", 0.0), ("step_cap", float("nan")), ("lr_schedule", "linear"),
+     ("lr_warmup_steps", -1), ("lr_warmup_steps", 2.5), ("lr_final_fraction", 1.5)],
+)  # fmt: skip
+def test_bad_settings_name_the_value(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(TuneConfig(), **{field: value}).validate()
+    with pytest.raises(ValueError, match="lr_warmup_steps"):  # the warm-up must end in time
+        TuneConfig(steps=10, lr_schedule="cosine", lr_warmup_steps=10).validate()
+
+
+def test_step_cap_reaches_the_tuner():
+    # Three exact steps of at most 0.01 each in θ: the tuned gains stay within 0.03 of the
+    # start (uncapped, one step of lr 0.05 on 3 gains has norm ~0.087).
+    cfg = TuneConfig(steps=3, n_starts=1, duration=0.3, smoothing=0.0, reseed_at=0.0,
+                     learning_rate=0.05, step_cap=0.01)  # fmt: skip
+    res = autotune("pid", ["yd1"], mode="per_trajectory", config=cfg)
+    space = make_space("pid", ["yd1"], band=cfg.band)
+    start = space.theta_of(thesis_gains("pid", "yd1"))
+    moved = np.linalg.norm(space.theta_of(res.per_trajectory["yd1"]) - start)
+    assert moved <= 3 * 0.01 * (1 + 1e-9)

@@ -1,0 +1,137 @@
+"""The gradient phase's inner optimiser: which optax transformation a :class:`Method` builds.
+
+The tuner's gradient phase (:mod:`tuning.phases`) steps every member's log-gains ``θ`` ``(M, P)``
+with an optax transformation wrapped in the per-member NaN rollback
+(:func:`tuning.rollback.rollback_nonfinite`). :func:`tuning.phases.inner_optimizer` builds that
+inner transformation, and builds it here, from optax pieces only:
+
+* **Adam** (``optax.scale_by_adam``) at ``learning_rate`` in ``θ`` units (a log-gain, or a linear
+  leaf over a tenth of its box, :mod:`tuning.space`).
+* **A schedule** of the learning rate (``optax.scale_by_learning_rate`` of an optax schedule):
+  ``"constant"``, or ``"cosine"``: a linear warm-up from 0 over ``warmup_steps`` steps, then a
+  cosine decay to ``final_fraction · learning_rate`` at ``decay_steps`` (then constant;
+  ``optax.warmup_cosine_decay_schedule``).
+* **A cap on each member's step** ``‖Δθ_m‖₂ ≤ step_cap`` (``optax.stateless``: a step whose norm
+  is above the cap is scaled down onto it, direction kept). Why: Adam's first step moves every
+  entry by about the learning rate (``m̂/√v̂ = g/|g|``), a step of norm ``lr·√P``; at ``P = 100``
+  and the presets' ``lr = 0.2`` that is 2 in ``θ``, while on the test-bed plant the extended
+  NPID's loss along ``−g`` is lowest near 0.3 and 22x the start at 1.4
+  (``experiments/testbed_gradient.py``). A cap bounds the step at any ``P`` and leaves a
+  low-dimensional problem's steps (norm ``lr·√P`` below the cap) as they were.
+
+``Method()`` (no cap, constant) is ``optax.adam(learning_rate)`` exactly: the same updates bit
+for bit (``tests/test_optim.py``). A :class:`Method` is a hashable NamedTuple of numbers, so it
+can key the jitted update programs (``functools.lru_cache``) as the bare learning rate did.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import optax
+
+SCHEDULES = ("constant", "cosine")
+"""Valid :attr:`Method.schedule` values."""
+
+
+class Method(NamedTuple):
+    """The inner optimiser's settings (a hashable key of the compiled update).
+
+    Attributes:
+        learning_rate: Adam's step size, ``θ`` units per step (> 0).
+        step_cap: Largest L2 norm of one member's step in ``θ`` (None: no cap).
+        schedule: ``"constant"`` or ``"cosine"`` (warm-up, then cosine decay).
+        warmup_steps: Steps of the linear warm-up from 0 (``"cosine"`` only; >= 0).
+        decay_steps: Step at which the cosine reaches ``final_fraction · learning_rate``
+            (``"cosine"`` only; > ``warmup_steps``).
+        final_fraction: The cosine's end value over ``learning_rate``, in [0, 1].
+    """
+
+    learning_rate: float
+    step_cap: float | None = None
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    decay_steps: int = 1
+    final_fraction: float = 0.1
+
+
+def check_method(m: Method) -> None:
+    """``ValueError`` naming the bad value of ``m``."""
+
+    def bad(name, value, why):
+        raise ValueError(f"{name} must be {why}, got {value!r}")
+
+    if not (math.isfinite(m.learning_rate) and m.learning_rate > 0):
+        bad("learning_rate", m.learning_rate, "a finite number > 0")
+    if m.step_cap is not None and not (math.isfinite(m.step_cap) and m.step_cap > 0):
+        bad("step_cap", m.step_cap, "a finite number > 0 or None")
+    if m.schedule not in SCHEDULES:
+        bad("lr_schedule", m.schedule, f"one of {list(SCHEDULES)}")
+    if (
+        not isinstance(m.warmup_steps, int)
+        or isinstance(m.warmup_steps, bool)
+        or (m.warmup_steps < 0)
+    ):
+        bad("lr_warmup_steps", m.warmup_steps, "an integer >= 0")
+    if m.schedule == "cosine" and not m.decay_steps > m.warmup_steps:
+        bad("lr_warmup_steps", m.warmup_steps, f"below the steps of the decay ({m.decay_steps})")
+    if not (math.isfinite(m.final_fraction) and 0.0 <= m.final_fraction <= 1.0):
+        bad("lr_final_fraction", m.final_fraction, "in [0, 1]")
+
+
+def method_of(config) -> Method:
+    """The :class:`Method` of a :class:`tuning.autotune.TuneConfig`: its ``learning_rate``,
+    ``step_cap``, ``lr_schedule``, ``lr_warmup_steps`` and ``lr_final_fraction``; the cosine
+    decays over the config's ``steps`` (the smoothing schedule's length). Nothing is checked
+    here (:func:`check_method`)."""
+    return Method(
+        learning_rate=float(config.learning_rate),
+        step_cap=None if config.step_cap is None else float(config.step_cap),
+        schedule=config.lr_schedule,
+        warmup_steps=config.lr_warmup_steps,
+        decay_steps=config.steps,
+        final_fraction=float(config.lr_final_fraction),
+    )
+
+
+def cap_member_norm(cap: float) -> optax.GradientTransformation:
+    """Scale each member's update row ``u_m`` (leading axis: members) to norm ``≤ cap``:
+    ``u_m · min(1, cap/‖u_m‖₂)`` (a zero row stays zero)."""
+
+    def scale(updates, params=None):
+        del params
+        flat = updates.reshape(updates.shape[0], -1)
+        norm = jnp.sqrt(jnp.sum(flat * flat, axis=1))
+        factor = jnp.where(norm > cap, cap / jnp.where(norm > cap, norm, 1.0), 1.0)
+        return updates * factor.reshape((-1,) + (1,) * (updates.ndim - 1))
+
+    return optax.stateless(scale)
+
+
+def build(method: Method | float) -> optax.GradientTransformation:
+    """The inner transformation of ``method`` (a bare float: Adam at that learning rate, as
+    ``Method(learning_rate)``).
+
+    Raises:
+        ValueError: a setting out of range (:func:`check_method`).
+    """
+    m = method if isinstance(method, Method) else Method(float(method))
+    check_method(m)
+    if m.step_cap is None and m.schedule == "constant":
+        return optax.adam(m.learning_rate)
+    if m.schedule == "constant":
+        lr = m.learning_rate
+    else:
+        lr = optax.warmup_cosine_decay_schedule(
+            init_value=0.0,
+            peak_value=m.learning_rate,
+            warmup_steps=m.warmup_steps,
+            decay_steps=m.decay_steps,
+            end_value=m.final_fraction * m.learning_rate,
+        )
+    parts = [optax.scale_by_adam(), optax.scale_by_learning_rate(lr)]
+    if m.step_cap is not None:
+        parts.append(cap_member_norm(m.step_cap))
+    return optax.chain(*parts)

@@ -54,6 +54,19 @@ Measured (2-core CPU under load, default arguments, 21:58 UTC run, ~2 min; numbe
   of norm ≈ lr·√n in θ: 0.2·√100 = 2 for the extended NPID at its preset's lr 0.2, past the
   blow-up at 1.4.
 
+* **On the dimension-scaling table's test-bed problem it is another story** (issue 23's
+  method work; ``--trajectory yd4 --spline 108 --extended-only --keys 8 --keys-avg 2 --points
+  16 --alpha-max 3``, 00:15 UTC, load average ~18): ``npid+pva+coulomb+spline108`` on y_d4
+  (the 3 cm sine, start RMSE 2.46 mm, the sensor noise and the 5 µm encoder step no longer
+  small against it), n = 112. The gradient now *is* key-driven: cos(g_k, mean) over 8 keys
+  min −0.87, median −0.07, max 0.92, |g_k|/|mean| median 1.5 (0.39–23.9). Along key 0's own
+  −g/|g| the key-0 loss (what the tuner minimises: one fixed key) falls to 0.978 at α = 0.15
+  and is back at 1.0007 at 0.41, 1.12 at 1.1; along Adam's first-step direction −sign(g)/√n
+  ("tb adam dir") 0.987 at 0.15, 0.992 at 0.41, 1.04 at 1.1; the 8-key mean direction with the
+  loss averaged over 2 keys 0.990 at 0.056. So the step that pays is ~0.15 in θ (norm), 14x
+  below Adam's first step at the preset's lr 0.2 (0.2·√112 = 2.1), and the key-0 descent is
+  partly a fit to key 0's noise (a direction the other keys do not share).
+
 Reading: the gradient on ``test_bed()`` is usable as it is; it is neither noise-driven nor
 zero. A no-progress run is then the method's doing, most likely its step size (a first step of
 norm ~2 lands where the loss is 20-100x the start), not the gradient's. Of the three
@@ -63,7 +76,11 @@ loss's jitter, which matters where steps are below ~1e-3 in θ or the best-so-fa
 differences under ~2e-4; the controllers' smooth surrogate is what to keep annealing, with a
 step whose norm stays between the jitter scale (~1e-3 in θ) and where the line turns up (~0.3
 here): e.g. a learning rate scaled as 1/√n, or a cap on the step's norm. (Adam's step follows
-sign(g), not this line: the scale is the point, to be checked in the tuner itself.)
+sign(g), not this line: the scale is the point, to be checked in the tuner itself.) Checked in
+the tuner: ``experiments/dimension_scaling.py`` (``TuneConfig.step_cap``, :mod:`tuning.optim`).
+Where the tracking error is as small as the sensor's effects (y_d4 above), one key's gradient
+is partly noise: averaging keys in the loss would be the remedy there (not done: the tuner's
+loss has one fixed key).
 """
 
 from __future__ import annotations
@@ -86,7 +103,6 @@ from pneujax import PlantParams, reference_arrays, tracking_rmse  # noqa: E402
 from pneujax.controllers import get_controller, reference_gains, replace_leaves  # noqa: E402
 from tuning.space import make_space  # noqa: E402
 
-EXTENDED = "npid+pva+coulomb+spline96"
 EXT_FIELDS = ("ff.k_v", "ff.k_a", "ff.k_j", "ff.fc_ff", "ff.spline")
 
 
@@ -147,7 +163,9 @@ def run(args):
     alphas = np.logspace(-6, np.log10(args.alpha_max), args.points)
     tb, sm = PlantParams.test_bed(), smooth_plant(PlantParams.test_bed())
     findings = []
-    for label, name, fields in (("npid", "npid", None), ("extended", EXTENDED, EXT_FIELDS)):
+    extended = f"npid+pva+coulomb+spline{args.spline}"
+    cases = [("npid", "npid", None), ("extended", extended, EXT_FIELDS)]
+    for label, name, fields in cases[1:] if args.extended_only else cases:
         t0 = time.perf_counter()
         theta0, loss_pairs, grads, n = make_case(name, fields, args.trajectory, args.duration)
         # (2) gradients over keys, both plants (the smooth plant has no noise: one key suffices,
@@ -169,13 +187,14 @@ def run(args):
         rows, pred = {}, None
         for pl, params, g, k in (
             ("test_bed", tb, g_tb[0], None),
+            ("tb adam dir", tb, np.sign(g_tb[0]), None),
             (f"tb {args.keys_avg}-key avg", tb, mean, args.keys_avg),
             ("smooth", sm, g_sm[0], None),
         ):
-            d = -g / np.linalg.norm(g)
+            d = -g / np.linalg.norm(g)  # "tb adam dir": -sign(g)/√n, Adam's first step
             th = theta0[None, :] + alphas[:, None] * d[None, :]
             if k is None:
-                l0 = v_tb[0] if pl == "test_bed" else v_sm[0]
+                l0 = v_sm[0] if pl == "smooth" else v_tb[0]
                 vals = np.asarray(loss_pairs(jnp.asarray(th), jnp.tile(keys[:1], len(alphas)),
                                              params))  # fmt: skip
             else:  # the mean gradient's direction, the loss averaged over k keys
@@ -211,6 +230,8 @@ def main():
     ap.add_argument("--keys-avg", type=int, default=8)
     ap.add_argument("--points", type=int, default=41)
     ap.add_argument("--alpha-max", type=float, default=0.1, help="largest step, theta units")
+    ap.add_argument("--spline", type=int, default=96, help="extended NPID's spline size (96)")
+    ap.add_argument("--extended-only", action="store_true", help="skip the plain NPID")
     run(ap.parse_args())
 
 

@@ -66,6 +66,25 @@ def test_step_cap_bounds_each_member_and_keeps_its_direction():
     np.testing.assert_array_equal(got[0][2], ref[0][2])  # under the cap: Adam's own step
 
 
+def test_a_leaf_cap_holds_each_column_group_to_the_cap_separately():
+    # Groups: one scalar gain (its step ~lr = 0.2 < cap: Adam's own) and a 60-entry vector (lr·√60
+    # = 1.5: capped to 0.3 by itself); a whole-row cap would give the scalar 0.3/√61 of its step.
+    m, p, lr, cap = 2, 61, 0.2, 0.3
+    grads = _grads(3, m, p, seed=3)
+    ref = _run(optax.adam(lr), grads, jnp.zeros((m, p)))
+    got = _run(build(Method(lr, step_cap=cap, groups=((0, 1), (1, 61)))), grads, jnp.zeros((m, p)))
+    for r, g in zip(ref, got, strict=False):
+        np.testing.assert_array_equal(g[:, 0], r[:, 0])
+        vec = r[:, 1:] * np.minimum(1.0, cap / np.linalg.norm(r[:, 1:], axis=1))[:, None]
+        np.testing.assert_allclose(g[:, 1:], vec, rtol=1e-12)
+    space = make_space("pid+spline60", ("yd1",), band=100.0)
+    groups = method_of(TuneConfig(step_cap=0.3), space).groups
+    assert groups == ((0, 1), (1, 2), (2, 3), (3, 63)) and space.size == 63
+    assert method_of(TuneConfig(step_cap=0.3, step_cap_groups="member"), space).groups is None
+    with pytest.raises(ValueError, match="groups"):
+        build(Method(lr, step_cap=cap, groups=((0, 2), (3, 61))))
+
+
 def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
     lr, warm, decay, final = 0.5, 3, 10, 0.1
     grads, params = _grads(14, 2, 5, seed=2), jnp.zeros((2, 5))
@@ -104,7 +123,8 @@ def test_cap_and_schedule_work_inside_the_per_member_rollback():
 @pytest.mark.parametrize(
     "field,value",
     [("step_cap", 0.0), ("step_cap", float("nan")), ("lr_schedule", "linear"),
-     ("lr_warmup_steps", -1), ("lr_warmup_steps", 2.5), ("lr_final_fraction", 1.5)],
+     ("lr_warmup_steps", -1), ("lr_warmup_steps", 2.5), ("lr_final_fraction", 1.5),
+     ("step_cap_groups", "field")],
 )  # fmt: skip
 def test_bad_settings_name_the_value(field, value):
     with pytest.raises(ValueError, match=field):
@@ -114,12 +134,13 @@ def test_bad_settings_name_the_value(field, value):
 
 
 def test_step_cap_reaches_the_tuner():
-    # Three exact steps of at most 0.01 each in θ: the tuned gains stay within 0.03 of the
-    # start (uncapped, one step of lr 0.05 on 3 gains has norm ~0.087).
+    # Three exact steps with each of the 3 gains' steps at most 0.01 in θ (the cap per leaf): the
+    # tuned gains stay within 3·√3·0.01 of the start (uncapped, Adam moves each gain by about
+    # lr = 0.05 per step: 0.26 in three).
     cfg = TuneConfig(steps=3, n_starts=1, duration=0.3, smoothing=0.0, reseed_at=0.0,
                      learning_rate=0.05, step_cap=0.01)  # fmt: skip
     res = autotune("pid", ["yd1"], mode="per_trajectory", config=cfg)
     space = make_space("pid", ["yd1"], band=cfg.band)
     start = space.theta_of(thesis_gains("pid", "yd1"))
     moved = np.linalg.norm(space.theta_of(res.per_trajectory["yd1"]) - start)
-    assert moved <= 3 * 0.01 * (1 + 1e-9)
+    assert moved <= 3 * math.sqrt(3) * 0.01 * (1 + 1e-9)

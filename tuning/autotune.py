@@ -40,7 +40,7 @@ from pneujax.status import RESULTS
 from .cmaes import popsize_for
 from .driver import TuneState, initial_state, run_phases, template_state
 from .objective import GRAD_METHODS, Problem, make_layout, normalised_loss
-from .optim import check_method, method_of
+from .optim import CAP_GROUPS, check_method, method_of
 from .phases import CMAES, Explore, Gradient, initial_theta
 from .robust import check_risk, draw_ensemble, nominal_plant, validate_ranges
 from .space import DEFAULT_BAND, make_space
@@ -160,6 +160,8 @@ class TuneConfig:
             ``learning_rate`` at ``steps`` (:func:`tuning.optim.build`).
         lr_warmup_steps: Warm-up steps of ``"cosine"`` (>= 0, below ``steps``).
         lr_final_fraction: End of ``"cosine"``'s decay, a fraction of ``learning_rate``.
+        step_cap_groups: ``"leaf"`` (default): ``step_cap`` holds for each tuned leaf's part
+            of a step (a scalar gain, a spline's coefficients); ``"member"``: for the whole.
     """
 
     steps: int = 60
@@ -200,6 +202,7 @@ class TuneConfig:
     lr_schedule: str = "constant"
     lr_warmup_steps: int = 0
     lr_final_fraction: float = 0.1
+    step_cap_groups: str = "leaf"
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -252,6 +255,8 @@ class TuneConfig:
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
         check_method(method_of(self))
+        if self.step_cap_groups not in CAP_GROUPS:
+            bad("step_cap_groups", self.step_cap_groups, f"one of {list(CAP_GROUPS)}")
         if not isinstance(self.budget_caps_only, bool):
             bad("budget_caps_only", self.budget_caps_only, "True or False")
         for name in ("cma_full_max", "hybrid_gradient_min"):

@@ -17,7 +17,11 @@ inner transformation, and builds it here, from optax pieces only:
   and the presets' ``lr = 0.2`` that is 2 in ``θ``, while on the test-bed plant the extended
   NPID's loss along ``−g`` is lowest near 0.3 and 22x the start at 1.4
   (``experiments/testbed_gradient.py``). A cap bounds the step at any ``P`` and leaves a
-  low-dimensional problem's steps (norm ``lr·√P`` below the cap) as they were.
+  low-dimensional problem's steps (norm ``lr·√P`` below the cap) as they were. Per tuned leaf
+  (``groups``, :func:`leaf_groups`; ``TuneConfig.step_cap_groups = "leaf"``, the default): a
+  scalar gain's step (about ``lr``) stays Adam's, and only a vector leaf (a spline's
+  coefficients) is held to the cap; on a whole row, a PID's 3 gains beside a 125-coefficient
+  spline would get ``cap/√128`` each.
 
 ``Method()`` (no cap, constant) is ``optax.adam(learning_rate)`` exactly: the same updates bit
 for bit (``tests/test_optim.py``). A :class:`Method` is a hashable NamedTuple of numbers, so it
@@ -30,10 +34,13 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 SCHEDULES = ("constant", "cosine")
 """Valid :attr:`Method.schedule` values."""
+CAP_GROUPS = ("leaf", "member")
+"""Valid ``TuneConfig.step_cap_groups``: the cap per tuned leaf, or on a member's whole step."""
 
 
 class Method(NamedTuple):
@@ -47,6 +54,9 @@ class Method(NamedTuple):
         decay_steps: Step at which the cosine reaches ``final_fraction · learning_rate``
             (``"cosine"`` only; > ``warmup_steps``).
         final_fraction: The cosine's end value over ``learning_rate``, in [0, 1].
+        groups: Column ranges ``(start, stop)`` of ``θ`` capped separately (each tuned leaf:
+            a PID's ``kp``, an NPID's ``ff.k_v``, a spline's coefficients), or None: a member's
+            whole row is one group.
     """
 
     learning_rate: float
@@ -55,6 +65,7 @@ class Method(NamedTuple):
     warmup_steps: int = 0
     decay_steps: int = 1
     final_fraction: float = 0.1
+    groups: tuple[tuple[int, int], ...] | None = None
 
 
 def check_method(m: Method) -> None:
@@ -67,6 +78,10 @@ def check_method(m: Method) -> None:
         bad("learning_rate", m.learning_rate, "a finite number > 0")
     if m.step_cap is not None and not (math.isfinite(m.step_cap) and m.step_cap > 0):
         bad("step_cap", m.step_cap, "a finite number > 0 or None")
+    if m.groups is not None and (
+        [a for a, _ in m.groups[1:]] != [b for _, b in m.groups[:-1]] or m.groups[0][0] != 0
+    ):
+        bad("groups", m.groups, "contiguous column ranges from 0")
     if m.schedule not in SCHEDULES:
         bad("lr_schedule", m.schedule, f"one of {list(SCHEDULES)}")
     if (
@@ -81,11 +96,19 @@ def check_method(m: Method) -> None:
         bad("lr_final_fraction", m.final_fraction, "in [0, 1]")
 
 
-def method_of(config) -> Method:
+def leaf_groups(space) -> tuple[tuple[int, int], ...]:
+    """The column range of each tuned leaf of a :class:`tuning.space.GainSpace` in ``θ``."""
+    stops = np.cumsum(space.sizes)
+    return tuple((int(b - n), int(b)) for b, n in zip(stops, space.sizes, strict=True))
+
+
+def method_of(config, space=None) -> Method:
     """The :class:`Method` of a :class:`tuning.autotune.TuneConfig`: its ``learning_rate``,
     ``step_cap``, ``lr_schedule``, ``lr_warmup_steps`` and ``lr_final_fraction``; the cosine
-    decays over the config's ``steps`` (the smoothing schedule's length). Nothing is checked
-    here (:func:`check_method`)."""
+    decays over the config's ``steps`` (the smoothing schedule's length); with
+    ``step_cap_groups`` ``"leaf"`` and a ``space``, the cap holds per tuned leaf
+    (:func:`leaf_groups`). Nothing is checked here (:func:`check_method`)."""
+    per_leaf = space is not None and config.step_cap_groups == "leaf"
     return Method(
         learning_rate=float(config.learning_rate),
         step_cap=None if config.step_cap is None else float(config.step_cap),
@@ -93,19 +116,26 @@ def method_of(config) -> Method:
         warmup_steps=config.lr_warmup_steps,
         decay_steps=config.steps,
         final_fraction=float(config.lr_final_fraction),
+        groups=leaf_groups(space) if per_leaf else None,
     )
 
 
-def cap_member_norm(cap: float) -> optax.GradientTransformation:
-    """Scale each member's update row ``u_m`` (leading axis: members) to norm ``≤ cap``:
-    ``u_m · min(1, cap/‖u_m‖₂)`` (a zero row stays zero)."""
+def _capped(u, cap):
+    """``u`` ``(M, k)`` with each row scaled to norm ``≤ cap`` (a zero row stays zero)."""
+    norm = jnp.sqrt(jnp.sum(u * u, axis=1, keepdims=True))
+    return u * jnp.where(norm > cap, cap / jnp.where(norm > cap, norm, 1.0), 1.0)
+
+
+def cap_member_norm(cap: float, groups=None) -> optax.GradientTransformation:
+    """Scale each member's update row ``u_m`` ``(M, P)`` to norm ``≤ cap``: ``u_m ·
+    min(1, cap/‖u_m‖₂)``; with ``groups`` (column ranges covering the row), each range of the
+    row separately."""
 
     def scale(updates, params=None):
         del params
-        flat = updates.reshape(updates.shape[0], -1)
-        norm = jnp.sqrt(jnp.sum(flat * flat, axis=1))
-        factor = jnp.where(norm > cap, cap / jnp.where(norm > cap, norm, 1.0), 1.0)
-        return updates * factor.reshape((-1,) + (1,) * (updates.ndim - 1))
+        if groups is None:
+            return _capped(updates, cap)
+        return jnp.concatenate([_capped(updates[:, a:b], cap) for a, b in groups], axis=1)
 
     return optax.stateless(scale)
 
@@ -133,5 +163,5 @@ def build(method: Method | float) -> optax.GradientTransformation:
         )
     parts = [optax.scale_by_adam(), optax.scale_by_learning_rate(lr)]
     if m.step_cap is not None:
-        parts.append(cap_member_norm(m.step_cap))
+        parts.append(cap_member_norm(m.step_cap, m.groups))
     return optax.chain(*parts)

@@ -85,6 +85,22 @@ def test_a_leaf_cap_holds_each_column_group_to_the_cap_separately():
         build(Method(lr, step_cap=cap, groups=((0, 2), (3, 61))))
 
 
+def test_log_learning_rate_scales_the_log_leaves_steps_only():
+    # pid+spline60: 3 log gains then 60 linear coefficients. Uncapped, the gains step like Adam
+    # at 0.2 and the coefficients like Adam at 0.05 (Adam's step is linear in its lr).
+    space = make_space("pid+spline60", ("yd1",), band=100.0)
+    m = method_of(TuneConfig(learning_rate=0.05, log_learning_rate=0.2), space)
+    grads, params = _grads(3, 2, space.size, seed=4), jnp.zeros((2, space.size))
+    fast, slow = _run(optax.adam(0.2), grads, params), _run(optax.adam(0.05), grads, params)
+    for f, s, g in zip(fast, slow, _run(build(m), grads, params), strict=True):
+        np.testing.assert_allclose(g[:, :3], f[:, :3], rtol=1e-12)
+        np.testing.assert_allclose(g[:, 3:], s[:, 3:], rtol=1e-12)
+    ff = make_space("npid+pva", ("yd1",), band=100.0, fields=("ff.k_v", "ff.k_a"))
+    assert method_of(TuneConfig(log_learning_rate=0.2), ff).column_scale is None  # all linear
+    with pytest.raises(ValueError, match="log_learning_rate"):
+        TuneConfig(log_learning_rate=-1.0).validate()
+
+
 def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
     lr, warm, decay, final = 0.5, 3, 10, 0.1
     grads, params = _grads(14, 2, 5, seed=2), jnp.zeros((2, 5))

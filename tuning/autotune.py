@@ -162,6 +162,9 @@ class TuneConfig:
         lr_final_fraction: End of ``"cosine"``'s decay, a fraction of ``learning_rate``.
         step_cap_groups: ``"leaf"`` (default): ``step_cap`` holds for each tuned leaf's part
             of a step (a scalar gain, a spline's coefficients); ``"member"``: for the whole.
+        log_learning_rate: Adam's step size for the log-scale leaves (a base controller's
+            gains), ``learning_rate`` then being the linear leaves' (a feedforward); None
+            (default): ``learning_rate`` for all.
     """
 
     steps: int = 60
@@ -203,6 +206,7 @@ class TuneConfig:
     lr_warmup_steps: int = 0
     lr_final_fraction: float = 0.1
     step_cap_groups: str = "leaf"
+    log_learning_rate: float | None = None
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -254,6 +258,10 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        if self.log_learning_rate is not None and not (
+            np.isfinite(self.log_learning_rate) and self.log_learning_rate > 0
+        ):
+            bad("log_learning_rate", self.log_learning_rate, "a finite number > 0 or None")
         check_method(method_of(self))
         if self.step_cap_groups not in CAP_GROUPS:
             bad("step_cap_groups", self.step_cap_groups, f"one of {list(CAP_GROUPS)}")

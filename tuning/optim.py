@@ -22,6 +22,9 @@ inner transformation, and builds it here, from optax pieces only:
   scalar gain's step (about ``lr``) stays Adam's, and only a vector leaf (a spline's
   coefficients) is held to the cap; on a whole row, a PID's 3 gains beside a 125-coefficient
   spline would get ``cap/√128`` each.
+* **Per-leaf learning rates**: ``TuneConfig.log_learning_rate`` for the log-scale leaves (the
+  base controller's gains), ``learning_rate`` for the linear ones (a feedforward's terms and
+  spline coefficients), as a factor per entry of ``θ`` after Adam's scaling.
 
 ``Method()`` (no cap, constant) is ``optax.adam(learning_rate)`` exactly: the same updates bit
 for bit (``tests/test_optim.py``). A :class:`Method` is a hashable NamedTuple of numbers, so it
@@ -57,6 +60,8 @@ class Method(NamedTuple):
         groups: Column ranges ``(start, stop)`` of ``θ`` capped separately (each tuned leaf:
             a PID's ``kp``, an NPID's ``ff.k_v``, a spline's coefficients), or None: a member's
             whole row is one group.
+        column_scale: A factor on the learning rate per entry of ``θ`` (``P`` floats), or None
+            (1 everywhere): per-leaf learning rates (``TuneConfig.log_learning_rate``).
     """
 
     learning_rate: float
@@ -66,6 +71,7 @@ class Method(NamedTuple):
     decay_steps: int = 1
     final_fraction: float = 0.1
     groups: tuple[tuple[int, int], ...] | None = None
+    column_scale: tuple[float, ...] | None = None
 
 
 def check_method(m: Method) -> None:
@@ -82,6 +88,8 @@ def check_method(m: Method) -> None:
         [a for a, _ in m.groups[1:]] != [b for _, b in m.groups[:-1]] or m.groups[0][0] != 0
     ):
         bad("groups", m.groups, "contiguous column ranges from 0")
+    if m.column_scale is not None and not all(math.isfinite(x) and x > 0 for x in m.column_scale):
+        bad("log_learning_rate", m.column_scale, "finite and > 0 (as a factor per entry)")
     if m.schedule not in SCHEDULES:
         bad("lr_schedule", m.schedule, f"one of {list(SCHEDULES)}")
     if (
@@ -107,8 +115,16 @@ def method_of(config, space=None) -> Method:
     ``step_cap``, ``lr_schedule``, ``lr_warmup_steps`` and ``lr_final_fraction``; the cosine
     decays over the config's ``steps`` (the smoothing schedule's length); with
     ``step_cap_groups`` ``"leaf"`` and a ``space``, the cap holds per tuned leaf
-    (:func:`leaf_groups`). Nothing is checked here (:func:`check_method`)."""
+    (:func:`leaf_groups`); with ``log_learning_rate`` and a ``space``, the log-scale leaves
+    step at that rate (``column_scale``; None where it changes nothing). Nothing is checked
+    here (:func:`check_method`)."""
     per_leaf = space is not None and config.step_cap_groups == "leaf"
+    column_scale = None
+    if space is not None and config.log_learning_rate is not None:
+        factor = float(config.log_learning_rate) / float(config.learning_rate)
+        per = [factor if scale == "log" else 1.0 for scale in space.scales]
+        if any(f != 1.0 for f in per):
+            column_scale = tuple(float(x) for x in np.repeat(per, space.sizes))
     return Method(
         learning_rate=float(config.learning_rate),
         step_cap=None if config.step_cap is None else float(config.step_cap),
@@ -117,6 +133,7 @@ def method_of(config, space=None) -> Method:
         decay_steps=config.steps,
         final_fraction=float(config.lr_final_fraction),
         groups=leaf_groups(space) if per_leaf else None,
+        column_scale=column_scale,
     )
 
 
@@ -149,7 +166,7 @@ def build(method: Method | float) -> optax.GradientTransformation:
     """
     m = method if isinstance(method, Method) else Method(float(method))
     check_method(m)
-    if m.step_cap is None and m.schedule == "constant":
+    if m.step_cap is None and m.schedule == "constant" and m.column_scale is None:
         return optax.adam(m.learning_rate)
     if m.schedule == "constant":
         lr = m.learning_rate
@@ -162,6 +179,9 @@ def build(method: Method | float) -> optax.GradientTransformation:
             end_value=m.final_fraction * m.learning_rate,
         )
     parts = [optax.scale_by_adam(), optax.scale_by_learning_rate(lr)]
+    if m.column_scale is not None:
+        factor = np.asarray(m.column_scale)
+        parts.append(optax.stateless(lambda u, params=None: u * factor))
     if m.step_cap is not None:
         parts.append(cap_member_norm(m.step_cap, m.groups))
     return optax.chain(*parts)

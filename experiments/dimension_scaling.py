@@ -1,53 +1,93 @@
-"""Where gradients win: best loss against the number of tuned parameters, at equal warm time.
+"""Where gradients win: the shipped gradient method against CMA-ES at n >= 64, at equal warm time.
 
-Issue 18's scaling measurement. One trajectory (y_d1 by default), the nominal plant
-(``PlantParams()``), 1 integrator substep, a ``--duration`` s run (10 s: one period of y_d1),
-the tuner's normalised loss (RMSE / RMSE of the start; 1 = the start). Dimensions ``n`` come from
-the controller extensions of :mod:`pneujax.controllers.extend`:
+Issue 23's measurement, as a user runs it: the gradient side is :func:`tuning.autotune` itself
+(``method="gradient"``, ``time_budget`` = the budget, a warm second call: one short call of the
+same shapes first compiles every program), not a private loop. Against it, pycma's full and
+separable CMA-ES (``CMA_diagonal``) from the same start, σ0 0.5 in θ units, population
+``4 + ⌊3 ln n⌋``, every generation one vmapped exact evaluation
+(:meth:`tuning.objective.Problem.exact_loss`), bounds = the box, for the same wall time.
 
-* **PID** (all its gains tuned, log scale): ``n = 3`` the plain PID (Table 5.1's y_d1 gains as
-  the start); ``n ≥ 8`` ``pid+spline<n − 3>``: the PID's 3 gains and a learned feedforward
-  ``u_ff(t)``, a cubic B-spline of ``n − 3`` coefficients over the run (linear scale, ±5 V);
-* **NPID** (the base's 10 gains fixed at Table 5.3's y_d1 gains, as in the issue's harness):
-  ``n = 3`` ``npid+pva`` (velocity, acceleration and jerk feedforward of y_d); ``n ≥ 8``
-  ``npid+pva+coulomb+spline<n − 4>`` (those 3, a Coulomb term, and the spline).
+Problems (``PROBLEMS``; 10 s runs, 1 integrator substep, band 100, the tuner's θ coordinates):
+learned-feedforward extensions (:mod:`pneujax.controllers.extend`) of the NPID (its 10 base gains
+fixed at Table 5.3's, the ``ff.*`` leaves tuned) and of the PID (its 3 gains tuned too), on other
+trajectories than y_d1 (what the presets and the previous version of this script were sized on)
+and on :meth:`pneujax.PlantParams.test_bed` (sensor noise from the run's fixed key,
+quantisation, LuGre friction):
 
-Methods, each for ``--budget`` s of warm wall time (compilation excluded: every method is first
-run once on the same shapes, seed 10000) and, with ``--long``, for ``--long`` s:
+========================  ===  ====  ==========
+problem                   n    traj  plant
+========================  ===  ====  ==========
+npid+pva+coulomb+spline76  80  yd2   nominal
+npid+pva+coulomb+spline156 160 yd3   nominal
+npid+pva+coulomb+spline108 112 yd4   test_bed
+pid+spline125              128 yd2   nominal
+pid+spline61               64  yd6   test_bed
+========================  ===  ====  ==========
 
-* ``gradient``: the project's gradient step (:func:`tuning.phases.update_fn`: Adam in θ
-  units at ``--lr`` 0.2, the per-member NaN rollback, projection onto the box), from the start
-  jittered by ``U(−0.05, 0.05)`` per θ entry (seed-dependent); exact loss (``--smoothing 0``)
-  or an annealed smoothing of sign/saturation over the first half of the budget, with an exact
-  evaluation of each iterate then;
-* ``cma_full``: pycma CMA-ES, full covariance, from the start with σ0 0.5 (θ units), population
-  ``4 + ⌊3 ln n⌋``, each generation one vmapped exact evaluation, bounds = the box;
-* ``cma_sep``: the same with ``CMA_diagonal: True`` (separable CMA-ES);
-* ``hybrid``: ``tuning.autotune`` with the base's preset on this problem (nominal plant, one
-  start, the preset's counts times ``--hybrid-scale`` (10) so that its smoothing anneals over
-  its own steps, ``time_budget`` = the budget as a cap; it may end earlier): what the default
-  tuner chooses at this ``n`` (:func:`tuning.autotune.search_plan`: full CMA-ES then gradient
-  up to n = 32, separable CMA-ES then gradient below 64, the gradient phase alone from 64).
+The loss: the exact RMSE of the best gains found, relative to the start's (the thesis' gains,
+zero feedforward), on the tuning run itself (10 s, 1 substep); for the gradient it is
+``TuneResult.rmse_per_trajectory / rmse_thesis`` with ``report_substeps = 1`` (the same run), for
+CMA-ES the best told loss. Chatter weight 0 for all (the RMSE alone).
 
-Reported per base and ``n`` (median over seeds, min–max in brackets): the best loss at the
-budget (and at ``--long``), the ratio gradient / full CMA-ES and gradient / separable CMA-ES of
-the medians, and the time the gradient method needed to reach each CMA-ES's median loss at the
-budget (per seed, median; ``—`` if it never did). Writes ``dimension_scaling.md``, ``.csv`` and
-``.png`` (best loss against n, one panel per base) into ``--out``.
+Gradient configurations (``--gradient``, comma list of ``GRADIENT_CONFIGS`` keys; each on top of
+the base's preset with ``method="gradient"``, 2 starts, ``steps`` 30 as the schedule's length,
+``time_budget`` = the budget so the steps are open-ended): ``adam`` (the presets' gradient phase
+before :mod:`tuning.optim`: Adam at lr 0.2, the smoothing annealed from 0.3, no cap) and
+``capped`` (what the presets of a learned feedforward now run, :mod:`tuning.presets`: lr 0.05,
+each tuned leaf's step capped at 0.3 in θ, exact controllers), plus the variants the choice was
+made from (8 s, 1 seed, under load; the numbers are in the commit log of this file).
 
-**The limit-cycle pitfall.** The thesis' PID limit-cycles on this plant (its y_d1 RMSE is a
-cycle's, not a tracking error's), and a gradient through a limit cycle describes the cycle's
-phase, not the tracking: the issue's harness saw Adam at 4.29–4.45 against CMA-ES's 4.12–4.41
-on the PID with a 64-knot feedforward. Here that shows as the PID rows; what this script offers
-against it: ``--smoothing`` (the surrogate the project's gradient phase anneals: a smooth
-sign/saturation damps the cycle's kinks), the NPID rows (a better-damped base loop, base fixed,
-where the feedforward is the only thing tuned), and the hybrid (a population first, below
-n = 64). Which of these fixes it is the lead's full run to say; a tiny run says nothing.
+Per problem and method: the median over seeds of the final loss [min–max], the ratios of the
+medians gradient / separable and gradient / full, and the time the gradient (median over
+seeds of the first record at or below the target) needs to reach full CMA-ES's median loss at
+the budget (``—``: never within the budget). Methods run interleaved per seed (gradient, sep,
+full, ...), so a slow spell of the machine hits all of them. Writes ``dimension_scaling.md``
+and ``.csv`` into ``--out``.
 
 Run from the repository root: ``PYTHONPATH=. python experiments/dimension_scaling.py`` (the
-issue's run: ``--budget 20 --long 60 --seeds 5``, all dims, both bases; about 2 × 7 × 4 × 5 ×
-80 s ≈ 6 h on one machine). A short check: ``--dims 3,8 --seeds 1 --budget 3 --long 0
---duration 1``.
+issue's run: 3 seeds, 20 s, five problems, about 30 min on a 2-core CPU). A short check:
+``--problems 0 --seeds 1 --budget 3``.
+
+**Measured** (``--seeds 3 --budget 20``, then named ``--gradient preset,capped``, where
+``preset`` was the ``adam`` of today's script; 00:27–00:54 UTC, a 2-core CPU shared with four
+other engineers' jobs, load average 11–20 throughout, so the counts move by up to 2x between
+seeds; the methods ran interleaved per seed; the gradient's 20 s include its call's set-up,
+warm-up steps and final report, CMA-ES's only its loop). Final loss, median over the seeds
+(gradient records or CMA-ES generations, median):
+
+======================  ===  ===========  ===========  ===========  ===========
+problem                 n    adam         capped       sep CMA-ES   full CMA-ES
+======================  ===  ===========  ===========  ===========  ===========
+npid spline76 yd2       80   0.522 (112)  0.419 (116)  0.393 (370)  0.644 (65)
+npid spline156 yd3      160  1.000 (91)   0.455 (110)  1.000 (265)  1.000 (51)
+npid spline108 yd4 tb   112  1.000 (86)   0.881 (109)  0.907 (290)  1.000 (93)
+pid+spline125 yd2       128  0.181 (111)  0.187 (115)  0.386 (433)  0.482 (103)
+pid+spline61 yd6 tb     64   0.741 (127)  0.829 (102)  0.525 (325)  0.611 (84)
+======================  ===  ===========  ===========  ===========  ===========
+
+Spread [min–max] over the 3 seeds, same rows: adam 0 on every row (start 0 wins); capped
+0.416–0.422, 0, 0, 0.186–0.193, 0.712–0.888; sep 0.392–0.396, 0, 0.869–0.969, 0.184–0.389,
+0.519–0.562; full 0.634–0.699, 0, 0, 0.462–0.504, 0.582–0.618. Ratios of the medians, capped /
+sep and capped / full: 1.07 / 0.65, 0.46 / 0.46, 0.97 / 0.88, 0.48 / 0.39, 1.58 / 1.36 (adam:
+1.33 / 0.81, 1.00 / 1.00, 1.10 / 1.00, 0.47 / 0.37, 1.41 / 1.21). Time for capped to reach full
+CMA-ES's 20 s median: 1.4, (1.0)*, (0.9)*, 5.6 (seeds 4.6, 9.0, 5.6), never (adam at n = 128:
+4.7 s).
+
+(*) full CMA-ES never left the start there: any first record reaches it.
+
+Against the targets (gradient median ≤ 0.9x separable and ≤ 0.8x full on ≥ 4 of 5; at n ≥ 128
+full CMA-ES's 20 s loss within 4 s): ``capped`` meets both ratios on 2 of 5 (n = 160 and 128),
+meets the full ratio alone on n = 80 (0.65; 1.07x separable), and loses on the two test-bed rows
+(0.97 / 0.88 on the NPID, 1.58 / 1.36 on the PID); ``adam`` meets them on 1 of 5. Time to full's
+loss at n = 128: 5.6 s (``adam`` 4.7 s), not within 4 s. What ``capped`` changes: on the three
+NPID rows (only linear feedforward leaves tuned) 0.52 → 0.42, 1.00 → 0.46, 1.00 → 0.88, the
+first two above CMA-ES's reach; on the PID rows (3 log gains beside the spline) it is no better
+than ``adam`` (0.187 against 0.181; 0.83 against 0.74), as its lr 0.05 also slows the PID's
+gains. Hence ``capped-log`` (the log gains at lr 0.2, ``TuneConfig.log_learning_rate``), run on
+the PID rows below. The gradient's seeds differ only through the second start (``start_spread``
+around the thesis' gains); on most rows start 0 (the thesis' gains) wins, so its spread is 0.
+On the test bed's y_d4 the gradient follows the fixed key's noise in part
+(``experiments/testbed_gradient.py``); the loss every method is judged on has that same key.
 """
 
 from __future__ import annotations
@@ -67,65 +107,94 @@ import pneujax  # noqa: E402
 
 pneujax.enable_compiled_cpu_loops()  # as the CLI does: each simulation loop one CPU kernel
 
-import jax.numpy as jnp  # noqa: E402
-
+from pneujax import PlantParams  # noqa: E402
 from tuning import autotune, make_space, preset  # noqa: E402
 from tuning.cmaes import BAD, popsize_for  # noqa: E402
 from tuning.objective import Problem, make_layout  # noqa: E402
-from tuning.phases import init_carry, make_optimizer, update_fn  # noqa: E402
 
-DIMS = (3, 8, 16, 32, 64, 128, 256)
-BASES = ("npid", "pid")
-METHODS = ("gradient", "cma_full", "cma_sep", "hybrid")
+NPID_FF = ("ff.k_v", "ff.k_a", "ff.k_j", "ff.fc_ff", "ff.spline")
+PROBLEMS = (
+    ("npid+pva+coulomb+spline76", NPID_FF, "yd2", "nominal"),
+    ("npid+pva+coulomb+spline156", NPID_FF, "yd3", "nominal"),
+    ("npid+pva+coulomb+spline108", NPID_FF, "yd4", "test_bed"),
+    ("pid+spline125", None, "yd2", "nominal"),
+    ("pid+spline61", None, "yd6", "test_bed"),
+)
+PLANTS = {"nominal": PlantParams, "test_bed": PlantParams.test_bed}
+GRADIENT_CONFIGS = {
+    # The gradient phase of the presets before tuning.optim (and of the base controllers'
+    # presets now): Adam at lr 0.2, the smoothing annealed from 0.3, no cap.
+    "adam": {"learning_rate": 0.2, "smoothing": 0.3, "step_cap": None},
+    # The method chosen (8 s, 1-seed development runs of the variants below, under load):
+    # Adam at lr 0.05, each tuned leaf's step capped at 0.3 in θ, no smoothing.
+    "capped": {"learning_rate": 0.05, "step_cap": 0.3, "smoothing": 0.0},
+    # The same with the log-scale leaves (a PID base's gains) at Adam's lr 0.2 (the NPID rows'
+    # tuned leaves are all linear: there it is "capped", the same program).
+    "capped-log": {
+        "learning_rate": 0.05,
+        "step_cap": 0.3,
+        "smoothing": 0.0,
+        "log_learning_rate": 0.2,
+    },
+    "cap": {"step_cap": 0.3},
+    "cap-exact": {"step_cap": 0.3, "smoothing": 0.0},
+    "cap-exact-1": {"step_cap": 0.3, "smoothing": 0.0, "n_starts": 1},
+    "lr-exact-1": {"learning_rate": 0.03, "smoothing": 0.0, "n_starts": 1},
+    "cap-cos": {"step_cap": 0.3, "lr_schedule": "cosine", "lr_warmup_steps": 5},
+    "lr.05-cap-exact": {"learning_rate": 0.05, "step_cap": 0.3, "smoothing": 0.0},
+    "lr.02-cap-exact": {"learning_rate": 0.02, "step_cap": 0.3, "smoothing": 0.0},
+    "lr.05-cap": {"learning_rate": 0.05, "step_cap": 0.3},
+    "lr.05-rowcap": {
+        "learning_rate": 0.05,
+        "step_cap": 0.3,
+        "smoothing": 0.0,
+        "step_cap_groups": "member",
+    },
+    "lr.2-leafcap": {"learning_rate": 0.2, "step_cap": 0.3, "smoothing": 0.0},
+}
+CMA = ("cma_sep", "cma_full")
 WARMUP_SEED = 10000
 
 
-def controller_for(base: str, n: int) -> tuple[str, tuple | None]:
-    """``(controller name, tuned fields or None for all)`` giving ``n`` parameters."""
-    if n < 3 or (3 < n < 8):
-        raise ValueError(f"n must be 3 or >= 8, got {n}")
-    if base == "pid":
-        return ("pid", None) if n == 3 else (f"pid+spline{n - 3}", None)
-    if base == "npid":
-        if n == 3:
-            return "npid+pva", ("ff.k_v", "ff.k_a", "ff.k_j")
-        name = f"npid+pva+coulomb+spline{n - 4}"
-        return name, ("ff.k_v", "ff.k_a", "ff.k_j", "ff.fc_ff", "ff.spline")
-    raise ValueError(f"unknown base {base!r}; valid: {list(BASES)}")
+def gradient_config(controller: str, plant_name: str, variant: dict, args, seed: int, budget):
+    """The :class:`tuning.TuneConfig` of a gradient run: the base's preset on this problem
+    (nominal plant alone, no chatter penalty, 10 s runs, the report on the tuning run itself),
+    ``method="gradient"``, the variant's fields, ``time_budget`` = ``budget``."""
+    base = preset(controller, robust=False)
+    cfg = dataclasses.replace(
+        base, method="gradient", seed=seed, duration=args.duration, tune_duration=None,
+        report_substeps=1, chatter_weight=0.0, time_budget=budget, steps=args.steps,
+    )  # fmt: skip
+    return dataclasses.replace(cfg, **variant)
 
 
-def make_problem(name, fields, traj, duration, popsize=1):
-    space = make_space(name, (traj,), band=100.0, fields=fields)
-    assert space.size >= 3
-    layout = make_layout(1, popsize, 0)
-    return Problem(space, (traj,), layout, duration=duration, substeps=1)
+def run_gradient(prob, variant, args, seed, budget):
+    """``(curve [(s, best loss)], final loss, records)`` of one ``tuning.autotune`` call."""
+    controller, fields, traj, plant_name = prob
+    cfg = gradient_config(controller, plant_name, variant, args, seed, budget)
+    curve, t0 = [], time.perf_counter()
+
+    def on_record(rec):
+        curve.append((time.perf_counter() - t0, float(np.min(rec["best"]))))
+
+    res = autotune(
+        controller, (traj,), mode="per_trajectory", config=cfg, fields=fields,
+        params=PLANTS[plant_name](), callback=on_record,
+    )  # fmt: skip
+    final = res.rmse_per_trajectory[traj] / res.rmse_thesis[traj]
+    curve.append((res.wall_s, final))
+    return curve, final, len(res.history), res.wall_s
 
 
-def run_gradient(p: Problem, budget, seed, lr, smoothing):
-    """``[(seconds, best exact loss)]`` of Adam steps for ``budget`` s."""
-    tx = make_optimizer(lr)
-    update = update_fn(p.spec, float(lr))
-    box = (p.space.log_lo, p.space.log_hi)
-    rng = np.random.default_rng(seed)
-    theta0 = np.clip(p.thesis_theta() + rng.uniform(-0.05, 0.05, p.space.size), *box)
-    carry = init_carry(tx, theta0)
-    best, curve = np.inf, []
-    t0 = time.perf_counter()
-    while (t := time.perf_counter() - t0) < budget:
-        eps = smoothing * 0.01 ** min(t / (0.5 * budget), 1.0) if t < 0.5 * budget else 0.0
-        if eps > 0:
-            loss = float(np.asarray(p.exact_loss(carry.theta))[0])
-            best = min(best, loss) if np.isfinite(loss) else best
-        carry, info = update(carry, jnp.asarray(eps), p.data, box)
-        if eps == 0:
-            loss = float(np.asarray(info["loss"])[0])
-            best = min(best, loss) if np.isfinite(loss) else best
-        curve.append((time.perf_counter() - t0, best))
-    return curve
+def cma_problem(prob, args):
+    controller, fields, traj, plant_name = prob
+    space = make_space(controller, (traj,), band=100.0, fields=fields)
+    layout = make_layout(1, popsize_for(space.size), 0)
+    return Problem(space, (traj,), layout, PLANTS[plant_name](), duration=args.duration, substeps=1)
 
 
 def run_cma(p: Problem, budget, seed, diagonal):
-    """``[(seconds, best exact loss)]`` of pycma generations for ``budget`` s."""
+    """``(curve, final loss, generations, wall s)`` of pycma for ``budget`` s."""
     import cma
 
     lo, hi = p.space.log_lo, p.space.log_hi
@@ -133,44 +202,17 @@ def run_cma(p: Problem, budget, seed, diagonal):
     opts["seed"] = seed + 1
     if diagonal:
         opts["CMA_diagonal"] = True
-    es = cma.CMAEvolutionStrategy(np.clip(p.thesis_theta()[0], lo, hi), 0.5, opts)
-    best, curve = np.inf, []
     t0 = time.perf_counter()
+    es = cma.CMAEvolutionStrategy(np.clip(p.thesis_theta()[0], lo, hi), 0.5, opts)
+    best, curve, gens = np.inf, [], 0
     while time.perf_counter() - t0 < budget:
         x = np.asarray(es.ask())
         loss = np.asarray(p.exact_loss(x))
         told = np.where(np.isfinite(loss), loss, BAD)
         es.tell(list(x), list(told))
-        best = min(best, float(told.min()))
+        best, gens = min(best, float(told.min())), gens + 1
         curve.append((time.perf_counter() - t0, best))
-    return curve
-
-
-def run_hybrid(name, fields, traj, duration, budget, seed, scale, warmup=False):
-    """The default tuner on this problem: the preset's counts times ``scale`` (its smoothing
-    anneals over its steps), capped by ``time_budget``. ``warmup``: 2 generations and 2 steps,
-    no budget (every program of the run compiled, whatever the budget would have allowed)."""
-    base = preset(name, robust=False)
-    steps, gens = (2, 2) if warmup else (base.steps * scale, base.cma_generations * scale)
-    # chatter_weight 0: the other methods minimise the RMSE alone (the NPID preset's chatter
-    # term would make the hybrid minimise another loss).
-    cfg = dataclasses.replace(
-        base, seed=seed, duration=duration, tune_duration=None, report_substeps=1, n_starts=1,
-        steps=steps, cma_generations=gens, time_budget=None if warmup else budget,
-        chatter_weight=0.0,
-    )  # fmt: skip
-    res = autotune(name, (traj,), mode="per_trajectory", config=cfg, fields=fields)
-    # The final choice at the report's accuracy; a budgeted run ends within about its budget
-    # (its clock starts at the call, problem set-up included), so the result counts as at it.
-    final = res.rmse_per_trajectory[traj] / res.rmse_thesis[traj]
-    print(f"  hybrid: {len(res.history)} records, {res.wall_s:.1f} s, status {res.status.name}")
-    return [(min(res.wall_s, budget), final)]
-
-
-def at(curve, t):
-    """Best loss of a curve at time ``t`` (inf before its first point)."""
-    vals = [b for s, b in curve if s <= t]
-    return vals[-1] if vals else np.inf
+    return curve, min(best, 1.0), gens, time.perf_counter() - t0
 
 
 def time_to(curve, target):
@@ -180,65 +222,47 @@ def time_to(curve, target):
     return np.nan
 
 
-def run_cell(base, n, args, seeds):
-    name, fields = controller_for(base, n)
-    horizon = max(args.budget, args.long)
-    grad_p = make_problem(name, fields, args.trajectory, args.duration)
-    pop_p = make_problem(name, fields, args.trajectory, args.duration, popsize_for(n))
-    assert grad_p.space.size == n, (name, grad_p.space.size)
-    runners = {
-        "gradient": lambda b, s: run_gradient(grad_p, b, s, args.lr, args.smoothing),
-        "cma_full": lambda b, s: run_cma(pop_p, b, s, False),
-        "cma_sep": lambda b, s: run_cma(pop_p, b, s, True),
-        "hybrid": lambda b, s, w=False: run_hybrid(
-            name, fields, args.trajectory, args.duration, b, s, args.hybrid_scale, w
-        ),
-    }
-    out = {}
-    for m in args.methods:
-        if m == "hybrid":  # compile every program of the run (warm-up)
-            runners[m](args.budget, WARMUP_SEED, True)
-        else:
-            runners[m](min(2.0, args.budget), WARMUP_SEED)
-        curves = []
-        for s in seeds:
-            if m == "hybrid":  # a budget changes the hybrid's plan: one run per budget
-                c = {args.budget: runners[m](args.budget, s)}
-                if args.long:
-                    c[args.long] = runners[m](args.long, s)
+def label(prob):
+    controller, _, traj, plant_name = prob
+    return controller, traj, plant_name
+
+
+def run_problem(prob, args):
+    """``{method: [(curve, final, count, wall)] per seed}``, methods interleaved per seed."""
+    grads = {f"gradient:{g}": GRADIENT_CONFIGS[g] for g in args.gradient}
+    pop = cma_problem(prob, args)
+    t = time.perf_counter()
+    for g, variant in grads.items():  # compile every program of the call (a short warm call)
+        run_gradient(prob, variant, args, WARMUP_SEED, args.warmup)
+    run_cma(pop, 0.1, WARMUP_SEED, False)
+    print(f"  warm-up {time.perf_counter() - t:.1f} s", flush=True)
+    runs = {m: [] for m in [*grads, *CMA]}
+    for s in range(args.seeds):
+        for m in runs:
+            if m in grads:
+                out = run_gradient(prob, grads[m], args, s, args.budget)
             else:
-                full = runners[m](horizon, s)
-                c = {args.budget: full}
-                if args.long:
-                    c[args.long] = full
-            curves.append(c)
-            print(f"{base} n={n} {name} {m} seed {s}: {at(c[args.budget], args.budget):.4f}")
-        out[m] = curves
-    return name, out
+                out = run_cma(pop, args.budget, s, m == "cma_sep")
+            runs[m].append(out)
+            print(f"  {m} seed {s}: {out[1]:.4f} ({out[2]} records, {out[3]:.1f} s)", flush=True)
+    return runs
 
 
-def summarise(base, n, name, cells, args):
-    b, long_ = args.budget, args.long
-    row = {"base": base, "n": n, "controller": name}
-    finals = {}
-    for m, curves in cells.items():
-        f = np.array([at(c[b], b) for c in curves])
-        finals[m] = f
-        row[f"{m}_{b:g}s"] = float(np.median(f))
-        row[f"{m}_{b:g}s_min"], row[f"{m}_{b:g}s_max"] = float(f.min()), float(f.max())
-        if long_:
-            row[f"{m}_{long_:g}s"] = float(np.median([at(c[long_], long_) for c in curves]))
-    if "gradient" in finals:
-        for m in ("cma_full", "cma_sep"):
-            if m in finals:
-                row[f"ratio_gradient_{m}"] = float(
-                    np.median(finals["gradient"]) / np.median(finals[m])
-                )
-                target = float(np.median(finals[m]))
-                times = [time_to(c[b], target) for c in cells["gradient"]]
-                row[f"t_gradient_to_{m}"] = (
-                    float(np.nanmedian(times)) if np.any(np.isfinite(times)) else np.nan
-                )
+def summarise(prob, n, runs, args):
+    controller, traj, plant_name = label(prob)
+    row = {"controller": controller, "n": n, "trajectory": traj, "plant": plant_name}
+    finals = {m: np.array([r[1] for r in rs]) for m, rs in runs.items()}
+    for m, f in finals.items():
+        row[m], row[f"{m}_min"], row[f"{m}_max"] = np.median(f), f.min(), f.max()
+        row[f"{m}_count"] = int(np.median([r[2] for r in runs[m]]))
+    for m in runs:
+        if not m.startswith("gradient"):
+            continue
+        for c in CMA:
+            row[f"{m}/{c}"] = row[m] / row[c]
+        times = [time_to(r[0], row["cma_full"]) for r in runs[m]]
+        row[f"{m}_t_full"] = np.nanmedian(times) if np.any(np.isfinite(times)) else np.nan
+        row[f"{m}_t_full_all"] = ";".join(f"{x:.1f}" for x in times)
     return row
 
 
@@ -246,104 +270,67 @@ def fmt(x, spec=".3f"):
     return "—" if x is None or not np.isfinite(x) else format(x, spec)
 
 
-def write_outputs(rows, args, out: Path):
-    out.mkdir(parents=True, exist_ok=True)
-    b = args.budget
-    with open(out / "dimension_scaling.csv", "w", newline="") as fh:
-        keys = sorted(
-            {k for r in rows for k in r}, key=lambda k: (k not in ("base", "n", "controller"), k)
-        )
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    head = ["base", "n", "controller"]
-    cols = [f"{m} {b:g} s" for m in args.methods]
-    if args.long:
-        cols += [f"{m} {args.long:g} s" for m in args.methods]
-    cols += ["grad/full", "grad/sep", "t grad→full (s)", "t grad→sep (s)"]
+def table(rows, args) -> str:
+    methods = [f"gradient:{g}" for g in args.gradient] + list(CMA)
+    head = ["problem", "n"] + [f"{m} (count)" for m in methods]
+    for g in args.gradient:
+        head += [f"{g} / sep", f"{g} / full", f"{g}: s to full's {args.budget:g} s loss"]
     lines = [
-        f"Best normalised loss (RMSE / start's RMSE, {args.trajectory}, {args.duration:g} s runs, "
-        f"nominal plant, 1 substep), median over {len(args.seeds_list)} seed(s) "
-        "[min–max], equal warm wall time. Machine: see the run's log; timings under load are "
-        "not comparable between runs.",
+        f"Final exact loss relative to the start (RMSE / RMSE of the thesis' gains, "
+        f"{args.duration:g} s runs, 1 substep), median over {args.seeds} seed(s) [min–max], "
+        f"{args.budget:g} s of warm wall time per run; count: median gradient records or "
+        "CMA-ES generations.",
         "",
-        "| " + " | ".join(head + cols) + " |",
-        "|" + "---|" * 3 + "---:|" * len(cols),
+        "| " + " | ".join(head) + " |",
+        "|---|---:|" + "---:|" * (len(head) - 2),
     ]
     for r in rows:
-        cells = [r["base"], str(r["n"]), f"`{r['controller']}`"]
-        for m in args.methods:
+        cells = [f"`{r['controller']}` {r['trajectory']} {r['plant']}", str(r["n"])]
+        for m in methods:
             cells.append(
-                f"{fmt(r.get(f'{m}_{b:g}s'))} [{fmt(r.get(f'{m}_{b:g}s_min'))}–"
-                f"{fmt(r.get(f'{m}_{b:g}s_max'))}]"
+                f"{fmt(r[m])} [{fmt(r[m + '_min'])}–{fmt(r[m + '_max'])}] ({r[m + '_count']})"
             )
-        if args.long:
-            cells += [fmt(r.get(f"{m}_{args.long:g}s")) for m in args.methods]
-        cells += [
-            fmt(r.get("ratio_gradient_cma_full")),
-            fmt(r.get("ratio_gradient_cma_sep")),
-            fmt(r.get("t_gradient_to_cma_full"), ".2f"),
-            fmt(r.get("t_gradient_to_cma_sep"), ".2f"),
-        ]
+        for g in args.gradient:
+            m = f"gradient:{g}"
+            cells += [fmt(r[f"{m}/cma_sep"], ".2f"), fmt(r[f"{m}/cma_full"], ".2f"),
+                      f"{fmt(r[f'{m}_t_full'], '.1f')} ({r[f'{m}_t_full_all']})"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
-    (out / "dimension_scaling.md").write_text("\n".join(lines) + "\n")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    bases = [x for x in BASES if any(r["base"] == x for r in rows)]
-    fig, axes = plt.subplots(1, len(bases), figsize=(5.5 * len(bases), 4), squeeze=False)
-    for ax, base in zip(axes[0], bases, strict=True):
-        rs = [r for r in rows if r["base"] == base]
-        ns = [r["n"] for r in rs]
-        for m in args.methods:
-            med = np.array([r[f"{m}_{b:g}s"] for r in rs])
-            lo = med - np.array([r[f"{m}_{b:g}s_min"] for r in rs])
-            hi = np.array([r[f"{m}_{b:g}s_max"] for r in rs]) - med
-            ax.errorbar(ns, med, yerr=[lo, hi], marker="o", capsize=3, label=m)
-        ax.set_xscale("log", base=2)
-        ax.set_xlabel("tuned parameters n")
-        ax.set_ylabel(f"best loss after {b:g} s (1 = start)")
-        ax.set_title(f"{base.upper()} base")
-        ax.grid(True, alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "dimension_scaling.png", dpi=120)
-    plt.close(fig)
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dims", default=",".join(map(str, DIMS)), help="comma-separated n")
-    ap.add_argument("--bases", default=",".join(BASES), help="npid,pid")
-    ap.add_argument("--methods", default=",".join(METHODS), help=",".join(METHODS))
-    ap.add_argument("--seeds", type=int, default=5, help="seeds per cell (default 5)")
-    ap.add_argument("--budget", type=float, default=20.0, help="warm seconds per run (20)")
-    ap.add_argument("--long", type=float, default=60.0, help="second column, s (0: none)")
-    ap.add_argument("--duration", type=float, default=10.0, help="run length, s (10)")
-    ap.add_argument("--trajectory", default="yd1")
-    ap.add_argument("--lr", type=float, default=0.2, help="Adam step in θ units (0.2)")
-    ap.add_argument("--smoothing", type=float, default=0.0, help="gradient's initial smoothing")
+    ap.add_argument("--problems", default=",".join(map(str, range(len(PROBLEMS)))),
+                    help="indices into PROBLEMS (default all)")  # fmt: skip
     ap.add_argument(
-        "--hybrid-scale", type=int, default=10, help="hybrid: preset counts times this (10)"
+        "--gradient", default="adam,capped", help=f"comma list of {list(GRADIENT_CONFIGS)}"
     )
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budget", type=float, default=20.0, help="warm seconds per run (20)")
+    ap.add_argument("--warmup", type=float, default=3.0, help="the warm-up call's budget, s")
+    ap.add_argument("--duration", type=float, default=10.0, help="run length, s (10)")
+    ap.add_argument("--steps", type=int, default=30, help="gradient: TuneConfig.steps (30)")
     ap.add_argument("--out", default="results/dimension_scaling")
     args = ap.parse_args(argv)
-    dims = [int(x) for x in args.dims.split(",")]
-    bases = [x.strip() for x in args.bases.split(",")]
-    args.methods = [x.strip() for x in args.methods.split(",")]
-    bad = [m for m in args.methods if m not in METHODS]
+    args.gradient = [g.strip() for g in args.gradient.split(",")]
+    bad = [g for g in args.gradient if g not in GRADIENT_CONFIGS]
     if bad or args.seeds < 1 or args.budget <= 0:
-        raise SystemExit(f"bad --methods {bad} / --seeds / --budget")
-    args.seeds_list = list(range(args.seeds))
+        raise SystemExit(f"bad --gradient {bad} / --seeds / --budget")
     rows = []
-    for base in bases:
-        for n in dims:
-            name, cells = run_cell(base, n, args, args.seeds_list)
-            rows.append(summarise(base, n, name, cells, args))
-    write_outputs(rows, args, Path(args.out))
-    print((Path(args.out) / "dimension_scaling.md").read_text())
+    for i in (int(x) for x in args.problems.split(",")):
+        prob = PROBLEMS[i]
+        n = make_space(prob[0], (prob[2],), band=100.0, fields=prob[1]).size
+        print(f"== {label(prob)} n = {n}", flush=True)
+        rows.append(summarise(prob, n, run_problem(prob, args), args))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "dimension_scaling.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    text = table(rows, args)
+    (out / "dimension_scaling.md").write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -32,10 +32,12 @@ CMA-ES the best told loss. Chatter weight 0 for all (the RMSE alone).
 Gradient configurations (``--gradient``, comma list of ``GRADIENT_CONFIGS`` keys; each on top of
 the base's preset with ``method="gradient"``, 2 starts, ``steps`` 30 as the schedule's length,
 ``time_budget`` = the budget so the steps are open-ended): ``adam`` (the presets' gradient phase
-before :mod:`tuning.optim`: Adam at lr 0.2, the smoothing annealed from 0.3, no cap) and
-``capped`` (what the presets of a learned feedforward now run, :mod:`tuning.presets`: lr 0.05,
-each tuned leaf's step capped at 0.3 in θ, exact controllers), plus the variants the choice was
-made from (8 s, 1 seed, under load; the numbers are in the commit log of this file).
+before :mod:`tuning.optim`: Adam at lr 0.2, the smoothing annealed from 0.3, no cap),
+``capped`` (lr 0.05, each tuned leaf's step capped at 0.3 in θ, exact controllers) and
+``capped-log`` (the same with the log-scale leaves at lr 0.2: what the presets of a learned
+feedforward now run, :mod:`tuning.presets`; on the NPID rows, whose tuned leaves are all
+linear, it is ``capped``, the same program), plus the variants the choice was made from (8 s,
+1 seed, under load; see the end).
 
 Per problem and method: the median over seeds of the final loss [min–max], the ratios of the
 medians gradient / separable and gradient / full, and the time the gradient (median over
@@ -84,10 +86,35 @@ NPID rows (only linear feedforward leaves tuned) 0.52 → 0.42, 1.00 → 0.46, 1
 first two above CMA-ES's reach; on the PID rows (3 log gains beside the spline) it is no better
 than ``adam`` (0.187 against 0.181; 0.83 against 0.74), as its lr 0.05 also slows the PID's
 gains. Hence ``capped-log`` (the log gains at lr 0.2, ``TuneConfig.log_learning_rate``), run on
-the PID rows below. The gradient's seeds differ only through the second start (``start_spread``
+the PID rows in a second run (``--problems 3,4 --gradient capped-log``, 00:55–01:03 UTC, load
+average 16–18; the gradient got about half the records of the first run):
+
+=====================  ===  =======================  ===================  ===================
+problem                n    capped-log               sep CMA-ES           full CMA-ES
+=====================  ===  =======================  ===================  ===================
+pid+spline125 yd2      128  0.206 [0.198–0.218] (49)  0.405 [0.351–0.407]  0.491 [0.462–0.514]
+pid+spline61 yd6 tb    64   0.643 [0.643–0.684] (48)  0.526 [0.526–0.562]  0.610 [0.561–0.619]
+=====================  ===  =======================  ===================  ===================
+
+capped-log / sep and / full: 0.51 / 0.42 and 1.22 / 1.05; time to full's 20 s loss at n = 128:
+8.7 s (9.6, 8.5, 8.7). With the NPID rows of ``capped``, the preset's method now meets both
+target ratios on 2 of 5 (n = 160, 128), the full-CMA-ES ratio alone on n = 80, and loses on both
+test-bed rows (less than before on the PID's: 1.22x separable against 1.41x for ``adam``).
+Not met: ≥ 4 of 5, and full CMA-ES's loss within 4 s at n ≥ 128.
+
+The gradient's seeds differ only through the second start (``start_spread``
 around the thesis' gains); on most rows start 0 (the thesis' gains) wins, so its spread is 0.
 On the test bed's y_d4 the gradient follows the fixed key's noise in part
 (``experiments/testbed_gradient.py``); the loss every method is judged on has that same key.
+
+Development runs (8 s, 1 seed, load average 10–20; the first three rounds capped a member's
+whole step, ``step_cap_groups="member"``, before the cap per leaf existed): on the test-bed
+NPID (n = 112) lr 0.2 + cap 0.3 with smoothing 0.957 (6 s), exact 0.877, exact with 1 start
+0.915, lr 0.03 uncapped 0.872, lr 0.05 + cap 0.875, lr 0.02 + cap 0.893, lr 0.05 + cap with
+smoothing 0.952 (CMA-ES 0.977–1.0); npid spline76: lr 0.2 + cap exact 0.480 (sep 0.606);
+pid+spline125: lr 0.2 + cap with smoothing 0.626, exact 0.507, lr 0.05 + cap exact 0.375 (sep
+0.557); npid spline156: lr 0.05 + cap exact 0.960, the others 1.000; pid+spline61 test bed: lr
+0.05 + cap exact 0.902 (per leaf 0.898), lr 0.2 + cap per leaf 0.846 (sep 0.593–0.596).
 """
 
 from __future__ import annotations

@@ -115,7 +115,11 @@ def test_presets_of_gpi_and_extended_names():
     ext = preset("npid@y8+pva+spline64")
     base = preset("npid")
     assert ext.tune_duration is None and ext.explore_samples == 0
-    assert dataclasses.replace(ext, tune_duration=base.tune_duration) == base
+    # tuning.presets._extended: the capped gradient method of a learned feedforward
+    learned = dict(learning_rate=0.05, step_cap=0.3, smoothing=0.0, log_learning_rate=0.2)
+    assert all(getattr(ext, k) == v for k, v in learned.items())
+    same = {k: getattr(base, k) for k in ("tune_duration", *learned)}
+    assert dataclasses.replace(ext, **same) == base
     assert preset("smc+pva").tune_duration == preset("smc").tune_duration
     with pytest.raises(ValueError, match="no tuning preset"):
         preset("nope+pva")

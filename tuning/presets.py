@@ -123,14 +123,28 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
 # * no random exploration: random points in a box of tens to hundreds of entries (the spline's
 #   ±5 V per coefficient) are almost all worse than the start, and at n >= 64 the hybrid is the
 #   gradient phase alone anyway (TuneConfig.hybrid_gradient_min, tuning.autotune.search_plan).
-# The step size 0.2 is in θ units: 0.2 in log-gain, and 0.2 V for a spline coefficient (its box
-# of ±5 V is 10 wide in θ, tuning.space).
+# The step size is in θ units: 0.2 is 0.2 in log-gain, and 0.2 V for a spline coefficient (its
+# box of ±5 V is 10 wide in θ, tuning.space).
+# * With a learned feedforward, the gradient phase is Adam with each tuned leaf's step capped
+#   at 0.3 in θ (TuneConfig.step_cap, tuning.optim: the spline's coefficients together move at
+#   most 0.3 per step, a scalar leaf keeps Adam's step), lr 0.05 for the linear leaves (the
+#   feedforward) and 0.2 for the log ones (a base's gains, log_learning_rate), on the exact
+#   controllers (smoothing 0: the smoothed steps see the exact loss only every eval_every
+#   steps). Why: Adam's first step has norm lr·√n, 2.1 at lr 0.2 and n = 112, where the
+#   test-bed loss is back above the start from ~0.4 on (experiments/testbed_gradient.py).
+#   Measured with tuning.autotune(method="gradient") itself (experiments/dimension_scaling.py,
+#   3 seeds, 20 s warm, a loaded 2-core CPU), against the old lr 0.2 + smoothing: NPID
+#   feedforward n = 80/160/112 (test bed) 0.522/1.000/1.000 -> 0.419/0.455/0.881 (same run);
+#   the PID rows (log gains at 0.2, a second run) n = 128 0.181 -> 0.206 with half the steps
+#   (load), n = 64 test bed 0.741 -> 0.643. Not measured below n = 64 (a hybrid's gradient
+#   phase there runs the same settings).
 
 
 def _extended(base: TuneConfig, ext) -> TuneConfig:
     changes = {"explore_samples": 0}
     if ext.spline:
-        changes["tune_duration"] = None
+        changes.update(tune_duration=None, learning_rate=0.05, step_cap=0.3, smoothing=0.0,
+                       log_learning_rate=0.2)  # fmt: skip
     return dataclasses.replace(base, **changes)
 
 

@@ -55,6 +55,15 @@ forward reference, 17–64 ms, is what load moves most): the reported rise is in
 Whether the ratio is ≤ 5x needs a quiet machine; no change was made for it (none could be
 judged at this noise).
 
+Issue 23 item 2, a turn later (method helper): ``--public-api`` also offers
+``simulate-grad-unroll2`` / ``-unroll4`` (the same gradient with ``lax.scan`` unrolled 2 or 4
+samples per iteration; run only when named). Measured once, 01:05–01:19 UTC, load average
+16–18 (four other engineers' jobs and this helper's tests beside it), ``--public-api
+--controllers pid,npid --methods simulate-grad,simulate-grad-unroll2 --repeats 5``:
+simulate-grad 7.98x (PID, forward 37 ms) and 4.97x (NPID, 57 ms); unrolled by 2, 12.3x and
+10.6x. Unrolling doubles the reverse pass's cost, so nothing changed; the checkpoint policy and
+the guard's residuals were not tried this turn (no quiet machine to judge a 10-20 % change on).
+
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api]``
 """
@@ -70,6 +79,8 @@ import time
 
 METHODS = ("reverse-ckpt", "reverse-unguarded", "reverse-naive", "forward-ckpt", "forward")
 PUBLIC_METHODS = ("simulate-grad", "simulate-grad-unguarded", "tracking_rmse-grad")
+PUBLIC_EXTRA = ("simulate-grad-unroll2", "simulate-grad-unroll4")
+"""``--public-api`` methods run only when named: the scan unrolled 2 or 4 samples per step."""
 
 
 def measure(args) -> dict:
@@ -182,10 +193,10 @@ def measure_public(args) -> dict:
                 leaves[i] = jnp.exp(theta[j, k])
             return type(base[j])(*leaves)
 
-        def loss_sim(theta, guard="reverse", name=name, gains_of=gains_of):
+        def loss_sim(theta, guard="reverse", unroll=1, name=name, gains_of=gains_of):
             r = [
                 simulate(name, gains_of(theta, j), t, params, duration=args.duration,
-                         grad_guard=guard).rmse
+                         grad_guard=guard, unroll=unroll).rmse
                 for j, t in enumerate(THESIS_TRAJECTORIES)
             ]  # fmt: skip
             return jnp.mean(jnp.stack(r))
@@ -204,6 +215,12 @@ def measure_public(args) -> dict:
                 jax.value_and_grad(lambda th, f=loss_sim: f(th, "none"))
             ),
             "tracking_rmse-grad": jax.jit(jax.value_and_grad(loss_trm)),
+            "simulate-grad-unroll2": jax.jit(
+                jax.value_and_grad(lambda th, f=loss_sim: f(th, "reverse", 2))
+            ),
+            "simulate-grad-unroll4": jax.jit(
+                jax.value_and_grad(lambda th, f=loss_sim: f(th, "reverse", 4))
+            ),
         }
         chosen = ["forward-only"] + [m for m in args.methods.split(",") if m in fns]
         _interleaved(fns, chosen, theta0, args, table, name, len(idx))

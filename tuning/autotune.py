@@ -43,6 +43,7 @@ from pneujax.status import RESULTS
 from .cmaes import popsize_for
 from .driver import TuneState, initial_state, run_phases, template_state
 from .objective import GRAD_METHODS, Problem, make_layout, normalised_loss
+from .optim import CAP_GROUPS, check_method, method_of
 from .phases import CMAES, Explore, Gradient, initial_theta
 from .robust import check_risk, draw_ensemble, nominal_plant, validate_ranges
 from .space import DEFAULT_BAND, make_space
@@ -162,6 +163,18 @@ class TuneConfig:
             step count and the run uses its budget; True, every count stays a maximum and the
             budget only caps the run (a count-bounded run with a safety stop: same seed, same
             gains as without it while the cap is not reached).
+        step_cap: Largest L2 norm of one member's gradient step in ``θ`` (None, the default:
+            no cap; :mod:`tuning.optim`). Adam's first step has norm ``learning_rate·√n``.
+        lr_schedule: ``"constant"`` (default) or ``"cosine"``: a linear warm-up over
+            ``lr_warmup_steps`` steps, then a cosine decay to ``lr_final_fraction`` of
+            ``learning_rate`` at ``steps`` (:func:`tuning.optim.build`).
+        lr_warmup_steps: Warm-up steps of ``"cosine"`` (>= 0, below ``steps``).
+        lr_final_fraction: End of ``"cosine"``'s decay, a fraction of ``learning_rate``.
+        step_cap_groups: ``"leaf"`` (default): ``step_cap`` holds for each tuned leaf's part
+            of a step (a scalar gain, a spline's coefficients); ``"member"``: for the whole.
+        log_learning_rate: Adam's step size for the log-scale leaves (a base controller's
+            gains), ``learning_rate`` then being the linear leaves' (a feedforward); None
+            (default): ``learning_rate`` for all.
     """
 
     steps: int = 60
@@ -198,6 +211,12 @@ class TuneConfig:
     cma_full_max: int = 32
     hybrid_gradient_min: int = 64
     budget_caps_only: bool = False
+    step_cap: float | None = None
+    lr_schedule: str = "constant"
+    lr_warmup_steps: int = 0
+    lr_final_fraction: float = 0.1
+    step_cap_groups: str = "leaf"
+    log_learning_rate: float | None = None
 
     def validate(self) -> None:
         def bad(name, value, why):
@@ -249,6 +268,13 @@ class TuneConfig:
             check_risk(self.risk, self.cvar_alpha, self.risk_temperature)
             if self.uncertainty is not None:
                 validate_ranges(self.uncertainty)
+        if self.log_learning_rate is not None and not (
+            np.isfinite(self.log_learning_rate) and self.log_learning_rate > 0
+        ):
+            bad("log_learning_rate", self.log_learning_rate, "a finite number > 0 or None")
+        check_method(method_of(self))
+        if self.step_cap_groups not in CAP_GROUPS:
+            bad("step_cap_groups", self.step_cap_groups, f"one of {list(CAP_GROUPS)}")
         if not isinstance(self.budget_caps_only, bool):
             bad("budget_caps_only", self.budget_caps_only, "True or False")
         for name in ("cma_full_max", "hybrid_gradient_min"):

@@ -38,6 +38,7 @@ import optax
 
 from .cmaes import BAD, member_rows
 from .objective import Problem, Spec, _jit, _member_loss, _sim_metrics, value_and_grad_fn
+from .optim import build_injected, method_of, static_part
 from .rollback import RollbackState, member_finite, reset_members, rollback_nonfinite
 
 
@@ -308,25 +309,22 @@ def steps_per_dispatch(problem: Problem) -> int:
     return int(min(MAX_STEPS, max(1, DISPATCH_WORK // max(work, 1))))
 
 
-def make_optimizer(learning_rate: float) -> optax.GradientTransformationExtraArgs:
-    """Adam on log-gains at ``learning_rate`` (:func:`inner_optimizer`), wrapped in the
-    per-member NaN rollback (:func:`tuning.rollback.rollback_nonfinite`, half step per
-    rollback)."""
-    return rollback_nonfinite(inner_optimizer(learning_rate), shrink=0.5)
+def make_optimizer(method) -> optax.GradientTransformationExtraArgs:
+    """The inner optimiser of ``method`` (a :class:`tuning.optim.Method` or a bare learning
+    rate; :func:`inner_optimizer`), wrapped in the per-member NaN rollback
+    (:func:`tuning.rollback.rollback_nonfinite`, half step per rollback)."""
+    return rollback_nonfinite(inner_optimizer(method), shrink=0.5)
 
 
-def inner_optimizer(learning_rate: float) -> optax.GradientTransformation:
-    """The optimiser the rollback wraps: ``optax.adam(learning_rate)`` with the learning rate
-    in its state (``optax.inject_hyperparams``), so that one compiled update serves every
-    learning rate: the programs built from it (:func:`steps_fn`) read the rate from the carry,
-    never from this argument."""
-    static = ("b1", "b2", "eps", "eps_root")
-    return optax.inject_hyperparams(optax.adam, static_args=static)(learning_rate=learning_rate)
-
-
-_ANY_LR = 1.0
-"""The learning rate the compiled programs' optimiser is built with: a placeholder, since the
-rate they use is the one in the carry's state (:func:`inner_optimizer`)."""
+def inner_optimizer(method) -> optax.GradientTransformation:
+    """The optimiser the rollback wraps (:func:`tuning.optim.build_injected`): ``method`` a
+    :class:`tuning.optim.Method` (the config's :func:`tuning.optim.method_of`: Adam with its
+    schedule, step cap and per-leaf rates) or a bare learning rate (``optax.adam``), with the
+    learning rate in its state (``optax.inject_hyperparams``), so that one compiled update
+    serves every learning rate: the programs built from it (:func:`steps_fn`) are keyed by the
+    method's other settings (:func:`tuning.optim.static_part`) and read the rate from the
+    carry, never from this argument."""
+    return build_injected(method)
 
 
 def init_carry(tx, theta0, loss0=None) -> TuneCarry:
@@ -357,16 +355,20 @@ def _update_step(spec: Spec, tx):
     return update
 
 
-@lru_cache(maxsize=64)
-def update_fn(spec: Spec, learning_rate: float = _ANY_LR):
+def update_fn(spec: Spec, method=1.0):
     """Jitted ``update(carry, smoothing, data, box) -> (carry, info)``: one Adam step of every
     member (rolled back where non-finite), projected onto ``box = (log_lo, log_hi)``; at
     ``smoothing == 0`` the evaluated loss is exact and updates the best-so-far. ``info``: the
     member losses ``loss`` and whether they were finite, ``ok`` ``(M,)``. The learning rate is
-    the carry's (:func:`inner_optimizer`; ``learning_rate`` is kept for old callers and
-    ignored). The tuner itself runs :func:`steps_fn`; this one step is for experiments."""
-    del learning_rate
-    step = _update_step(spec, make_optimizer(_ANY_LR))
+    the carry's (:func:`inner_optimizer`): ``method`` (a :class:`tuning.optim.Method` or a
+    bare learning rate) keys the program by its other settings only. The tuner itself runs
+    :func:`steps_fn`; this one step is for experiments."""
+    return _update_fn(spec, static_part(method))
+
+
+@lru_cache(maxsize=64)
+def _update_fn(spec: Spec, fixed):
+    step = _update_step(spec, make_optimizer(fixed))
 
     def update(carry, smoothing, data, box):
         carry, (loss, ok) = step(carry, smoothing, data, box)
@@ -375,8 +377,7 @@ def update_fn(spec: Spec, learning_rate: float = _ANY_LR):
     return _jit(spec, update, "update")
 
 
-@lru_cache(maxsize=64)
-def steps_fn(spec: Spec, max_steps: int = MAX_STEPS):
+def steps_fn(spec: Spec, method=1.0, max_steps: int = MAX_STEPS):
     """Jitted ``run(carry, n, smoothing (K,), exact (K,), restart, data, box) -> (carry,
     info)``: the first ``n`` (``()`` int, ``0 <= n <= K = max_steps``) of ``K`` optimiser steps
     of :func:`update_fn`'s update, as one ``lax.scan`` over the carry (``smoothing[i]``: step
@@ -386,11 +387,18 @@ def steps_fn(spec: Spec, max_steps: int = MAX_STEPS):
     step ``i``. ``restart = (src (M,), mask (M,), loss (M,))`` is applied before the first step
     (:func:`_restarted`; ``mask`` all False: none). ``info``: per step ``loss`` and ``ok``
     ``(K, M)`` and the best-so-far ``best`` ``(K, M)`` after it (NaN, False and the carry's
-    best past ``n``)."""
+    best past ``n``). ``method`` (a :class:`tuning.optim.Method` or a bare learning rate) keys
+    the program by its settings other than the learning rate (:func:`tuning.optim.static_part`):
+    the rate is the carry's."""
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
-    tx = make_optimizer(_ANY_LR)
-    inner = inner_optimizer(_ANY_LR)
+    return _steps_fn(spec, static_part(method), int(max_steps))
+
+
+@lru_cache(maxsize=64)
+def _steps_fn(spec: Spec, fixed, max_steps: int):
+    tx = make_optimizer(fixed)
+    inner = inner_optimizer(fixed)
     step = _update_step(spec, tx)
     m = spec.layout.n_members
 
@@ -462,7 +470,8 @@ class Gradient:
     def __init__(self, problem: Problem, config):
         self.problem, self.config, self.count = problem, config, int(config.steps)
         self.box = (problem.space.log_lo, problem.space.log_hi)
-        self.tx = make_optimizer(config.learning_rate)
+        self.method = method_of(config, problem.space)
+        self.tx = make_optimizer(self.method)
         self.reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at else -1
 
     def template(self) -> GradState:
@@ -513,7 +522,7 @@ class Gradient:
         n = self.span(k, limit)
         eps = np.array([cfg.smoothing_at(k + i) if i < n else 0.0 for i in range(MAX_STEPS)])
         exact = np.array([i < n and self._exact_before(k + i) for i in range(MAX_STEPS)])
-        run = steps_fn(p.spec)
+        run = steps_fn(p.spec, self.method)
         carry, info = run(carry, _count(n), eps, exact, restart, p.data, self.box)
         carry, info = jax.device_get((carry, info))
         bad = np.sum(~info["ok"], axis=1)

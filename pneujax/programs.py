@@ -24,6 +24,16 @@ Reading the record::
 programs' executables with their XLA compilations on a thread pool (jaxlib releases the GIL
 while compiling); tracing and lowering stay in sequence.
 
+**Building ahead.** Inside :func:`building` (this thread only) a program call builds its
+executable if no thread has it or is building it, and returns zeros of its outputs' shapes
+without running anything: walking a later job's code there builds what that job will call,
+with placeholder values (only shapes, dtypes, weak types and tree structure make a key).
+:func:`prefetch` does that walk on a background thread while the caller computes, so the XLA
+compilations of later work use a core the caller leaves idle. A call whose key is being built
+by another thread waits for that build instead of building it twice; if that build fails, the
+caller builds it itself (and sees the error, if there is one). A background build changes no
+number: the executable is the one a build on the calling thread gives.
+
 The library sets no JAX option: the persistent compilation cache is the caller's choice, and a
 program it answers still counts here (``cache_hit`` True, small ``compile_s``).
 """
@@ -33,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -46,10 +57,13 @@ from jax.sharding import SingleDeviceSharding
 
 __all__ = [
     "Program",
+    "Prefetch",
     "Record",
     "Recorder",
+    "building",
     "jit",
     "precompile",
+    "prefetch",
     "records",
     "recording",
     "summary",
@@ -61,6 +75,8 @@ _RECORDS: list = []
 _ACTIVE: list = []  # open recorders, innermost last
 _HITS = threading.local()  # persistent-cache hits seen by this thread's current compile
 _LISTENING = False
+_LOCAL = threading.local()  # .building: inside building(); .stop: the Event that cancels it
+_LOG = logging.getLogger(__name__)
 
 _HIT_EVENT = "/jax/compilation_cache/cache_hits"
 
@@ -237,6 +253,8 @@ class Program:
             **jit_kwargs,
         )  # fmt: skip
         self._exes: dict = {}
+        self._inflight: dict = {}  # key -> threading.Event set when that build ends
+        self._outs: dict = {}  # key -> output shapes (what building() returns zeros of)
         self.__wrapped__ = self.jitted
         self.__doc__ = getattr(fn, "__doc__", None)
         self.__name__ = getattr(fn, "__name__", self.name)
@@ -274,10 +292,12 @@ class Program:
         return f"{st}; {shapes}" if st else shapes
 
     # -- building ----------------------------------------------------------------------
-    def _lower(self, args, kwargs):
+    def _lower(self, args, kwargs, key=None):
         t0 = time.perf_counter()
         traced = self.jitted.trace(*args, **kwargs)
         t1 = time.perf_counter()
+        if key is not None:
+            self._outs[key] = traced.out_info
         lowered = traced.lower()
         t2 = time.perf_counter()
         return lowered, t1 - t0, t2 - t1
@@ -298,10 +318,39 @@ class Program:
         _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit))
         return exe
 
-    def _build(self, key, args, kwargs):
-        lowered, tr, lo = self._lower(args, kwargs)
-        exe, co, hit = self._compile(lowered)
-        return self._store(key, exe, tr, lo, co, hit)
+    def _build(self, key, args, kwargs, wait: bool = True):
+        """The executable of ``key``, built here unless another thread has it or is building
+        it: then wait for that build (``wait``; if it failed, build here) or return None."""
+        with _LOCK:
+            exe = self._exes.get(key)
+            if exe is not None:
+                return exe
+            done = self._inflight.get(key)
+            mine = done is None
+            if mine:
+                done = self._inflight[key] = threading.Event()
+        if not mine:
+            if not wait:
+                return None
+            done.wait()
+            exe = self._exes.get(key)
+            return exe if exe is not None else self._build(key, args, kwargs)
+        try:
+            lowered, tr, lo = self._lower(args, kwargs, key)
+            exe, co, hit = self._compile(lowered)
+            return self._store(key, exe, tr, lo, co, hit)
+        finally:
+            with _LOCK:
+                self._inflight.pop(key, None)
+            done.set()
+
+    def _placeholder(self, key, args, kwargs):
+        """Zeros (numpy) of the outputs' shapes and dtypes at ``key``: what a call inside
+        :func:`building` returns."""
+        out = self._outs.get(key)
+        if out is None:
+            out = self._outs[key] = self.jitted.eval_shape(*args, **kwargs)
+        return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out)
 
     def __call__(self, *args, **kwargs):
         statics, dargs, dkwargs = self._split(args, kwargs)
@@ -312,6 +361,13 @@ class Program:
             return self.jitted(*args, **kwargs)
         if key is None:  # inside a caller's trace: inline the plain jitted function
             return self.jitted(*args, **kwargs)
+        if getattr(_LOCAL, "building", False):  # build only (building(), prefetch())
+            stop = getattr(_LOCAL, "stop", None)
+            if stop is not None and stop.is_set():
+                raise _Stopped
+            if exe is None:
+                self._build(key, args, kwargs, wait=False)
+            return self._placeholder(key, args, kwargs)
         if exe is None:
             exe = self._build(key, args, kwargs)
         if _ACTIVE:  # a recording block is open: note the use (cheap: a dict lookup)
@@ -362,7 +418,7 @@ def precompile(jobs, workers: int | None = None) -> int:
         if key is None or key in prog._exes or (id(prog), key) in seen:
             continue
         seen.add((id(prog), key))
-        lowered, tr, lo = prog._lower(args, kwargs)
+        lowered, tr, lo = prog._lower(args, kwargs, key)
         todo.append((prog, key, lowered, tr, lo))
     if not todo:
         return 0
@@ -374,3 +430,83 @@ def precompile(jobs, workers: int | None = None) -> int:
     for (prog, key, _, tr, lo), (exe, co, hit) in zip(todo, built, strict=True):
         prog._store(key, exe, tr, lo, co, hit)
     return len(todo)
+
+
+class _Stopped(Exception):
+    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped."""
+
+
+@contextmanager
+def building():
+    """Build only, on this thread: inside the block a program call builds its executable (if
+    no thread has it or is building it) and returns zeros of its outputs' shapes and dtypes
+    (numpy), running nothing. Code walked here sees placeholder values, so it should only
+    *call* programs: what it computes from their outputs is meaningless. Nothing is noted in
+    :attr:`Recorder.used` (the block runs nothing)."""
+    before = getattr(_LOCAL, "building", False)
+    _LOCAL.building = True
+    try:
+        yield
+    finally:
+        _LOCAL.building = before
+
+
+class Prefetch:
+    """A background thread that builds the programs of ``items`` in order (:func:`prefetch`).
+
+    Attributes:
+        errors: ``[(item index, "Type: message")]`` of the items whose walk raised (the walk of
+            that item stops there; the programs it did not reach are built by their caller
+            when it needs them). Also logged (``logging``, warning level).
+    """
+
+    def __init__(self, items):
+        self.errors: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(list(items),), name="pneujax-prefetch", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, items) -> None:
+        _LOCAL.stop = self._stop
+        with building(), np.errstate(all="ignore"):
+            for i, item in enumerate(items):
+                if self._stop.is_set():
+                    return
+                try:
+                    if callable(item):
+                        item()
+                    else:
+                        prog, args = item[0], tuple(item[1])
+                        prog(*args, **(dict(item[2]) if len(item) > 2 else {}))
+                except _Stopped:
+                    return
+                except Exception as err:  # never lost, never fatal: the caller builds it
+                    self.errors.append((i, f"{type(err).__name__}: {err}"))
+                    _LOG.warning("background build of item %d stopped: %s", i, self.errors[-1][1])
+
+    @property
+    def done(self) -> bool:
+        """True once every item was walked (or the thread was stopped)."""
+        return not self._thread.is_alive()
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the walk to end (at most ``timeout`` s); returns :attr:`done`."""
+        self._thread.join(timeout)
+        return self.done
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """Start no more builds, wait at most ``timeout`` s for the one in progress (an XLA
+        compilation cannot be cut short); returns :attr:`done`."""
+        self._stop.set()
+        return self.join(timeout)
+
+
+def prefetch(items) -> Prefetch:
+    """Build the programs of ``items`` on a background thread, in order, while the caller goes
+    on: each item is a callable walked inside :func:`building` (e.g. the set-up and one step of
+    a later job), or a ``(program, args)`` / ``(program, args, kwargs)`` triple. A program the
+    caller needs meanwhile is built once: the caller waits for a build in progress. Returns the
+    :class:`Prefetch` (``stop()`` it when the work that needed it ends)."""
+    return Prefetch(items)

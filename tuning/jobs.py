@@ -12,6 +12,11 @@ one call of :func:`tuning.autotune` (the single search) on every trajectory of o
 Each job is checkpointed in its own file (:meth:`Job.file_name`) under its own key
 (:func:`checkpoint_key`: the problem and every setting of its search), so a resumed run
 continues each job where it stopped, and a checkpoint of another problem is refused.
+
+:func:`warm_job` walks a job's set-up and one step of each of its phases inside
+:func:`pneujax.programs.building`, which builds the programs the job will call without running
+any of them: :func:`tuning.product.run_plan` does that for the later jobs on a background thread
+(:func:`pneujax.programs.prefetch`) while the first ones search.
 """
 
 from __future__ import annotations
@@ -132,6 +137,49 @@ def checkpoint_key(controller: str, trajectories, mode: str, config: TuneConfig,
 def job_key(job: Job, trajectories, plant=None) -> dict:
     """:func:`checkpoint_key` of ``job``."""
     return checkpoint_key(job.controller, trajectories, job.mode, job.config, plant)
+
+
+def warm_job(job: Job, trajectories, params=None) -> None:
+    """Walk ``job``'s search as :func:`tuning.autotune` would run it, one step of each phase
+    (the gradient phase's reseeding step and restart too) and the final report, calling each
+    program it needs. Meant for :func:`pneujax.programs.building` (then it builds those
+    programs and runs none; every value it sees is a placeholder), where it changes nothing a
+    run computes: no shared state is written, and CMA-ES is not stepped (pycma seeds numpy's
+    global generator, which the run's own CMA-ES draws from), only its population evaluated.
+    ``params``: the run's nominal plant (None: :func:`tuning.robust.nominal_plant`)."""
+    import numpy as np
+
+    from pneujax.controllers import get_controller
+
+    from .autotune import build_phases
+    from .phases import CMAES, Gradient, restart_fn
+    from .robust import draw_ensemble, nominal_plant
+    from .space import make_space
+
+    cfg, trajectories = job.config, tuple(trajectories)
+    space = make_space(get_controller(job.controller).name, trajectories, cfg.band)
+    ensemble = None
+    if cfg.ensemble:
+        params = nominal_plant() if params is None else params
+        ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, cfg.uncertainty, params)
+    phases, final = build_phases(space, trajectories, job.mode, cfg, params, ensemble)
+    prev = None
+    for ph in phases:
+        s = ph.init(prev)
+        if isinstance(ph, CMAES):
+            lay = ph.pop.layout
+            ph.pop.exact_loss(np.zeros((lay.n_members, ph.pop.space.size)))
+        else:
+            s, _ = ph.step(s)
+        if isinstance(ph, Gradient):
+            if ph.reseed_step > 0:
+                ph.problem.cross_rmse(np.zeros((1, ph.problem.space.size)))
+                n = ph.problem.layout.n_members
+                restart = restart_fn(ph.problem.spec, float(cfg.learning_rate))
+                restart(s.carry, np.arange(n), np.zeros(n, bool), np.zeros(n))
+            s = ph.finish(s)
+        prev = ph.best(s)
+    final.report_metrics(np.asarray(prev[0]), cfg.report_substeps)
 
 
 def load_checkpoints(jobs: list[Job], trajectories, plant, folder) -> dict:

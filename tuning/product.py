@@ -19,6 +19,13 @@ result (:mod:`pneujax.cli.autotune_outputs`): the same arguments give the same `
 bit for bit. :func:`plan_robust` checks the inputs and decides the jobs without computing
 anything; :func:`run_plan` runs a plan (``tune_robust`` is the two in turn).
 
+**Background compilation** (``background_compile``, on by default): while the jobs run, a
+background thread builds the programs of the jobs, the pick and the held-out report in the
+order the run will need them (:func:`pneujax.programs.prefetch` of :func:`tuning.jobs.warm_job`
+and :func:`_warm_post`), so that their XLA compilations use a core the search leaves idle. It
+changes no result (an executable is the same whichever thread builds it, and the walk writes
+nothing a run reads), only when each program is built.
+
 A run stops by its counts (same seed, same gains, on every machine). Ctrl-C (a
 ``KeyboardInterrupt`` inside a search) keeps the jobs done and the best so far of the one in
 progress and runs no more (``status`` ``interrupted``); the pick and the held-out report are
@@ -264,6 +271,7 @@ def tune_robust(
     checkpoint_dir=None,
     resume: bool | dict = False,
     progress: Callable | None = None,
+    background_compile: bool = True,
     **overrides,
 ) -> RobustResult:
     """Tune ``controllers`` on ``trajectories`` as ``pneujax autotune`` does (module docstring).
@@ -304,6 +312,9 @@ def tune_robust(
         progress: ``progress(job, record, seconds)`` after every step of every job
             (:class:`tuning.jobs.Job`, the history record, seconds since the job started), and
             ``progress(job, None, seconds)`` when the job ends.
+        background_compile: Build the later jobs', the pick's and the held-out report's
+            programs on a background thread while the first jobs run (module docstring); no
+            result depends on it.
         **overrides: :class:`TuneConfig` fields set on every controller's preset (``seed=1``,
             ``ensemble=16``, ``risk="worst"``, ``method="gradient"``, ``steps=10``, ...); they
             win over ``effort``.
@@ -322,13 +333,17 @@ def tune_robust(
         constraint_margin=constraint_margin, n_validation=n_validation, n_heldout=n_heldout,
         nominal_gains=nominal_gains, time_budget=time_budget, **overrides,
     )  # fmt: skip
-    return run_plan(plan, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress)
+    return run_plan(plan, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                    background_compile=background_compile)  # fmt: skip
 
 
 def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
-             progress: Callable | None = None) -> RobustResult:  # fmt: skip
+             progress: Callable | None = None, background_compile: bool = True,
+             prefetch_extra=()) -> RobustResult:  # fmt: skip
     """Run ``plan`` (:func:`plan_robust`): the jobs, then (robust runs, if any ``w = 1``
-    search ran) the pick and the held-out report. Arguments as :func:`tune_robust`'s."""
+    search ran) the pick and the held-out report. Arguments as :func:`tune_robust`'s;
+    ``prefetch_extra``: more items for the background builder after the run's own (e.g. the
+    command's figures; :func:`pneujax.programs.prefetch`)."""
     t_call = time.perf_counter()
     if resume is True:
         if checkpoint_dir is None:
@@ -336,14 +351,26 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from .jobs import load_checkpoints
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
-    reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
-    budget = None
-    if plan.time_budget is not None:
-        budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
-    jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget)
-    tune_s = time.perf_counter() - t_call
-    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-    front, held, picks = _pick_and_report(plan, jobs, results)
+    ahead = None
+    if background_compile:
+        from pneujax import programs
+
+        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra))
+    try:
+        reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
+        budget = None
+        if plan.time_budget is not None:
+            budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
+        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget)
+        tune_s = time.perf_counter() - t_call
+        results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+        front, held, picks = _pick_and_report(plan, jobs, results)
+    except BaseException:
+        if ahead is not None:  # start no more builds (one in progress ends on its own)
+            ahead.stop(timeout=0.0)
+        raise
+    if ahead is not None and not prefetch_extra:  # nothing left that it builds for
+        ahead.stop(timeout=0.0)
     return RobustResult(
         controllers=plan.controllers,
         trajectories=plan.trajectories,
@@ -384,11 +411,23 @@ def _pick_and_report(plan: RobustPlan, jobs: dict, results: dict):
     return front, held, picks
 
 
-def _post_reserve(plan: RobustPlan) -> float:
-    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
-    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
-    and programs as the run's), which compiles their programs inside the budget, then timed
-    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+def prefetch_items(plan: RobustPlan) -> list:
+    """The background builder's items for ``plan``, in the order the run needs them: each
+    job's search (:func:`tuning.jobs.warm_job`), then the pick and the held-out report
+    (:func:`_warm_post`). Each is a callable for :func:`pneujax.programs.prefetch`."""
+    from functools import partial
+
+    from .jobs import warm_job
+
+    items = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
+    if plan.robust:
+        items.append(partial(_warm_post, plan))
+    return items
+
+
+def _stand_ins(plan: RobustPlan):
+    """``(jobs, w = 1 results)`` of stand-in results, every job's gains the thesis': the same
+    candidates, and so the same programs, as the run's pick and held-out report."""
     import types
 
     from pneujax.controllers import reference_gains
@@ -398,7 +437,22 @@ def _post_reserve(plan: RobustPlan) -> float:
         return types.SimpleNamespace(per_trajectory=gains, shared=None, fields=None)
 
     jobs = {job.key: stand_in(job.controller) for job in plan.jobs}
-    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+    return jobs, {c: r for (c, w), r in jobs.items() if w == 1.0}
+
+
+def _warm_post(plan: RobustPlan) -> None:
+    """The pick and the held-out report of ``plan`` on stand-in results
+    (:func:`_stand_ins`): inside :func:`pneujax.programs.building`, builds their programs."""
+    jobs, results = _stand_ins(plan)
+    _pick_and_report(plan, jobs, results)
+
+
+def _post_reserve(plan: RobustPlan) -> float:
+    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
+    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
+    and programs as the run's), which compiles their programs inside the budget, then timed
+    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+    jobs, results = _stand_ins(plan)
     _pick_and_report(plan, jobs, results)
     t0 = time.perf_counter()
     _pick_and_report(plan, jobs, results)
@@ -492,4 +546,5 @@ def heldout_rows(plan: RobustPlan, results: dict, picks: dict | None = None) -> 
     return rows
 
 
-__all__ = ["RobustPlan", "RobustResult", "plan_robust", "run_plan", "tune_robust"]
+__all__ = ["RobustPlan", "RobustResult", "plan_robust", "prefetch_items", "run_plan",
+           "tune_robust"]  # fmt: skip

@@ -56,6 +56,7 @@ under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the 
 from __future__ import annotations
 
 import time
+from functools import partial
 from pathlib import Path
 
 from ..references import register_reference
@@ -243,6 +244,20 @@ def _show(plan, dist):
     return show
 
 
+def _warm_plots(plan) -> None:
+    """The figures' runs of one trajectory per controller, for the background builder
+    (:func:`tuning.run_plan`'s ``prefetch_extra``; the vmapped band runs, not a recorded
+    program, really run there)."""
+    from ..controllers import reference_gains
+    from .plots import tracking_runs, tuning_ensemble
+
+    t = plan.trajectories[0]
+    for c in plan.controllers:
+        cfg = plan.configs[c]
+        band = tuning_ensemble(cfg, plan.params)
+        tracking_runs(c, reference_gains(c, t), t, plan.params, band, cfg.duration)
+
+
 def run(args) -> int:
     from tuning.product import run_plan
 
@@ -260,7 +275,11 @@ def run(args) -> int:
     t_all = time.perf_counter()
     try:
         ckpt = Path(args.out) / "checkpoint" if dist.is_writer else None
-        result = run_plan(plan, checkpoint_dir=ckpt, resume=resume, progress=_show(plan, dist))
+        extra = () if args.no_plots else (partial(_warm_plots, plan),)
+        result = run_plan(
+            plan, checkpoint_dir=ckpt, resume=resume, progress=_show(plan, dist),
+            background_compile=not args.no_background_compile, prefetch_extra=extra,
+        )  # fmt: skip
         if out is None or not result.results:  # another process writes, or nothing was tuned
             if out is not None:
                 out.discard()

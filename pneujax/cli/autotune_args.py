@@ -151,6 +151,13 @@ def add_parser(sub, run) -> None:
         help=f"do not use JAX's persistent compilation cache (also: {NO_CACHE_ENV}=1)",
     )
     p.add_argument(
+        "--no-background-compile",
+        action="store_true",
+        help="build every program on the main thread when first needed, instead of building "
+        "the later jobs' programs on a background thread while the first ones search (no "
+        "result depends on it)",
+    )
+    p.add_argument(
         "--robust",
         action="store_true",
         help="tune over an ensemble of plants around the nominal one (tuning.robust) and "

@@ -114,20 +114,28 @@ class Recorder:
         used: ``{(name, key text)}`` of every program called while the block was open, built
             there or earlier in the process (what the block *needs*: the same set on a cold or
             a warm process, which makes it the number a program budget is checked against).
+        calls: ``{(name, key text): calls}`` of those programs (how often each ran).
     """
 
     def __init__(self):
         self.records: list[Record] = []
         self._used: dict = {}
+        self._calls: dict = {}
 
     @property
     def used(self) -> set:
         return set(self._used.values())
 
+    @property
+    def calls(self) -> dict:
+        return {self._used[i]: n for i, n in self._calls.items()}
+
     def _use(self, program, key) -> None:
         ident = (id(program), key)
         if ident not in self._used:
             self._used[ident] = (program.name, program.key_text(key))
+            self._calls[ident] = 0
+        self._calls[ident] += 1
 
 
 @contextmanager
@@ -228,7 +236,9 @@ class Program:
         jitted: The plain ``jax.jit`` function (what runs inside a caller's trace).
     """
 
-    def __init__(self, fn, name: str, static_argnums=(), static_argnames=(), **jit_kwargs):
+    def __init__(self, fn, name: str, static_argnums=(), static_argnames=(),
+                 compiler_options: dict | None = None, **jit_kwargs):  # fmt: skip
+        self.compiler_options = dict(compiler_options) if compiler_options else None
         if isinstance(static_argnums, int):
             static_argnums = (static_argnums,)
         if isinstance(static_argnames, str):
@@ -306,7 +316,7 @@ class Program:
         _listen()
         _HITS.n = 0
         t0 = time.perf_counter()
-        exe = lowered.compile()
+        exe = lowered.compile(compiler_options=self.compiler_options)
         dt = time.perf_counter() - t0
         return exe, dt, getattr(_HITS, "n", 0) > 0
 
@@ -393,15 +403,19 @@ class Program:
         return f"Program({self.name!r}, {len(self._exes)} built)"
 
 
-def jit(fn=None, *, name: str | None = None, static_argnums=(), static_argnames=(), **jit_kwargs):
+def jit(fn=None, *, name: str | None = None, static_argnums=(), static_argnames=(),
+        compiler_options: dict | None = None, **jit_kwargs):  # fmt: skip
     """``jax.jit(fn, ...)`` as a recorded :class:`Program` named ``name`` (default: the
-    function's module and name). Usable as a decorator: ``@programs.jit(name="x")``."""
+    function's module and name). Usable as a decorator: ``@programs.jit(name="x")``.
+    ``compiler_options``: XLA options of its compilations (``Lowered.compile``'s), e.g.
+    :data:`CHEAP`."""
     if fn is None:
         return lambda f: jit(f, name=name, static_argnums=static_argnums,
-                             static_argnames=static_argnames, **jit_kwargs)  # fmt: skip
+                             static_argnames=static_argnames, compiler_options=compiler_options,
+                             **jit_kwargs)  # fmt: skip
     if name is None:
         name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__name__', 'fn')}"
-    return Program(fn, name, static_argnums, static_argnames, **jit_kwargs)
+    return Program(fn, name, static_argnums, static_argnames, compiler_options, **jit_kwargs)
 
 
 def precompile(jobs, workers: int | None = None) -> int:

@@ -70,6 +70,54 @@ def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys):
     assert {r["gains"] for r in res.heldout} >= {"thesis", "tuned robust w=1", "pick (gains.json)"}
 
 
+_PREFETCH_RUN = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+import pneujax as pj
+from pneujax import programs
+from tuning.product import plan_robust, prefetch_items, run_plan
+pj.enable_compiled_cpu_loops()
+plan = plan_robust(["pid"], ["yd3"], params=pj.PlantParams.test_bed(M=7.0), method="gradient",
+                   steps=1, n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3)
+with programs.recording() as ahead:
+    pf = programs.prefetch(prefetch_items(plan))
+    pf.join()
+with programs.recording() as rec:
+    res = run_plan(plan, background_compile=False)
+json.dump({"errors": pf.errors, "ahead": len(ahead.records), "ahead_used": len(ahead.used),
+           "built": [r.name for r in rec.records], "used": len(rec.used),
+           "gains": {t: [float(x) for x in g] for t, g in res.picks["pid"].items()},
+           "heldout": [[r["gains"], r["p90"]] for r in res.heldout]}, sys.stdout)
+"""
+
+
+def test_background_compile_builds_what_the_run_calls_and_changes_nothing():
+    """In a fresh process (nothing built yet), the background builder's walk of a robust plan
+    (the w = 1 and constrained jobs, the pick, the held-out report) builds every program the
+    run then calls, running none: the run builds nothing more. And a run with the builder on,
+    here, gives the same picks and held-out numbers, bit for bit. The shapes of the CLI tests
+    (the persistent cache of the suite answers them)."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _PREFETCH_RUN], capture_output=True, text=True,
+                          timeout=900, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    fresh = json.loads(done.stdout)
+    assert fresh["errors"] == [] and fresh["ahead_used"] == 0
+    assert fresh["built"] == [] and fresh["ahead"] >= fresh["used"] > 0, fresh
+    res = tuning.tune_robust(
+        ["pid"], ["yd3"], params=pj.PlantParams.test_bed(M=7.0), method="gradient", steps=1,
+        n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
+        background_compile=True,
+    )  # fmt: skip
+    assert {t: [float(x) for x in g] for t, g in res.picks["pid"].items()} == fresh["gains"]
+    assert [[r["gains"], r["p90"]] for r in res.heldout] == fresh["heldout"]
+
+
 def test_plan_decides_the_jobs_and_checks_inputs():
     plan = tuning.plan_robust(["pid", "smc"], ["yd1"], front_weights=[0.5])
     assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_w0.5", "smc_w0.5",

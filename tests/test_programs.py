@@ -143,6 +143,89 @@ def test_precompile_builds_on_threads_then_calls_build_nothing():
         np.testing.assert_array_equal(o, np.sin(np.arange(6.0)) * 2 + 1.0)
 
 
+def test_building_builds_without_running_and_returns_zeros_of_the_outputs():
+    ran = []
+
+    def f(x, k):
+        jax.debug.callback(lambda: ran.append(1))  # runs only when the program runs
+        return {"y": jnp.sin(x) * k, "n": (jnp.sum(x > 0), x.astype(jnp.int32))}
+
+    prog = programs.jit(f, name="test.building")
+    x = jnp.linspace(-1.0, 1.0, 5)
+    with programs.recording() as rec:
+        with programs.building():
+            out = prog(x, 2.0)
+            again = prog(x, 3.0)  # built: nothing more
+        assert len(rec.records) == 1 and rec.used == set() and ran == []
+        assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(again)
+        assert out["y"].shape == (5,) and out["y"].dtype == np.float64 and not out["y"].any()
+        assert out["n"][0].shape == () and out["n"][1].dtype == np.int32
+        real = prog(x, 2.0)  # runs what was built, builds nothing
+    jax.effects_barrier()
+    assert len(rec.records) == 1 and ran == [1]
+    np.testing.assert_array_equal(real["y"], np.sin(np.linspace(-1.0, 1.0, 5)) * 2.0)
+
+
+def test_a_call_waits_for_the_background_build_of_its_key():
+    """The caller reaches a key while the background thread is tracing it: one build, shared
+    (the trace is held open until the caller has asked, so the overlap is certain)."""
+    import threading
+
+    started, release = threading.Event(), threading.Event()
+
+    def f(x):
+        if threading.current_thread().name == "pneujax-prefetch":
+            started.set()
+            release.wait(10.0)
+        return jnp.cos(x) + 1.0
+
+    prog = programs.jit(f, name="test.inflight")
+    x = jnp.arange(4.0)
+    with programs.recording() as rec:
+        ahead = programs.prefetch([(prog, (x,))])
+        assert started.wait(10.0)
+        threading.Timer(0.2, release.set).start()
+        out = prog(x)  # in flight on the other thread: waits for it
+        assert ahead.join(10.0) and ahead.errors == []
+    assert len(rec.records) == 1 and prog._cache_size() == 1
+    np.testing.assert_array_equal(out, np.cos(np.arange(4.0)) + 1.0)
+
+
+def test_a_failed_background_build_is_kept_and_the_caller_builds_it():
+    import threading
+
+    def f(x):
+        if threading.current_thread().name == "pneujax-prefetch":
+            raise RuntimeError("only in the background")
+        return x * 2.0
+
+    prog = programs.jit(f, name="test.bgfail")
+    x = jnp.arange(3.0)
+    with programs.recording() as rec:
+        ahead = programs.prefetch([(prog, (x,)), lambda: 1 / 0])
+        assert ahead.join(10.0)
+        assert [i for i, _ in ahead.errors] == [0, 1]
+        assert "RuntimeError: only in the background" in ahead.errors[0][1]
+        assert rec.records == []
+        np.testing.assert_array_equal(prog(x), np.arange(3.0) * 2.0)
+    assert len(rec.records) == 1
+
+
+def test_a_stopped_prefetch_builds_no_more():
+    progs = [programs.jit(_scaled, name=f"test.stop{i}", static_argnames=("n",)) for i in range(3)]
+    x = jnp.arange(2.0)
+    ahead = programs.prefetch([])
+    assert ahead.stop(10.0) and ahead.done
+    import threading
+
+    gate = threading.Event()
+    ahead = programs.prefetch([lambda: gate.wait(10.0)] + [(p, (x, 1.0), {"n": 2}) for p in progs])
+    assert not ahead.done
+    ahead._stop.set()
+    gate.set()
+    assert ahead.join(10.0) and sum(p._cache_size() for p in progs) == 0
+
+
 def test_unhashable_static_is_jax_error():
     prog = programs.jit(_scaled, name="test.bad", static_argnames=("n",))
     with pytest.raises((TypeError, ValueError)):

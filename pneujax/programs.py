@@ -92,6 +92,8 @@ class Record:
         lower_s: Seconds lowering to StableHLO.
         compile_s: Seconds of XLA compilation (or of the persistent cache's answer).
         cache_hit: Whether the persistent compilation cache answered the compilation.
+        background: Whether it was built ahead, inside :func:`building` (e.g. by
+            :func:`prefetch`'s thread), rather than by the call that needed it.
     """
 
     name: str
@@ -100,6 +102,7 @@ class Record:
     lower_s: float
     compile_s: float
     cache_hit: bool
+    background: bool = False
 
     @property
     def total_s(self) -> float:
@@ -160,11 +163,18 @@ def records() -> list[Record]:
 
 def summary(wall_s: float, recs=None) -> str:
     """``"compiled N programs in T s of a W s run"``: ``T`` the tracing, lowering and
-    compilation seconds of ``recs`` (default: :func:`records`), ``W`` = ``wall_s``."""
+    compilation seconds of ``recs`` (default: :func:`records`), ``W`` = ``wall_s``; with
+    ``" (B s of them ahead, in the background)"`` when some were built ahead
+    (:attr:`Record.background`: those seconds overlap the run's other work, so ``T`` may
+    exceed ``W``)."""
     recs = records() if recs is None else list(recs)
     total = sum(r.total_s for r in recs)
+    ahead = sum(r.total_s for r in recs if r.background)
     n = len(recs)
-    return f"compiled {n} program{'s' if n != 1 else ''} in {total:.1f} s of a {wall_s:.1f} s run"
+    text = f"compiled {n} program{'s' if n != 1 else ''} in {total:.1f} s"
+    if ahead:
+        text += f" ({ahead:.1f} s of them ahead, in the background)"
+    return f"{text} of a {wall_s:.1f} s run"
 
 
 def write_record(path, recs=None, wall_s: float | None = None) -> None:
@@ -173,6 +183,7 @@ def write_record(path, recs=None, wall_s: float | None = None) -> None:
     recs = records() if recs is None else list(recs)
     doc = {
         "n_programs": len(recs),
+        "n_background": sum(r.background for r in recs),
         "trace_s": sum(r.trace_s for r in recs),
         "lower_s": sum(r.lower_s for r in recs),
         "compile_s": sum(r.compile_s for r in recs),
@@ -325,7 +336,8 @@ class Program:
             if key in self._exes:  # built meanwhile by another thread: keep the first
                 return self._exes[key]
             self._exes[key] = exe
-        _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit))
+        ahead = getattr(_LOCAL, "building", False)
+        _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit, ahead))
         return exe
 
     def _build(self, key, args, kwargs, wait: bool = True):
@@ -466,7 +478,8 @@ def building():
 
 
 class Prefetch:
-    """A background thread that builds the programs of ``items`` in order (:func:`prefetch`).
+    """Background threads that build the programs of ``items`` (:func:`prefetch`): each
+    thread takes the next item not yet taken, in order, and walks it.
 
     Attributes:
         errors: ``[(item index, "Type: message")]`` of the items whose walk raised (the walk of
@@ -474,53 +487,94 @@ class Prefetch:
             when it needs them). Also logged (``logging``, warning level).
     """
 
-    def __init__(self, items):
+    def __init__(self, items, workers: int = 1):
+        self._items = list(items)
         self.errors: list = []
         self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, args=(list(items),), name="pneujax-prefetch", daemon=True
-        )
-        self._thread.start()
+        self._walked = [threading.Event() for _ in self._items]
+        self._next = 0
+        self._running = max(1, int(workers))
+        self._threads = [
+            threading.Thread(target=self._run, name="pneujax-prefetch", daemon=True)
+            for _ in range(max(1, int(workers)))
+        ]
+        for t in self._threads:
+            t.start()
 
-    def _run(self, items) -> None:
+    def _take(self):
+        with _LOCK:
+            i = self._next
+            if self._stop.is_set() or i >= len(self._items):
+                return None
+            self._next += 1
+            return i
+
+    def _run(self) -> None:
         _LOCAL.stop = self._stop
-        with building(), np.errstate(all="ignore"):
-            for i, item in enumerate(items):
-                if self._stop.is_set():
-                    return
-                try:
-                    if callable(item):
-                        item()
-                    else:
-                        prog, args = item[0], tuple(item[1])
-                        prog(*args, **(dict(item[2]) if len(item) > 2 else {}))
-                except _Stopped:
-                    return
-                except Exception as err:  # never lost, never fatal: the caller builds it
-                    self.errors.append((i, f"{type(err).__name__}: {err}"))
-                    _LOG.warning("background build of item %d stopped: %s", i, self.errors[-1][1])
+        try:
+            with building(), np.errstate(all="ignore"):
+                while (i := self._take()) is not None:
+                    try:
+                        self._walk(self._items[i])
+                    except _Stopped:
+                        return
+                    except Exception as err:  # never lost, never fatal: the caller builds it
+                        self.errors.append((i, f"{type(err).__name__}: {err}"))
+                        _LOG.warning("background build of item %d stopped: %s", i,
+                                     self.errors[-1][1])  # fmt: skip
+                    finally:
+                        self._walked[i].set()
+        finally:  # the last thread out, stopped or done: nobody waits for what will not come
+            with _LOCK:
+                self._running -= 1
+                last = self._running == 0
+            if last:
+                for ev in self._walked:
+                    ev.set()
+
+    @staticmethod
+    def _walk(item) -> None:
+        if callable(item):
+            item()
+        else:
+            prog, args = item[0], tuple(item[1])
+            prog(*args, **(dict(item[2]) if len(item) > 2 else {}))
 
     @property
     def done(self) -> bool:
-        """True once every item was walked (or the thread was stopped)."""
-        return not self._thread.is_alive()
+        """True once every item was walked (or the threads were stopped)."""
+        return not any(t.is_alive() for t in self._threads)
+
+    def wait(self, index: int, timeout: float | None = None) -> bool:
+        """Wait at most ``timeout`` s until items ``0 … index`` were walked (or the walk
+        ended); True if they were."""
+        end = None if timeout is None else time.perf_counter() + max(timeout, 0.0)
+        for ev in self._walked[: index + 1]:
+            left = None if end is None else max(end - time.perf_counter(), 0.0)
+            if not ev.wait(left):
+                return False
+        return True
 
     def join(self, timeout: float | None = None) -> bool:
         """Wait for the walk to end (at most ``timeout`` s); returns :attr:`done`."""
-        self._thread.join(timeout)
+        end = None if timeout is None else time.perf_counter() + timeout
+        for t in self._threads:
+            t.join(None if end is None else max(end - time.perf_counter(), 0.0))
         return self.done
 
     def stop(self, timeout: float | None = None) -> bool:
-        """Start no more builds, wait at most ``timeout`` s for the one in progress (an XLA
+        """Start no more builds, wait at most ``timeout`` s for those in progress (an XLA
         compilation cannot be cut short); returns :attr:`done`."""
         self._stop.set()
         return self.join(timeout)
 
 
-def prefetch(items) -> Prefetch:
-    """Build the programs of ``items`` on a background thread, in order, while the caller goes
-    on: each item is a callable walked inside :func:`building` (e.g. the set-up and one step of
-    a later job), or a ``(program, args)`` / ``(program, args, kwargs)`` triple. A program the
-    caller needs meanwhile is built once: the caller waits for a build in progress. Returns the
-    :class:`Prefetch` (``stop()`` it when the work that needed it ends)."""
-    return Prefetch(items)
+def prefetch(items, workers: int = 1) -> Prefetch:
+    """Build the programs of ``items`` on ``workers`` background threads, in order, while the
+    caller goes on: each item is a callable walked inside :func:`building` (e.g. the set-up and
+    one step of a later job), or a ``(program, args)`` / ``(program, args, kwargs)`` triple;
+    each thread walks the next item not yet taken. A program the caller needs meanwhile is
+    built once: the caller waits for a build in progress (and a thread skips a program another
+    is building). Returns the :class:`Prefetch` (``stop()`` it when the work that needed it
+    ends)."""
+    return Prefetch(items, workers)

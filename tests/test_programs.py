@@ -157,6 +157,7 @@ def test_building_builds_without_running_and_returns_zeros_of_the_outputs():
             out = prog(x, 2.0)
             again = prog(x, 3.0)  # built: nothing more
         assert len(rec.records) == 1 and rec.used == set() and ran == []
+        assert rec.records[0].background
         assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(again)
         assert out["y"].shape == (5,) and out["y"].dtype == np.float64 and not out["y"].any()
         assert out["n"][0].shape == () and out["n"][1].dtype == np.int32
@@ -209,6 +210,26 @@ def test_a_failed_background_build_is_kept_and_the_caller_builds_it():
         assert rec.records == []
         np.testing.assert_array_equal(prog(x), np.arange(3.0) * 2.0)
     assert len(rec.records) == 1
+
+
+def test_several_builders_share_the_items_and_wait_means_every_earlier_item():
+    import threading
+
+    gate = threading.Event()
+    progs = [programs.jit(_scaled, name=f"test.pool{i}", static_argnames=("n",)) for i in range(4)]
+    x = jnp.arange(5.0)
+    items = [lambda: gate.wait(10.0)] + [(p, (x, 1.0), {"n": 2}) for p in progs]
+    with programs.recording() as rec:
+        ahead = programs.prefetch(items, workers=2)  # item 0 holds one thread ...
+        for _ in range(1000):  # ... while the other builds items 1-4
+            if sum(p._cache_size() for p in progs) == 4:
+                break
+            gate.wait(0.01)
+        assert sum(p._cache_size() for p in progs) == 4
+        assert not ahead.wait(1, 0.05)  # item 1 is built, but item 0 is not walked yet
+        gate.set()
+        assert ahead.wait(4, 10.0) and ahead.join(10.0) and ahead.errors == []
+    assert len(rec.records) == 4 and all(r.background for r in rec.records)
 
 
 def test_a_stopped_prefetch_builds_no_more():

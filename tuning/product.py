@@ -61,6 +61,12 @@ run (its ``programs.json``). A ceiling, checked by the suite, so that a new shap
 in unseen; it is not the target of 3 per controller plus 3 shared (not reached yet)."""
 
 
+BUILDERS = 2
+"""Background builder threads of a run (``background_compile``): on a 2-core CPU the search
+uses one core and the XLA compilations the other, and when the search waits for a program
+both cores compile. Each compilation holds a few hundred MB while it runs."""
+
+
 @dataclasses.dataclass(frozen=True)
 class RobustPlan:
     """Everything :func:`run_plan` runs, checked (:func:`plan_robust`); nothing computed yet.
@@ -132,6 +138,10 @@ class RobustResult:
         status: How the run ended (:class:`pneujax.status.RESULTS`): ``interrupted`` after a
             Ctrl-C, else the last job's status that was not ``successful`` (e.g.
             ``time_budget``), else ``successful``.
+        background: The background builder (:class:`pneujax.programs.Prefetch`, its
+            ``errors`` kept) when ``background_compile`` was on, else None. Stopped, unless
+            it still builds ``prefetch_extra``'s programs (then ``stop()`` it when those are
+            used).
     """
 
     controllers: tuple
@@ -148,6 +158,7 @@ class RobustResult:
     tune_s: float
     wall_s: float
     status: RESULTS
+    background: object = None
 
     @property
     def results(self) -> dict:
@@ -313,8 +324,8 @@ def tune_robust(
             (:class:`tuning.jobs.Job`, the history record, seconds since the job started), and
             ``progress(job, None, seconds)`` when the job ends.
         background_compile: Build the later jobs', the pick's and the held-out report's
-            programs on a background thread while the first jobs run (module docstring); no
-            result depends on it.
+            programs on a background thread while the first jobs run (module docstring; on
+            one device of one process only); no result depends on it.
         **overrides: :class:`TuneConfig` fields set on every controller's preset (``seed=1``,
             ``ensemble=16``, ``risk="worst"``, ``method="gradient"``, ``steps=10``, ...); they
             win over ``effort``.
@@ -352,16 +363,16 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
     ahead = None
-    if background_compile:
+    if background_compile and _one_device():
         from pneujax import programs
 
-        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra))
+        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra), BUILDERS)
     try:
         reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
         budget = None
         if plan.time_budget is not None:
             budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
-        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget)
+        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead)
         tune_s = time.perf_counter() - t_call
         results = {c: r for (c, w), r in jobs.items() if w == 1.0}
         front, held, picks = _pick_and_report(plan, jobs, results)
@@ -386,6 +397,7 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         tune_s=tune_s,
         wall_s=time.perf_counter() - t_call,
         status=status,
+        background=ahead,
     )
 
 
@@ -411,18 +423,36 @@ def _pick_and_report(plan: RobustPlan, jobs: dict, results: dict):
     return front, held, picks
 
 
+def _one_device() -> bool:
+    """True on one device of one process, where the background builder runs: its placeholder
+    outputs are unsharded, so on a sharded ensemble they would key other programs than the
+    run's."""
+    import jax
+
+    return jax.process_count() == 1 and jax.device_count() == 1
+
+
 def prefetch_items(plan: RobustPlan) -> list:
     """The background builder's items for ``plan``, in the order the run needs them: each
     job's search (:func:`tuning.jobs.warm_job`), then the pick and the held-out report
-    (:func:`_warm_post`). Each is a callable for :func:`pneujax.programs.prefetch`."""
+    (:func:`_warm_post`); a budgeted robust run needs the pick and the report first (it
+    measures them before the jobs, :func:`_post_reserve`). Each is a callable for
+    :func:`pneujax.programs.prefetch`; job ``i``'s is item ``i + _post_first(plan)``."""
     from functools import partial
 
     from .jobs import warm_job
 
     items = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
     if plan.robust:
-        items.append(partial(_warm_post, plan))
+        post = partial(_warm_post, plan)
+        items = [post, *items] if _post_first(plan) else [*items, post]
     return items
+
+
+def _post_first(plan: RobustPlan) -> int:
+    """1 if the background builder walks the pick and the report before the jobs (a budgeted
+    robust run), else 0."""
+    return int(plan.robust and plan.time_budget is not None)
 
 
 def _stand_ins(plan: RobustPlan):
@@ -460,24 +490,37 @@ def _post_reserve(plan: RobustPlan) -> float:
 
 
 def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
-              budget: float | None = None) -> tuple[dict, RESULTS]:  # fmt: skip
+              budget: float | None = None, ahead=None, clock=time.perf_counter,
+              search=None) -> tuple[dict, RESULTS]:  # fmt: skip
     """Tune the jobs in turn (``budget`` s, if given, shared equally by the jobs still to run:
     ``time_budget`` less what was spent and kept before them). A Ctrl-C keeps the jobs done and
     the best so far of the one in progress, and runs no more. Returns ``({(controller, w):
-    TuneResult}, overall status)``."""
-    from .autotune import autotune
+    TuneResult}, overall status)``.
+
+    With a budget and a background builder (``ahead``, :func:`pneujax.programs.prefetch` of
+    :func:`prefetch_items`), a job starts only once its programs are built, waiting for them
+    at most its share: compilation counts in the budget, and a job whose programs are not
+    built within its share is not started (it would compile past the budget), nor are the
+    ones after it (their programs come later); the status is then ``time_budget``.
+    ``clock`` and ``search`` (:func:`tuning.autotune`) are injectable for tests."""
+    if search is None:
+        from .autotune import autotune as search
 
     results, status = {}, RESULTS.successful
-    t_all, n = time.perf_counter(), len(plan.jobs)
+    t_all, n = clock(), len(plan.jobs)
     for i, job in enumerate(plan.jobs):
         cfg = job.config
         if budget is not None:
-            left = budget - (time.perf_counter() - t_all)
+            left = budget - (clock() - t_all)
+            if ahead is not None:
+                if left <= 0 or not ahead.wait(i + _post_first(plan), left / (n - i)):
+                    return results, RESULTS.time_budget
+                left = budget - (clock() - t_all)
             cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
         try:
-            res = autotune(
+            res = search(
                 job.controller, plan.trajectories, mode=job.mode, config=cfg, params=plan.params,
                 resume=resume.get(job.key), callback=show, on_state=keep,
             )  # fmt: skip

@@ -285,6 +285,8 @@ def run(args) -> int:
                 out.discard()
             return exit_code(result.status)
         table_md = write_outputs(out, result, plant, plots=not args.no_plots)
+        if result.background is not None:  # its last items (the figures) are used: stop it
+            result.background.stop(timeout=60.0)
         built, wall = programs.records()[n_before:], time.perf_counter() - t_all
         programs.write_record(out.file("programs.json"), built, wall_s=wall)
         path = out.commit()

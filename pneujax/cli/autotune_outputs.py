@@ -96,6 +96,10 @@ def print_summary(table_md: str, result, path, compiled: str = "") -> None:
         edges = {k: v for k, v in r.at_box_edge.items() if v}
         if edges:
             print(f"{c}: gains at a box edge (widen --band to explore further): {edges}")
+    ahead = getattr(result, "background", None)
+    if ahead is not None and ahead.errors:  # its programs were built when needed instead
+        print(f"background compilation: {len(ahead.errors)} item(s) stopped early, first: "
+              f"{ahead.errors[0][1]}")  # fmt: skip
     if compiled:  # printed just before the 'tuned' line (the distributed test reads that last)
         print(compiled)
     names = ", ".join(result.results) or "nothing"

@@ -498,10 +498,12 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
     TuneResult}, overall status)``.
 
     With a budget and a background builder (``ahead``, :func:`pneujax.programs.prefetch` of
-    :func:`prefetch_items`), a job starts only once its programs are built, waiting for them
-    at most its share: compilation counts in the budget, and a job whose programs are not
-    built within its share is not started (it would compile past the budget), nor are the
-    ones after it (their programs come later); the status is then ``time_budget``.
+    :func:`prefetch_items`), a job after the ``w = 1`` ones (a front weight, the constrained
+    search) starts only once its programs are built, waiting for them at most its share:
+    compilation counts in the budget, and such a job whose programs are not built within its
+    share is not started (it would compile past the budget), nor are the ones after it (their
+    programs come later); the status is then ``time_budget``. The ``w = 1`` searches always
+    run (they make ``gains.json``; a cold one may compile past its share).
     ``clock`` and ``search`` (:func:`tuning.autotune`) are injectable for tests."""
     if search is None:
         from .autotune import autotune as search
@@ -512,7 +514,7 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
         cfg = job.config
         if budget is not None:
             left = budget - (clock() - t_all)
-            if ahead is not None:
+            if ahead is not None and job.weight != 1.0:  # a w = 1 job always runs
                 if left <= 0 or not ahead.wait(i + _post_first(plan), left / (n - i)):
                     return results, RESULTS.time_budget
                 left = budget - (clock() - t_all)

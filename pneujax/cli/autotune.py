@@ -60,7 +60,7 @@ from functools import partial
 from pathlib import Path
 
 from ..references import register_reference
-from ..status import exit_code
+from ..status import RESULTS, exit_code
 from .autotune_args import NO_CACHE_ENV, constraint_of, extended_names, front_weights_of
 from .autotune_args import add_parser as _add_parser
 from .autotune_args import robust_changes as _robust_changes
@@ -286,7 +286,8 @@ def run(args) -> int:
             return exit_code(result.status)
         table_md = write_outputs(out, result, plant, plots=not args.no_plots)
         if result.background is not None:  # its last items (the figures) are used: stop it
-            result.background.stop(timeout=60.0)
+            done = result.status == RESULTS.successful  # else it may build what is not needed
+            result.background.stop(timeout=60.0 if done else 0.0)
         built, wall = programs.records()[n_before:], time.perf_counter() - t_all
         programs.write_record(out.file("programs.json"), built, wall_s=wall)
         path = out.commit()

@@ -15,9 +15,10 @@ Usage::
 
 ``--options``: the XLA options table (docs/compile.md). The command's job set for the
 controller at its **default** counts (so that each program's calls are a default run's, counted
-by :attr:`pneujax.programs.Recorder.calls`), every program built on the main thread; then each
-program is lowered again from its first call's arguments and compiled at each option set of
-:data:`OPTION_SETS`, and run 3 times (best). Per program and option set it prints the XLA
+by :attr:`pneujax.programs.Recorder.calls`), every program built on the main thread (its XLA
+seconds are the default column's); then each program is lowered again from its first call's
+arguments and compiled at each other option set of :data:`OPTION_SETS`, and each is run 3 times
+(best). Per program and option set it prints the XLA
 seconds, the run seconds and ``cost = XLA + calls x run``, the seconds it adds to a cold
 default run. Every figure of one row is measured in the same process, one after the other.
 
@@ -78,6 +79,7 @@ def options_table(controller: str, out: str) -> int:
     wall = time.perf_counter() - t0
     programs.Program._build = build
     calls = rec.calls
+    built = {(r.name, r.key): r.compile_s for r in rec.records}
     print(f"default run of {controller}: exit {code}, {wall:.1f} s, {len(rec.records)} programs")
     names = list(OPTION_SETS)
     head = " ".join(f"{n + ' XLA':>9s} {n + ' run':>9s} {n + ' cost':>10s}" for n in names)
@@ -94,6 +96,8 @@ def options_table(controller: str, out: str) -> int:
             t1 = time.perf_counter()
             exe = lowered.compile(compiler_options=opts)
             xla = time.perf_counter() - t1
+            if opts is None:  # JAX answers this one from memory: the run's own XLA seconds
+                xla = built.get((prog.name, text), xla)
             jax.block_until_ready(exe(*dargs, **dkwargs))
             run = float("inf")
             for _ in range(3):

@@ -24,6 +24,16 @@ Reading the record::
 programs' executables with their XLA compilations on a thread pool (jaxlib releases the GIL
 while compiling); tracing and lowering stay in sequence.
 
+**Building ahead.** Inside :func:`building` (this thread only) a program call builds its
+executable if no thread has it or is building it, and returns zeros of its outputs' shapes
+without running anything: walking a later job's code there builds what that job will call,
+with placeholder values (only shapes, dtypes, weak types and tree structure make a key).
+:func:`prefetch` does that walk on a background thread while the caller computes, so the XLA
+compilations of later work use a core the caller leaves idle. A call whose key is being built
+by another thread waits for that build instead of building it twice; if that build fails, the
+caller builds it itself (and sees the error, if there is one). A background build changes no
+number: the executable is the one a build on the calling thread gives.
+
 The library sets no JAX option: the persistent compilation cache is the caller's choice, and a
 program it answers still counts here (``cache_hit`` True, small ``compile_s``).
 """
@@ -33,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -46,10 +57,13 @@ from jax.sharding import SingleDeviceSharding
 
 __all__ = [
     "Program",
+    "Prefetch",
     "Record",
     "Recorder",
+    "building",
     "jit",
     "precompile",
+    "prefetch",
     "records",
     "recording",
     "summary",
@@ -61,6 +75,8 @@ _RECORDS: list = []
 _ACTIVE: list = []  # open recorders, innermost last
 _HITS = threading.local()  # persistent-cache hits seen by this thread's current compile
 _LISTENING = False
+_LOCAL = threading.local()  # .building: inside building(); .stop: the Event that cancels it
+_LOG = logging.getLogger(__name__)
 
 _HIT_EVENT = "/jax/compilation_cache/cache_hits"
 
@@ -76,6 +92,8 @@ class Record:
         lower_s: Seconds lowering to StableHLO.
         compile_s: Seconds of XLA compilation (or of the persistent cache's answer).
         cache_hit: Whether the persistent compilation cache answered the compilation.
+        background: Whether it was built ahead, inside :func:`building` (e.g. by
+            :func:`prefetch`'s thread), rather than by the call that needed it.
     """
 
     name: str
@@ -84,6 +102,7 @@ class Record:
     lower_s: float
     compile_s: float
     cache_hit: bool
+    background: bool = False
 
     @property
     def total_s(self) -> float:
@@ -98,20 +117,28 @@ class Recorder:
         used: ``{(name, key text)}`` of every program called while the block was open, built
             there or earlier in the process (what the block *needs*: the same set on a cold or
             a warm process, which makes it the number a program budget is checked against).
+        calls: ``{(name, key text): calls}`` of those programs (how often each ran).
     """
 
     def __init__(self):
         self.records: list[Record] = []
         self._used: dict = {}
+        self._calls: dict = {}
 
     @property
     def used(self) -> set:
         return set(self._used.values())
 
+    @property
+    def calls(self) -> dict:
+        return {self._used[i]: n for i, n in self._calls.items()}
+
     def _use(self, program, key) -> None:
         ident = (id(program), key)
         if ident not in self._used:
             self._used[ident] = (program.name, program.key_text(key))
+            self._calls[ident] = 0
+        self._calls[ident] += 1
 
 
 @contextmanager
@@ -136,11 +163,18 @@ def records() -> list[Record]:
 
 def summary(wall_s: float, recs=None) -> str:
     """``"compiled N programs in T s of a W s run"``: ``T`` the tracing, lowering and
-    compilation seconds of ``recs`` (default: :func:`records`), ``W`` = ``wall_s``."""
+    compilation seconds of ``recs`` (default: :func:`records`), ``W`` = ``wall_s``; with
+    ``" (B s of them ahead, in the background)"`` when some were built ahead
+    (:attr:`Record.background`: those seconds overlap the run's other work, so ``T`` may
+    exceed ``W``)."""
     recs = records() if recs is None else list(recs)
     total = sum(r.total_s for r in recs)
+    ahead = sum(r.total_s for r in recs if r.background)
     n = len(recs)
-    return f"compiled {n} program{'s' if n != 1 else ''} in {total:.1f} s of a {wall_s:.1f} s run"
+    text = f"compiled {n} program{'s' if n != 1 else ''} in {total:.1f} s"
+    if ahead:
+        text += f" ({ahead:.1f} s of them ahead, in the background)"
+    return f"{text} of a {wall_s:.1f} s run"
 
 
 def write_record(path, recs=None, wall_s: float | None = None) -> None:
@@ -149,6 +183,7 @@ def write_record(path, recs=None, wall_s: float | None = None) -> None:
     recs = records() if recs is None else list(recs)
     doc = {
         "n_programs": len(recs),
+        "n_background": sum(r.background for r in recs),
         "trace_s": sum(r.trace_s for r in recs),
         "lower_s": sum(r.lower_s for r in recs),
         "compile_s": sum(r.compile_s for r in recs),
@@ -212,7 +247,9 @@ class Program:
         jitted: The plain ``jax.jit`` function (what runs inside a caller's trace).
     """
 
-    def __init__(self, fn, name: str, static_argnums=(), static_argnames=(), **jit_kwargs):
+    def __init__(self, fn, name: str, static_argnums=(), static_argnames=(),
+                 compiler_options: dict | None = None, **jit_kwargs):  # fmt: skip
+        self.compiler_options = dict(compiler_options) if compiler_options else None
         if isinstance(static_argnums, int):
             static_argnums = (static_argnums,)
         if isinstance(static_argnames, str):
@@ -237,6 +274,8 @@ class Program:
             **jit_kwargs,
         )  # fmt: skip
         self._exes: dict = {}
+        self._inflight: dict = {}  # key -> threading.Event set when that build ends
+        self._outs: dict = {}  # key -> output shapes (what building() returns zeros of)
         self.__wrapped__ = self.jitted
         self.__doc__ = getattr(fn, "__doc__", None)
         self.__name__ = getattr(fn, "__name__", self.name)
@@ -274,10 +313,12 @@ class Program:
         return f"{st}; {shapes}" if st else shapes
 
     # -- building ----------------------------------------------------------------------
-    def _lower(self, args, kwargs):
+    def _lower(self, args, kwargs, key=None):
         t0 = time.perf_counter()
         traced = self.jitted.trace(*args, **kwargs)
         t1 = time.perf_counter()
+        if key is not None:
+            self._outs[key] = traced.out_info
         lowered = traced.lower()
         t2 = time.perf_counter()
         return lowered, t1 - t0, t2 - t1
@@ -286,7 +327,7 @@ class Program:
         _listen()
         _HITS.n = 0
         t0 = time.perf_counter()
-        exe = lowered.compile()
+        exe = lowered.compile(compiler_options=self.compiler_options)
         dt = time.perf_counter() - t0
         return exe, dt, getattr(_HITS, "n", 0) > 0
 
@@ -295,13 +336,43 @@ class Program:
             if key in self._exes:  # built meanwhile by another thread: keep the first
                 return self._exes[key]
             self._exes[key] = exe
-        _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit))
+        ahead = getattr(_LOCAL, "building", False)
+        _add(Record(self.name, self.key_text(key), trace_s, lower_s, compile_s, hit, ahead))
         return exe
 
-    def _build(self, key, args, kwargs):
-        lowered, tr, lo = self._lower(args, kwargs)
-        exe, co, hit = self._compile(lowered)
-        return self._store(key, exe, tr, lo, co, hit)
+    def _build(self, key, args, kwargs, wait: bool = True):
+        """The executable of ``key``, built here unless another thread has it or is building
+        it: then wait for that build (``wait``; if it failed, build here) or return None."""
+        with _LOCK:
+            exe = self._exes.get(key)
+            if exe is not None:
+                return exe
+            done = self._inflight.get(key)
+            mine = done is None
+            if mine:
+                done = self._inflight[key] = threading.Event()
+        if not mine:
+            if not wait:
+                return None
+            done.wait()
+            exe = self._exes.get(key)
+            return exe if exe is not None else self._build(key, args, kwargs)
+        try:
+            lowered, tr, lo = self._lower(args, kwargs, key)
+            exe, co, hit = self._compile(lowered)
+            return self._store(key, exe, tr, lo, co, hit)
+        finally:
+            with _LOCK:
+                self._inflight.pop(key, None)
+            done.set()
+
+    def _placeholder(self, key, args, kwargs):
+        """Zeros (numpy) of the outputs' shapes and dtypes at ``key``: what a call inside
+        :func:`building` returns."""
+        out = self._outs.get(key)
+        if out is None:
+            out = self._outs[key] = self.jitted.eval_shape(*args, **kwargs)
+        return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out)
 
     def __call__(self, *args, **kwargs):
         statics, dargs, dkwargs = self._split(args, kwargs)
@@ -312,6 +383,13 @@ class Program:
             return self.jitted(*args, **kwargs)
         if key is None:  # inside a caller's trace: inline the plain jitted function
             return self.jitted(*args, **kwargs)
+        if getattr(_LOCAL, "building", False):  # build only (building(), prefetch())
+            stop = getattr(_LOCAL, "stop", None)
+            if stop is not None and stop.is_set():
+                raise _Stopped
+            if exe is None:
+                self._build(key, args, kwargs, wait=False)
+            return self._placeholder(key, args, kwargs)
         if exe is None:
             exe = self._build(key, args, kwargs)
         if _ACTIVE:  # a recording block is open: note the use (cheap: a dict lookup)
@@ -337,15 +415,19 @@ class Program:
         return f"Program({self.name!r}, {len(self._exes)} built)"
 
 
-def jit(fn=None, *, name: str | None = None, static_argnums=(), static_argnames=(), **jit_kwargs):
+def jit(fn=None, *, name: str | None = None, static_argnums=(), static_argnames=(),
+        compiler_options: dict | None = None, **jit_kwargs):  # fmt: skip
     """``jax.jit(fn, ...)`` as a recorded :class:`Program` named ``name`` (default: the
-    function's module and name). Usable as a decorator: ``@programs.jit(name="x")``."""
+    function's module and name). Usable as a decorator: ``@programs.jit(name="x")``.
+    ``compiler_options``: XLA options of its compilations (``Lowered.compile``'s), e.g.
+    :data:`CHEAP`."""
     if fn is None:
         return lambda f: jit(f, name=name, static_argnums=static_argnums,
-                             static_argnames=static_argnames, **jit_kwargs)  # fmt: skip
+                             static_argnames=static_argnames, compiler_options=compiler_options,
+                             **jit_kwargs)  # fmt: skip
     if name is None:
         name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__name__', 'fn')}"
-    return Program(fn, name, static_argnums, static_argnames, **jit_kwargs)
+    return Program(fn, name, static_argnums, static_argnames, compiler_options, **jit_kwargs)
 
 
 def precompile(jobs, workers: int | None = None) -> int:
@@ -362,7 +444,7 @@ def precompile(jobs, workers: int | None = None) -> int:
         if key is None or key in prog._exes or (id(prog), key) in seen:
             continue
         seen.add((id(prog), key))
-        lowered, tr, lo = prog._lower(args, kwargs)
+        lowered, tr, lo = prog._lower(args, kwargs, key)
         todo.append((prog, key, lowered, tr, lo))
     if not todo:
         return 0
@@ -374,3 +456,125 @@ def precompile(jobs, workers: int | None = None) -> int:
     for (prog, key, _, tr, lo), (exe, co, hit) in zip(todo, built, strict=True):
         prog._store(key, exe, tr, lo, co, hit)
     return len(todo)
+
+
+class _Stopped(Exception):
+    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped."""
+
+
+@contextmanager
+def building():
+    """Build only, on this thread: inside the block a program call builds its executable (if
+    no thread has it or is building it) and returns zeros of its outputs' shapes and dtypes
+    (numpy), running nothing. Code walked here sees placeholder values, so it should only
+    *call* programs: what it computes from their outputs is meaningless. Nothing is noted in
+    :attr:`Recorder.used` (the block runs nothing)."""
+    before = getattr(_LOCAL, "building", False)
+    _LOCAL.building = True
+    try:
+        yield
+    finally:
+        _LOCAL.building = before
+
+
+class Prefetch:
+    """Background threads that build the programs of ``items`` (:func:`prefetch`): each
+    thread takes the next item not yet taken, in order, and walks it.
+
+    Attributes:
+        errors: ``[(item index, "Type: message")]`` of the items whose walk raised (the walk of
+            that item stops there; the programs it did not reach are built by their caller
+            when it needs them). Also logged (``logging``, warning level).
+    """
+
+    def __init__(self, items, workers: int = 1):
+        self._items = list(items)
+        self.errors: list = []
+        self._stop = threading.Event()
+        self._walked = [threading.Event() for _ in self._items]
+        self._next = 0
+        self._running = max(1, int(workers))
+        self._threads = [
+            threading.Thread(target=self._run, name="pneujax-prefetch", daemon=True)
+            for _ in range(max(1, int(workers)))
+        ]
+        for t in self._threads:
+            t.start()
+
+    def _take(self):
+        with _LOCK:
+            i = self._next
+            if self._stop.is_set() or i >= len(self._items):
+                return None
+            self._next += 1
+            return i
+
+    def _run(self) -> None:
+        _LOCAL.stop = self._stop
+        try:
+            with building(), np.errstate(all="ignore"):
+                while (i := self._take()) is not None:
+                    try:
+                        self._walk(self._items[i])
+                    except _Stopped:
+                        return
+                    except Exception as err:  # never lost, never fatal: the caller builds it
+                        self.errors.append((i, f"{type(err).__name__}: {err}"))
+                        _LOG.warning("background build of item %d stopped: %s", i,
+                                     self.errors[-1][1])  # fmt: skip
+                    finally:
+                        self._walked[i].set()
+        finally:  # the last thread out, stopped or done: nobody waits for what will not come
+            with _LOCK:
+                self._running -= 1
+                last = self._running == 0
+            if last:
+                for ev in self._walked:
+                    ev.set()
+
+    @staticmethod
+    def _walk(item) -> None:
+        if callable(item):
+            item()
+        else:
+            prog, args = item[0], tuple(item[1])
+            prog(*args, **(dict(item[2]) if len(item) > 2 else {}))
+
+    @property
+    def done(self) -> bool:
+        """True once every item was walked (or the threads were stopped)."""
+        return not any(t.is_alive() for t in self._threads)
+
+    def wait(self, index: int, timeout: float | None = None) -> bool:
+        """Wait at most ``timeout`` s until items ``0 … index`` were walked (or the walk
+        ended); True if they were."""
+        end = None if timeout is None else time.perf_counter() + max(timeout, 0.0)
+        for ev in self._walked[: index + 1]:
+            left = None if end is None else max(end - time.perf_counter(), 0.0)
+            if not ev.wait(left):
+                return False
+        return True
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the walk to end (at most ``timeout`` s); returns :attr:`done`."""
+        end = None if timeout is None else time.perf_counter() + timeout
+        for t in self._threads:
+            t.join(None if end is None else max(end - time.perf_counter(), 0.0))
+        return self.done
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """Start no more builds, wait at most ``timeout`` s for those in progress (an XLA
+        compilation cannot be cut short); returns :attr:`done`."""
+        self._stop.set()
+        return self.join(timeout)
+
+
+def prefetch(items, workers: int = 1) -> Prefetch:
+    """Build the programs of ``items`` on ``workers`` background threads, in order, while the
+    caller goes on: each item is a callable walked inside :func:`building` (e.g. the set-up and
+    one step of a later job), or a ``(program, args)`` / ``(program, args, kwargs)`` triple;
+    each thread walks the next item not yet taken. A program the caller needs meanwhile is
+    built once: the caller waits for a build in progress (and a thread skips a program another
+    is building). Returns the :class:`Prefetch` (``stop()`` it when the work that needed it
+    ends)."""
+    return Prefetch(items, workers)

@@ -70,6 +70,111 @@ def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys):
     assert {r["gains"] for r in res.heldout} >= {"thesis", "tuned robust w=1", "pick (gains.json)"}
 
 
+_PREFETCH_RUN = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+import pneujax as pj
+pj.enable_compiled_cpu_loops()  # as the suite's conftest does, before any computation
+from pneujax import programs
+from tuning.product import plan_robust, prefetch_items, run_plan
+plan = plan_robust(["pid"], ["yd3"], params=pj.PlantParams.test_bed(M=7.0), method="gradient",
+                   steps=1, n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3)
+with programs.recording() as ahead:
+    pf = programs.prefetch(prefetch_items(plan))
+    pf.join()
+with programs.recording() as rec:
+    res = run_plan(plan, background_compile=False)
+json.dump({"errors": pf.errors, "ahead": len(ahead.records), "ahead_used": len(ahead.used),
+           "built": [r.name for r in rec.records], "used": len(rec.used),
+           "gains": {t: [float(x) for x in g] for t, g in res.picks["pid"].items()},
+           "heldout": [[r["gains"], r["p90"]] for r in res.heldout]}, sys.stdout)
+"""
+
+
+def test_background_compile_builds_what_the_run_calls_and_changes_nothing():
+    """In a fresh process (nothing built yet), the background builder's walk of a robust plan
+    (the w = 1 and constrained jobs, the pick, the held-out report) builds every program the
+    run then calls, running none: the run builds nothing more. And a run with the builder on,
+    here, gives the same picks and held-out numbers, bit for bit. The shapes of the CLI tests
+    (the persistent cache of the suite answers them)."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _PREFETCH_RUN], capture_output=True, text=True,
+                          timeout=900, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    fresh = json.loads(done.stdout)
+    assert fresh["errors"] == [] and fresh["ahead_used"] == 0
+    assert fresh["built"] == [] and fresh["ahead"] >= fresh["used"] > 0, fresh
+    res = tuning.tune_robust(
+        ["pid"], ["yd3"], params=pj.PlantParams.test_bed(M=7.0), method="gradient", steps=1,
+        n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
+        background_compile=True,
+    )  # fmt: skip
+    assert {t: [float(x) for x in g] for t, g in res.picks["pid"].items()} == fresh["gains"]
+    assert [[r["gains"], r["p90"]] for r in res.heldout] == fresh["heldout"]
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+class _Ahead:
+    """A background builder whose items up to ``ready`` are built; waiting for a later one
+    takes the whole timeout (on the injected clock)."""
+
+    def __init__(self, clock, ready):
+        self.clock, self.ready, self.asked = clock, ready, []
+
+    def wait(self, index, timeout=None):
+        self.asked.append((index, timeout))
+        if index <= self.ready:
+            self.clock.t += 0.5  # the rest of its build
+            return True
+        self.clock.t += timeout
+        return False
+
+
+def test_a_budgeted_run_starts_no_later_job_whose_programs_are_not_built_within_its_share():
+    """Compilation counts in the budget: a job after the w = 1 searches waits for its programs
+    at most its share of what is left, and is not started (nor any after it) when they are
+    not built in time: status ``time_budget``, and the clock does not pass the budget. The
+    w = 1 searches always run (they make gains.json). Injected clock and search."""
+    from tuning.product import _run_jobs
+
+    plan = tuning.plan_robust(["pid", "smc"], ["yd3"], time_budget=100.0, duration=0.3)
+    assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_constrained", "smc_constrained"]
+    clock = _Clock()
+    shares = []
+
+    def search(controller, trajectories, config, **_):
+        shares.append(config.time_budget)
+        clock.t += config.time_budget  # a budgeted search uses its share
+        return type("R", (), {"status": RESULTS.time_budget})()
+
+    for ready, n_run in ((2, 2), (3, 3), (4, 4)):  # item 0: the pick and report, 1-4: jobs
+        clock.t, shares[:] = 100.0, []
+        ahead = _Ahead(clock, ready)
+        jobs, status = _run_jobs(plan, None, {}, None, budget=40.0, ahead=ahead, clock=clock,
+                                 search=search)  # fmt: skip
+        assert status == RESULTS.time_budget and len(jobs) == n_run
+        assert [j for j, _ in jobs] == ["pid", "smc", "pid", "smc"][:n_run]
+        assert [i for i, _ in ahead.asked] == [3, 4][: n_run - 1]  # the later jobs wait
+        assert shares[:2] == [10.0, 10.0] and clock.t - 100.0 <= 40.0 + 1e-9
+    assert ahead.asked[0][1] == pytest.approx(20.0 / 2)  # waited at most its share
+    # Without a builder (background_compile off) every job runs on its share, as before.
+    clock.t, shares[:] = 100.0, []
+    jobs, status = _run_jobs(plan, None, {}, None, budget=40.0, clock=clock, search=search)
+    assert len(jobs) == 4 and shares == [10.0, 10.0, 10.0, 10.0]
+
+
 def test_plan_decides_the_jobs_and_checks_inputs():
     plan = tuning.plan_robust(["pid", "smc"], ["yd1"], front_weights=[0.5])
     assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_w0.5", "smc_w0.5",

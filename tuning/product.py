@@ -19,6 +19,13 @@ result (:mod:`pneujax.cli.autotune_outputs`): the same arguments give the same `
 bit for bit. :func:`plan_robust` checks the inputs and decides the jobs without computing
 anything; :func:`run_plan` runs a plan (``tune_robust`` is the two in turn).
 
+**Background compilation** (``background_compile``, on by default): while the jobs run, a
+background thread builds the programs of the jobs, the pick and the held-out report in the
+order the run will need them (:func:`pneujax.programs.prefetch` of :func:`tuning.jobs.warm_job`
+and :func:`_warm_post`), so that their XLA compilations use a core the search leaves idle. It
+changes no result (an executable is the same whichever thread builds it, and the walk writes
+nothing a run reads), only when each program is built.
+
 A run stops by its counts (same seed, same gains, on every machine). Ctrl-C (a
 ``KeyboardInterrupt`` inside a search) keeps the jobs done and the best so far of the one in
 progress and runs no more (``status`` ``interrupted``); the pick and the held-out report are
@@ -54,6 +61,12 @@ figures' rollout. Measured: 21 for the default three-controller run (its ``progr
 33 before the pick, the held-out report and the nominal caps went through the metrics program).
 A ceiling, checked by the suite, so that a new shape cannot creep
 in unseen; it is not the target of 3 per controller plus 3 shared (not reached yet)."""
+
+
+BUILDERS = 2
+"""Background builder threads of a run (``background_compile``): on a 2-core CPU the search
+uses one core and the XLA compilations the other, and when the search waits for a program
+both cores compile. Each compilation holds a few hundred MB while it runs."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +140,10 @@ class RobustResult:
         status: How the run ended (:class:`pneujax.status.RESULTS`): ``interrupted`` after a
             Ctrl-C, else the last job's status that was not ``successful`` (e.g.
             ``time_budget``), else ``successful``.
+        background: The background builder (:class:`pneujax.programs.Prefetch`, its
+            ``errors`` kept) when ``background_compile`` was on, else None. Stopped, unless
+            it still builds ``prefetch_extra``'s programs (then ``stop()`` it when those are
+            used).
     """
 
     controllers: tuple
@@ -143,6 +160,7 @@ class RobustResult:
     tune_s: float
     wall_s: float
     status: RESULTS
+    background: object = None
 
     @property
     def results(self) -> dict:
@@ -266,6 +284,7 @@ def tune_robust(
     checkpoint_dir=None,
     resume: bool | dict = False,
     progress: Callable | None = None,
+    background_compile: bool = True,
     **overrides,
 ) -> RobustResult:
     """Tune ``controllers`` on ``trajectories`` as ``pneujax autotune`` does (module docstring).
@@ -306,6 +325,9 @@ def tune_robust(
         progress: ``progress(job, record, seconds)`` after every step of every job
             (:class:`tuning.jobs.Job`, the history record, seconds since the job started), and
             ``progress(job, None, seconds)`` when the job ends.
+        background_compile: Build the later jobs', the pick's and the held-out report's
+            programs on a background thread while the first jobs run (module docstring; on
+            one device of one process only); no result depends on it.
         **overrides: :class:`TuneConfig` fields set on every controller's preset (``seed=1``,
             ``ensemble=16``, ``risk="worst"``, ``method="gradient"``, ``steps=10``, ...); they
             win over ``effort``.
@@ -324,13 +346,17 @@ def tune_robust(
         constraint_margin=constraint_margin, n_validation=n_validation, n_heldout=n_heldout,
         nominal_gains=nominal_gains, time_budget=time_budget, **overrides,
     )  # fmt: skip
-    return run_plan(plan, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress)
+    return run_plan(plan, checkpoint_dir=checkpoint_dir, resume=resume, progress=progress,
+                    background_compile=background_compile)  # fmt: skip
 
 
 def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
-             progress: Callable | None = None) -> RobustResult:  # fmt: skip
+             progress: Callable | None = None, background_compile: bool = True,
+             prefetch_extra=()) -> RobustResult:  # fmt: skip
     """Run ``plan`` (:func:`plan_robust`): the jobs, then (robust runs, if any ``w = 1``
-    search ran) the pick and the held-out report. Arguments as :func:`tune_robust`'s."""
+    search ran) the pick and the held-out report. Arguments as :func:`tune_robust`'s;
+    ``prefetch_extra``: more items for the background builder after the run's own (e.g. the
+    command's figures; :func:`pneujax.programs.prefetch`)."""
     t_call = time.perf_counter()
     if resume is True:
         if checkpoint_dir is None:
@@ -338,14 +364,26 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from .jobs import load_checkpoints
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
-    reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
-    budget = None
-    if plan.time_budget is not None:
-        budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
-    jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget)
-    tune_s = time.perf_counter() - t_call
-    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-    front, held, picks = _pick_and_report(plan, jobs, results)
+    ahead = None
+    if background_compile and _one_device():
+        from pneujax import programs
+
+        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra), BUILDERS)
+    try:
+        reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
+        budget = None
+        if plan.time_budget is not None:
+            budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
+        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead)
+        tune_s = time.perf_counter() - t_call
+        results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+        front, held, picks = _pick_and_report(plan, jobs, results)
+    except BaseException:
+        if ahead is not None:  # start no more builds (one in progress ends on its own)
+            ahead.stop(timeout=0.0)
+        raise
+    if ahead is not None and not prefetch_extra:  # nothing left that it builds for
+        ahead.stop(timeout=0.0)
     return RobustResult(
         controllers=plan.controllers,
         trajectories=plan.trajectories,
@@ -361,6 +399,7 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         tune_s=tune_s,
         wall_s=time.perf_counter() - t_call,
         status=status,
+        background=ahead,
     )
 
 
@@ -386,11 +425,41 @@ def _pick_and_report(plan: RobustPlan, jobs: dict, results: dict):
     return front, held, picks
 
 
-def _post_reserve(plan: RobustPlan) -> float:
-    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
-    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
-    and programs as the run's), which compiles their programs inside the budget, then timed
-    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+def _one_device() -> bool:
+    """True on one device of one process, where the background builder runs: its placeholder
+    outputs are unsharded, so on a sharded ensemble they would key other programs than the
+    run's."""
+    import jax
+
+    return jax.process_count() == 1 and jax.device_count() == 1
+
+
+def prefetch_items(plan: RobustPlan) -> list:
+    """The background builder's items for ``plan``, in the order the run needs them: each
+    job's search (:func:`tuning.jobs.warm_job`), then the pick and the held-out report
+    (:func:`_warm_post`); a budgeted robust run needs the pick and the report first (it
+    measures them before the jobs, :func:`_post_reserve`). Each is a callable for
+    :func:`pneujax.programs.prefetch`; job ``i``'s is item ``i + _post_first(plan)``."""
+    from functools import partial
+
+    from .jobs import warm_job
+
+    items = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
+    if plan.robust:
+        post = partial(_warm_post, plan)
+        items = [post, *items] if _post_first(plan) else [*items, post]
+    return items
+
+
+def _post_first(plan: RobustPlan) -> int:
+    """1 if the background builder walks the pick and the report before the jobs (a budgeted
+    robust run), else 0."""
+    return int(plan.robust and plan.time_budget is not None)
+
+
+def _stand_ins(plan: RobustPlan):
+    """``(jobs, w = 1 results)`` of stand-in results, every job's gains the thesis': the same
+    candidates, and so the same programs, as the run's pick and held-out report."""
     import types
 
     from pneujax.controllers import reference_gains
@@ -400,7 +469,22 @@ def _post_reserve(plan: RobustPlan) -> float:
         return types.SimpleNamespace(per_trajectory=gains, shared=None, fields=None)
 
     jobs = {job.key: stand_in(job.controller) for job in plan.jobs}
-    results = {c: r for (c, w), r in jobs.items() if w == 1.0}
+    return jobs, {c: r for (c, w), r in jobs.items() if w == 1.0}
+
+
+def _warm_post(plan: RobustPlan) -> None:
+    """The pick and the held-out report of ``plan`` on stand-in results
+    (:func:`_stand_ins`): inside :func:`pneujax.programs.building`, builds their programs."""
+    jobs, results = _stand_ins(plan)
+    _pick_and_report(plan, jobs, results)
+
+
+def _post_reserve(plan: RobustPlan) -> float:
+    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
+    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
+    and programs as the run's), which compiles their programs inside the budget, then timed
+    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+    jobs, results = _stand_ins(plan)
     _pick_and_report(plan, jobs, results)
     t0 = time.perf_counter()
     _pick_and_report(plan, jobs, results)
@@ -408,24 +492,39 @@ def _post_reserve(plan: RobustPlan) -> float:
 
 
 def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
-              budget: float | None = None) -> tuple[dict, RESULTS]:  # fmt: skip
+              budget: float | None = None, ahead=None, clock=time.perf_counter,
+              search=None) -> tuple[dict, RESULTS]:  # fmt: skip
     """Tune the jobs in turn (``budget`` s, if given, shared equally by the jobs still to run:
     ``time_budget`` less what was spent and kept before them). A Ctrl-C keeps the jobs done and
     the best so far of the one in progress, and runs no more. Returns ``({(controller, w):
-    TuneResult}, overall status)``."""
-    from .autotune import autotune
+    TuneResult}, overall status)``.
+
+    With a budget and a background builder (``ahead``, :func:`pneujax.programs.prefetch` of
+    :func:`prefetch_items`), a job after the ``w = 1`` ones (a front weight, the constrained
+    search) starts only once its programs are built, waiting for them at most its share:
+    compilation counts in the budget, and such a job whose programs are not built within its
+    share is not started (it would compile past the budget), nor are the ones after it (their
+    programs come later); the status is then ``time_budget``. The ``w = 1`` searches always
+    run (they make ``gains.json``; a cold one may compile past its share).
+    ``clock`` and ``search`` (:func:`tuning.autotune`) are injectable for tests."""
+    if search is None:
+        from .autotune import autotune as search
 
     results, status = {}, RESULTS.successful
-    t_all, n = time.perf_counter(), len(plan.jobs)
+    t_all, n = clock(), len(plan.jobs)
     for i, job in enumerate(plan.jobs):
         cfg = job.config
         if budget is not None:
-            left = budget - (time.perf_counter() - t_all)
+            left = budget - (clock() - t_all)
+            if ahead is not None and job.weight != 1.0:  # a w = 1 job always runs
+                if left <= 0 or not ahead.wait(i + _post_first(plan), left / (n - i)):
+                    return results, RESULTS.time_budget
+                left = budget - (clock() - t_all)
             cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
         try:
-            res = autotune(
+            res = search(
                 job.controller, plan.trajectories, mode=job.mode, config=cfg, params=plan.params,
                 resume=resume.get(job.key), callback=show, on_state=keep,
             )  # fmt: skip
@@ -497,4 +596,5 @@ def heldout_rows(plan: RobustPlan, results: dict, picks: dict | None = None) -> 
     return rows
 
 
-__all__ = ["RobustPlan", "RobustResult", "plan_robust", "run_plan", "tune_robust"]
+__all__ = ["RobustPlan", "RobustResult", "plan_robust", "prefetch_items", "run_plan",
+           "tune_robust"]  # fmt: skip

@@ -33,8 +33,9 @@ import numpy as np
 
 FORMAT = "pneujax-tune-checkpoint"
 """Format tag stored in every checkpoint."""
-VERSION = 2
-"""Version of the checkpoint layout; bumped whenever the saved state changes shape."""
+VERSION = 3
+"""Version of the checkpoint layout; bumped whenever the saved state changes shape (3: the
+gradient optimiser keeps its learning rate in its state, optax.inject_hyperparams)."""
 _META = "__meta__"
 
 

@@ -22,11 +22,16 @@ the suite short (most of its time is XLA compilation, not simulation):
   and differ by an ulp; those comparisons carry an ulp-level tolerance. Benchmarks, experiments
   and the CLI run at XLA's default level.
   ``PNEUJAX_TEST_FULL_OPTIMIZATION=1`` runs the suite at the default level instead.
-* **The longest files first** (:data:`FIRST`): with ``--dist worksteal`` (the default options in
-  pyproject.toml) each worker starts on one contiguous half of the suite and an idle worker takes
-  tests from the end of the other's queue, so the long multi-process tests start at once and the
-  run does not end with one of them running alone. Whole files move, so their module fixtures
-  are still built once.
+* **Tests that share compiled programs run in one process, the longest first** (:data:`GROUPS`,
+  :data:`FIRST`). A program compiled by one xdist worker is only *loaded* by the other (the
+  cache above), but each process still traces and lowers it again, and two workers that reach
+  a program at the same time both compile it. So the tests that use one set of shapes (the
+  robust CLI runs of the PID on a 0.3 s trajectory, the tuner's ``TRAJS`` problem, the fit's
+  log) form one ``xdist_group``, every other file is a group of its own, and ``--dist
+  loadgroup`` (pyproject.toml) hands each group whole to the next idle worker, in the order
+  given here: the longest groups first, so that the run does not end with one of them alone.
+  Module fixtures are built once, since a file never splits (except for the tests
+  :data:`GROUPS` moves to another file's group).
 """
 
 import json
@@ -90,17 +95,49 @@ if _CACHE is not None:  # in case JAX was imported before this file (a plugin)
 # compiles each simulation loop into one CPU kernel. Without it the suite runs ~5x slower.
 pneujax.enable_compiled_cpu_loops()
 
+GROUPS = {
+    # The robust and nominal CLI/library runs of the PID on one 0.3 s trajectory (yd3 or the
+    # user's file), 1-2 starts, 2 plants: one set of programs (their docstrings say which).
+    "test_product.py": "pid-cli",
+    "test_budget.py::test_budgeted_robust_call_keeps_its_budget_with_pick_and_report": "pid-cli",
+    "test_user_files.py": "pid-cli",
+    "test_cli_autotune.py": "pid-cli",
+    # The tuner's problem (TRAJS, 0.3 s runs, 2 starts, both modes).
+    "test_tuning.py": "tuner",
+    "test_budget.py": "tuner",
+    # The fit's log and fields.
+    "test_fit.py": "fit",
+    "test_user_files.py::test_fit_on_a_log_then_simulate_on_the_fitted_plant": "fit",
+}
+"""xdist groups (module doc): a test file, or one test (``file::name``, which wins over its
+file), to a group; a file not named here is a group of its own."""
+
 FIRST = (
-    "test_cli_distributed.py",  # several CLI processes at once
+    "pid-cli",
+    "test_simulate.py",
+    "tuner",
     "test_robust.py",  # a 2-device subprocess and ensemble tuning
-    "test_tuning.py",
-    "test_checkpoint.py",
-    "test_cli_autotune.py",
-    "test_fit.py",
+    "test_cli_distributed.py",  # several CLI processes at once
+    "test_front.py",
+    "test_open_loop.py",
+    "fit",
     "test_reliability.py",
+    "test_tune_extended.py",
     "test_grid.py",  # a 2-device subprocess
+    "test_cli_simulate.py",
+    "test_check_bench.py",
+    "test_export.py",
+    "test_derivative_rules.py",
+    "test_feedforward.py",
+    "test_programs.py",
 )
-"""Test files that run first, in this order (module doc); the others follow in their order."""
+"""Groups (:data:`GROUPS`, or a file's name) that run first, in this order (module doc): the
+longest first, measured by ``--durations``; the others follow in their order."""
+
+
+def _group(item) -> str:
+    name = item.path.name
+    return GROUPS.get(f"{name}::{item.originalname}", GROUPS.get(name, name))
 
 
 @pytest.fixture(autouse=True)
@@ -116,7 +153,16 @@ def _reference_registry_restored():
 
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: files stay whole
+    groups = [_group(item) for item in items]
+    first = {}
+    for i, g in enumerate(groups):
+        first.setdefault(g, i)
+    order = sorted(
+        range(len(items)), key=lambda i: (rank.get(groups[i], len(FIRST)), first[groups[i]], i)
+    )
+    items[:] = [items[i] for i in order]  # each group whole, in FIRST's order, then as collected
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
 
 
 # Compilation statistics of each process, summed over the xdist workers in the summary: cache

@@ -19,6 +19,9 @@ SMOOTH_SHAPE = jnp.asarray(np.cos(2 * np.pi * 0.5 * T20) - 0.05)
 AMPLITUDE = 0.5  # V
 # +5 V for 1.5 s, −5 V for 3 s, repeated: into y = L, then into y = 0, for 20 s.
 STOP_SHAPE = jnp.asarray(np.where(np.mod(T20, 4.5) < 1.5, 5.0, -5.0))
+N_SHORT = 200
+"""Samples (0.3 s) of every short run here: one compiled program for all of them (and one
+vmapped), instead of one per length."""
 
 
 def _loss(a, shape, params):
@@ -69,7 +72,7 @@ def test_gradient_through_both_end_stops_is_finite():
 
 
 def test_vmap_over_inputs_equals_a_loop():
-    t = np.arange(400) * TS
+    t = np.arange(N_SHORT) * TS
     batch = jnp.asarray(
         np.stack(
             [
@@ -89,7 +92,7 @@ def test_vmap_over_inputs_equals_a_loop():
 
 
 def test_result_fields_shapes_and_units():
-    n = 200
+    n = N_SHORT
     u = np.concatenate([np.full(100, 7.0), np.full(100, -2.0)])  # 7 V saturates to 5 V
     res = open_loop(u, X0, P)
     assert res.t.shape == (n,) and res.x.shape == (n, 4) and res.u.shape == (n,)
@@ -129,12 +132,12 @@ def test_rest_state_is_in_force_balance():
 
 
 def test_closed_valve_keeps_the_rest_state():
-    res = open_loop(np.zeros(300), X0, P)
-    np.testing.assert_allclose(res.x, np.broadcast_to(X0, (300, 4)), rtol=0, atol=1e-9)
+    res = open_loop(np.zeros(N_SHORT), X0, P)
+    np.testing.assert_allclose(res.x, np.broadcast_to(X0, (N_SHORT, 4)), rtol=0, atol=1e-9)
 
 
 def test_default_params_and_input_validation():
-    u = np.zeros(10)
+    u = np.zeros(N_SHORT)
     np.testing.assert_array_equal(open_loop(u, X0).x_final, open_loop(u, X0, P).x_final)
     with pytest.raises(ValueError, match="1-D"):
         open_loop(np.zeros((2, 5)), X0, P)
@@ -147,7 +150,7 @@ def test_default_params_and_input_validation():
 
 
 def test_second_call_does_not_recompile():
-    u = np.linspace(-1.0, 1.0, 77)
+    u = np.linspace(-1.0, 1.0, N_SHORT)
     open_loop(u, X0, P)
     before = _open_loop._cache_size()
     open_loop(2.0 * u, X0, P.replace(Fv=200.0))

@@ -72,7 +72,8 @@ def test_scan_equals_python_loop_with_zoh(name):
 
 
 def test_tracking_rmse_equals_rollout_and_no_recompile():
-    samples, y0 = reference_arrays("yd1", DT, 0.5)
+    # 0.3 s, as the other runs of this file: the rollout is test_nonfinite_member_is_flagged's.
+    samples, y0 = reference_arrays("yd1", DT, 0.3)
     g = as_f64(pj.thesis_gains("pid", "yd1"))
     r = rollout("pid", g, samples, y0, P)
     e = tracking_rmse("pid", g, samples, y0, P)
@@ -117,7 +118,8 @@ def test_public_names_are_functions_of_pneujax_not_module_attributes():
 @pytest.mark.parametrize("name", NAMES)
 def test_vmap_gains_by_references_equals_loop(name):
     trajs = ("yd1", "yd4", "yd6")
-    samples, y0s = stack_references(trajs, DT, duration=0.4)
+    # 0.3 s: the lone runs below are the programs of the other 0.3 s simulate calls.
+    samples, y0s = stack_references(trajs, DT, duration=0.3)
     gains = stacked_gains(name, ("yd2", "yd5"))
     f = jax.vmap(  # gains outer, references inner
         jax.vmap(lambda g, s, y0: tracking_rmse(name, g, s, y0, P), in_axes=(None, 0, 0)),
@@ -127,7 +129,7 @@ def test_vmap_gains_by_references_equals_loop(name):
     assert batch.shape == (2, 3)
     for i, gt in enumerate(("yd2", "yd5")):
         for j, tr in enumerate(trajs):
-            one = pj.simulate(name, pj.thesis_gains(name, gt), tr, duration=0.4)
+            one = pj.simulate(name, pj.thesis_gains(name, gt), tr, duration=0.3)
             assert float(batch[i, j]) == pytest.approx(float(one.rmse), rel=1e-10)
 
 

@@ -82,9 +82,9 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
     out = tmp_path / "run"
     real = cli_autotune.progress
 
-    def interrupt_at_2(line):  # Ctrl-C right after gradient step 2 of 3
-        real(line)
-        if "gradient step 2/3" in line:
+    def interrupt_at_2(line):  # Ctrl-C right after CMA-ES generation 2 (one per dispatch; the
+        real(line)  # gradient phase's 3 steps of this tiny problem are one dispatch)
+        if "CMA-ES generation 2/" in line:
             raise KeyboardInterrupt
 
     monkeypatch.setattr(cli_autotune, "progress", interrupt_at_2)
@@ -107,14 +107,17 @@ def test_small_run_writes_loadable_gains_tables_and_plots_then_resumes(
     shared = load_gains(out / "gains.json", "pid", mode="shared")
     assert g.kp > 0 and shared.kp > 0
     hist = json.loads((out / "history_pid.json").read_text())
-    done = hist["steps_done"]  # the CMA-ES generations, then 2 gradient steps
-    assert len(hist["history"]) == done and hist["history"][-1]["phase"] == "gradient"
-    assert [r["phase_step"] for r in hist["history"][-2:]] == [1, 2]
-    # Resume continues from the checkpoint of gradient step 2 to step 3.
+    done = hist["steps_done"]  # 2 CMA-ES generations
+    assert len(hist["history"]) == done == 2 and hist["history"][-1]["phase"] == "cmaes"
+    assert [r["phase_step"] for r in hist["history"]] == [1, 2]
+    n_gen = hist["history"][-1]["phase_steps"]
+    # Resume continues from the checkpoint of generation 2: the other generations, then the 3
+    # gradient steps.
     assert main([*args, "--no-plots", "--resume", "--out", str(out)]) == 0
     hist = json.loads((out / "history_pid.json").read_text())
-    assert hist["steps_done"] == done + 1 and len(hist["history"]) == done + 1
-    assert hist["history"][-1]["phase_step"] == 3
+    assert hist["steps_done"] == n_gen + 3 and len(hist["history"]) == n_gen + 3
+    assert [r["phase_step"] for r in hist["history"][:n_gen]] == list(range(1, n_gen + 1))
+    assert hist["history"][-1]["phase"] == "gradient" and hist["history"][-1]["phase_step"] == 3
     # Resuming a different problem is refused.
     assert main([*args, "--starts", "3", "--no-plots", "--resume", "--out", str(out)]) == 2
 

@@ -25,6 +25,7 @@ import time
 
 import jax
 import numpy as np
+from _timing import best_time
 
 
 def timed_build(fn, *args):
@@ -37,16 +38,6 @@ def timed_build(fn, *args):
     exe = lowered.compile()
     t3 = time.perf_counter()
     return exe, t1 - t0, t2 - t1, t3 - t2
-
-
-def best_of(fn, *args, repeats=2):
-    jax.block_until_ready(fn(*args))
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main():
@@ -97,8 +88,8 @@ def main():
         return jax.lax.cond(sub == 1, lambda: f1(*args), lambda: f2(*args))
 
     exe_c, *build_c = timed_build(both, np.int32(1), *args)
-    run = {s: best_of(exes[s], *args, repeats=a.repeats) for s in (1, 2)}
-    run_c = {s: best_of(exe_c, np.int32(s), *args, repeats=a.repeats) for s in (1, 2)}
+    run = {s: best_time(exes[s], *args, repeats=a.repeats) for s in (1, 2)}
+    run_c = {s: best_time(exe_c, np.int32(s), *args, repeats=a.repeats) for s in (1, 2)}
     same = all(
         np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
         for s in (1, 2)

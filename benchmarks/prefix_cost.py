@@ -10,23 +10,13 @@ Usage: python benchmarks/prefix_cost.py [--seconds 2.0] [--batch 8]
 """
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _timing import best_time
 
 from pneujax import PlantParams, reference_arrays, thesis_gains, tracking_rmse
-
-
-def best_of(fn, *args, repeats=5):
-    jax.block_until_ready(fn(*args))
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main():
@@ -58,8 +48,8 @@ def main():
     mask_f = jax.jit(lambda k, m: total(k, long, m))
     plain_g = jax.jit(jax.value_and_grad(lambda k: total(k, short)))
     mask_g = jax.jit(jax.value_and_grad(lambda k, m: total(k, long, m)))
-    f0, f1 = best_of(plain_f, kp), best_of(mask_f, kp, n)
-    g0, g1 = best_of(plain_g, kp), best_of(mask_g, kp, n)
+    f0, f1 = best_time(plain_f, kp, repeats=5), best_time(mask_f, kp, n, repeats=5)
+    g0, g1 = best_time(plain_g, kp, repeats=5), best_time(mask_g, kp, n, repeats=5)
     print(
         f"forward: plain {f0 * 1e3:.1f} ms, prefix as data {f1 * 1e3:.1f} ms, ratio {f1 / f0:.2f}"
     )

@@ -16,7 +16,7 @@ import pytest
 
 from pneujax import thesis_gains
 from tuning import TuneConfig, autotune, make_space
-from tuning.optim import Method, build, method_of
+from tuning.optim import Method, build_injected, method_of
 from tuning.phases import inner_optimizer
 from tuning.rollback import reset_members, rollback_nonfinite
 
@@ -43,7 +43,7 @@ def test_default_method_and_an_unbinding_cap_are_optax_adam_bit_for_bit():
     grads, params = _grads(6, 3, 7), jnp.zeros((3, 7))
     want = _run(optax.adam(0.2), grads, params)
     for method in (0.2, Method(0.2), Method(0.2, step_cap=1e9)):
-        got = _run(build(method), grads, params)
+        got = _run(build_injected(method), grads, params)
         for w, g in zip(want, got, strict=True):
             np.testing.assert_array_equal(g, w)
     got = _run(inner_optimizer(method_of(TuneConfig(learning_rate=0.2))), grads, params)
@@ -57,7 +57,7 @@ def test_step_cap_bounds_each_member_and_keeps_its_direction():
     grads = _grads(4, m, p, seed=1)
     grads = [g.at[2, 1:].set(0.0) for g in grads]
     ref = _run(optax.adam(lr), grads, jnp.zeros((m, p)))
-    got = _run(build(Method(lr, step_cap=cap)), grads, jnp.zeros((m, p)))
+    got = _run(build_injected(Method(lr, step_cap=cap)), grads, jnp.zeros((m, p)))
     assert np.linalg.norm(ref[0][0]) == pytest.approx(lr * math.sqrt(p), rel=1e-3)
     for r, g in zip(ref, got, strict=False):
         norms = np.linalg.norm(r, axis=1)
@@ -72,7 +72,8 @@ def test_a_leaf_cap_holds_each_column_group_to_the_cap_separately():
     m, p, lr, cap = 2, 61, 0.2, 0.3
     grads = _grads(3, m, p, seed=3)
     ref = _run(optax.adam(lr), grads, jnp.zeros((m, p)))
-    got = _run(build(Method(lr, step_cap=cap, groups=((0, 1), (1, 61)))), grads, jnp.zeros((m, p)))
+    capped = Method(lr, step_cap=cap, groups=((0, 1), (1, 61)))
+    got = _run(build_injected(capped), grads, jnp.zeros((m, p)))
     for r, g in zip(ref, got, strict=False):
         np.testing.assert_array_equal(g[:, 0], r[:, 0])
         vec = r[:, 1:] * np.minimum(1.0, cap / np.linalg.norm(r[:, 1:], axis=1))[:, None]
@@ -82,7 +83,7 @@ def test_a_leaf_cap_holds_each_column_group_to_the_cap_separately():
     assert groups == ((0, 1), (1, 2), (2, 3), (3, 63)) and space.size == 63
     assert method_of(TuneConfig(step_cap=0.3, step_cap_groups="member"), space).groups is None
     with pytest.raises(ValueError, match="groups"):
-        build(Method(lr, step_cap=cap, groups=((0, 2), (3, 61))))
+        build_injected(Method(lr, step_cap=cap, groups=((0, 2), (3, 61))))
 
 
 def test_log_learning_rate_scales_the_log_leaves_steps_only():
@@ -92,7 +93,7 @@ def test_log_learning_rate_scales_the_log_leaves_steps_only():
     m = method_of(TuneConfig(learning_rate=0.05, log_learning_rate=0.2), space)
     grads, params = _grads(3, 2, space.size, seed=4), jnp.zeros((2, space.size))
     fast, slow = _run(optax.adam(0.2), grads, params), _run(optax.adam(0.05), grads, params)
-    for f, s, g in zip(fast, slow, _run(build(m), grads, params), strict=True):
+    for f, s, g in zip(fast, slow, _run(build_injected(m), grads, params), strict=True):
         np.testing.assert_allclose(g[:, :3], f[:, :3], rtol=1e-12)
         np.testing.assert_allclose(g[:, 3:], s[:, 3:], rtol=1e-12)
     ff = make_space("npid+pva", ("yd1",), band=100.0, fields=("ff.k_v", "ff.k_a"))
@@ -105,7 +106,7 @@ def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
     lr, warm, decay, final = 0.5, 3, 10, 0.1
     grads, params = _grads(14, 2, 5, seed=2), jnp.zeros((2, 5))
     direction = _run(optax.scale_by_adam(), grads, params)  # the un-scaled Adam direction
-    got = _run(build(Method(lr, schedule="cosine", warmup_steps=warm, decay_steps=decay,
+    got = _run(build_injected(Method(lr, schedule="cosine", warmup_steps=warm, decay_steps=decay,
                             final_fraction=final)), grads, params)  # fmt: skip
     for k, (d, g) in enumerate(zip(direction, got, strict=True)):
         if k < warm:
@@ -120,7 +121,8 @@ def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
 
 
 def test_cap_and_schedule_work_inside_the_per_member_rollback():
-    inner = build(Method(0.2, step_cap=0.3, schedule="cosine", warmup_steps=1, decay_steps=5))
+    method = Method(0.2, step_cap=0.3, schedule="cosine", warmup_steps=1, decay_steps=5)
+    inner = build_injected(method)
     tx = rollback_nonfinite(inner, shrink=0.5)
     params = jnp.zeros((3, 50))
     state = tx.init(params)

@@ -167,7 +167,7 @@ class TuneConfig:
             no cap; :mod:`tuning.optim`). Adam's first step has norm ``learning_rate·√n``.
         lr_schedule: ``"constant"`` (default) or ``"cosine"``: a linear warm-up over
             ``lr_warmup_steps`` steps, then a cosine decay to ``lr_final_fraction`` of
-            ``learning_rate`` at ``steps`` (:func:`tuning.optim.build`).
+            ``learning_rate`` at ``steps`` (:func:`tuning.optim.build_injected`).
         lr_warmup_steps: Warm-up steps of ``"cosine"`` (>= 0, below ``steps``).
         lr_final_fraction: End of ``"cosine"``'s decay, a fraction of ``learning_rate``.
         step_cap_groups: ``"leaf"`` (default): ``step_cap`` holds for each tuned leaf's part

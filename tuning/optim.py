@@ -172,17 +172,19 @@ def _transform(m: Method, lr) -> optax.GradientTransformation:
     inside ``optax.inject_hyperparams``)."""
     if m.step_cap is None and m.schedule == "constant" and m.column_scale is None:
         return optax.adam(lr)
-    if m.schedule == "constant":
-        rate = lr
-    else:
-        rate = optax.warmup_cosine_decay_schedule(
-            init_value=0.0,
-            peak_value=lr,
-            warmup_steps=m.warmup_steps,
-            decay_steps=m.decay_steps,
-            end_value=m.final_fraction * lr,
-        )
-    parts = [optax.scale_by_adam(), optax.scale_by_learning_rate(rate)]
+    # The cosine is built at a peak of 1 and scaled by lr: optax's schedule branches in Python
+    # on its peak value, which is a tracer when lr is injected (inside the jitted steps).
+    rate = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=1.0,
+        warmup_steps=m.warmup_steps,
+        decay_steps=m.decay_steps,
+        end_value=m.final_fraction,
+    )
+    parts = [optax.scale_by_adam()]
+    if m.schedule != "constant":  # the schedule's shape at a peak of 1, times lr below
+        parts.append(optax.scale_by_schedule(rate))
+    parts.append(optax.scale_by_learning_rate(lr))
     if m.column_scale is not None:
         factor = np.asarray(m.column_scale)
         parts.append(optax.stateless(lambda u, params=None: u * factor))
@@ -191,20 +193,9 @@ def _transform(m: Method, lr) -> optax.GradientTransformation:
     return optax.chain(*parts)
 
 
-def build(method: Method | float) -> optax.GradientTransformation:
-    """The inner transformation of ``method`` (a bare float: Adam at that learning rate, as
-    ``Method(learning_rate)``), its learning rate a constant of the transformation.
-
-    Raises:
-        ValueError: a setting out of range (:func:`check_method`).
-    """
-    m = _as_method(method)
-    check_method(m)
-    return _transform(m, m.learning_rate)
-
-
 def build_injected(method: Method | float) -> optax.GradientTransformation:
-    """:func:`build`'s transformation with the learning rate in its state
+    """The inner transformation of ``method`` (a bare float: Adam at that learning rate, as
+    ``Method(learning_rate)``) with the learning rate in its state
     (``optax.inject_hyperparams``: ``state.hyperparams["learning_rate"]``), so that one compiled
     update, keyed by :func:`static_part`, serves every learning rate.
 

@@ -25,6 +25,9 @@ each as × the thesis', and the count of cells where the pick's p90 ≤ the base
 
     python experiments/constrained_baseline.py --seconds 45 --run results/autotune
 
+The baseline's gains are written to ``baseline_gains.json``; ``--baseline DIR`` judges them
+again (against another ``--run``) without tuning again.
+
 A smoke run: ``--controllers pid --trajectories yd1 --seconds 3``.
 """
 
@@ -33,6 +36,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import time
 from functools import partial
 from pathlib import Path
@@ -174,6 +178,12 @@ def main(argv=None) -> int:
     ap.add_argument("--substeps", type=int, default=1)
     ap.add_argument("--heldout", type=int, default=32, help="held-out plants (default 32)")
     ap.add_argument("--run", default=None, help="a pneujax autotune output folder to compare")
+    ap.add_argument(
+        "--baseline",
+        default=None,
+        help="a folder of an earlier run of this script: reuse its baseline_gains.json (and its "
+        "generations and seconds) instead of tuning again",
+    )
     ap.add_argument("--out", default="results/constrained_baseline")
     args = ap.parse_args(argv)
     if not (args.seconds > 0 and args.ensemble > 0 and 0 <= args.margin < 1 and args.mu >= 0):
@@ -186,17 +196,33 @@ def main(argv=None) -> int:
         if not run_gains.is_file():
             ap.error(f"--run {args.run!r}: no gains.json there")
 
-    from pneujax.gains_io import load_gains
+    from pneujax.gains_io import gains_document, load_gains
+
+    earlier = None
+    if args.baseline is not None:
+        earlier_dir = Path(args.baseline)
+        if not (earlier_dir / "baseline_gains.json").is_file():
+            ap.error(f"--baseline {args.baseline!r}: no baseline_gains.json there")
+        with open(earlier_dir / "constrained_baseline.csv", encoding="utf-8") as f:
+            earlier = {(r["controller"], r["trajectory"]): r for r in csv.DictReader(f)}
 
     controllers = args.controllers.split(",")
     trajectories = args.trajectories.split(",")
     nominal = nominal_plant()
     tuning = draw_ensemble(args.ensemble, args.seed, None, nominal, shard=False)
     held = draw_ensemble(args.heldout, HELDOUT_SEED_OFFSET, None, nominal, shard=False)
-    rows = []
+    rows, found = [], {}
     for c in controllers:
         for t in trajectories:
-            gains, info = tune_cell(c, t, args, tuning, nominal)
+            if earlier is None:
+                gains, info = tune_cell(c, t, args, tuning, nominal)
+            else:
+                if (c, t) not in earlier:
+                    ap.error(f"--baseline {args.baseline!r} has no {c} {t} cell")
+                gains = load_gains(Path(args.baseline) / "baseline_gains.json", c, t)
+                info = {k: float(earlier[(c, t)][k]) for k in ("generations", "seconds")}
+                info["generations"] = int(info["generations"])
+            found.setdefault(c, {"per_trajectory": {}})["per_trajectory"][t] = gains
             sets = [("thesis", None, reference_gains(c, t)), ("baseline", None, gains)]
             if run_gains is not None:
                 sets.append(("pick", None, load_gains(run_gains, c, t)))
@@ -236,6 +262,7 @@ def main(argv=None) -> int:
     w.writerows({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()}
                 for r in rows)  # fmt: skip
     (out / "constrained_baseline.csv").write_text(buf.getvalue())
+    (out / "baseline_gains.json").write_text(json.dumps(gains_document(found), indent=1) + "\n")
     return 0
 
 

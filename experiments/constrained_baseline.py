@@ -134,9 +134,10 @@ def tune_cell(controller, trajectory, args, ensemble, nominal):
     loss(np.tile(theta0, (es.popsize, 1)))  # compile the population's program off the clock
     t0, gen = time.perf_counter(), 0
     while True:
-        if args.generations is not None and gen >= args.generations:
+        count = None if args.generations is None else args.generations[controller]
+        if count is not None and gen >= count:
             break
-        if args.generations is None and time.perf_counter() - t0 >= args.seconds:
+        if count is None and time.perf_counter() - t0 >= args.seconds:
             break
         xs = es.ask()
         f = loss(xs)
@@ -151,6 +152,21 @@ def tune_cell(controller, trajectory, args, ensemble, nominal):
     return gains, info
 
 
+def parse_generations(text: str, controllers, ap) -> dict:
+    """``{controller: count}`` of ``--generations`` (``N`` for all, or ``pid=N,smc=M,...``)."""
+    try:
+        if "=" not in text:
+            out = dict.fromkeys(controllers, int(text))
+        else:
+            out = {k.strip(): int(v) for k, v in (x.split("=") for x in text.split(","))}
+    except ValueError:
+        ap.error(f"--generations {text!r}: give N or pid=N,smc=M,npid=K")
+    missing = [c for c in controllers if c not in out]
+    if missing or any(n < 1 for n in out.values()):
+        ap.error(f"--generations {text!r}: a count >= 1 for each of {controllers}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--controllers", default="pid,smc,npid")
@@ -158,9 +174,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=45.0, help="wall time per cell, s")
     ap.add_argument(
         "--generations",
-        type=int,
+        type=str,
         default=None,
-        help="CMA-ES generations per cell instead of --seconds (reproducible)",
+        help="CMA-ES generations per cell instead of --seconds (reproducible): N, or per "
+        "controller pid=N,smc=M,npid=K (e.g. the counts --seconds gave on an idle machine)",
     )
     ap.add_argument("--ensemble", type=int, default=16, help="tuning plants (default 16)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the tuning draws and pycma")
@@ -188,8 +205,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not (args.seconds > 0 and args.ensemble > 0 and 0 <= args.margin < 1 and args.mu >= 0):
         ap.error("--seconds and --ensemble must be > 0, --mu >= 0, --margin in [0, 1)")
-    if args.generations is not None and args.generations < 1:
-        ap.error("--generations must be >= 1")
+    if args.generations is not None:
+        args.generations = parse_generations(args.generations, args.controllers.split(","), ap)
     run_gains = None
     if args.run is not None:
         run_gains = Path(args.run) / "gains.json"
@@ -269,7 +286,8 @@ def main(argv=None) -> int:
 def table_md(rows, args) -> str:
     has_pick = "pick_p90_x" in rows[0]
     budget = (
-        f"{args.generations} generations" if args.generations is not None
+        "generations " + ",".join(f"{c}={n}" for c, n in args.generations.items())
+        if args.generations is not None
         else f"{args.seconds:g} s"
     )  # fmt: skip
     lines = [

@@ -285,3 +285,40 @@ def test_a_masked_prefix_is_the_shorter_run_in_one_program():
     d_mask = jax.grad(loss)(g.kp, poisoned, np.int32(n))
     np.testing.assert_allclose(d_mask, d_ref, rtol=1e-10)
     assert np.isfinite(d_mask)
+
+
+def test_one_metrics_program_holds_the_search_and_the_report_substeps():
+    # A problem that knows its report's substep count builds one forward metrics program for
+    # its exact evaluations (1 substep) and its report (2): each count's outputs are those of
+    # a problem holding that count alone (its own program), bit for bit, and a count outside
+    # the pair still runs, through a program of its own.
+    from tuning.objective import Problem, make_layout
+    from tuning.space import make_space
+
+    trajs = ("yd1", "yd3")
+    space = make_space("pid", trajs, 10.0)
+    lay = make_layout(2, 1, 0)
+    theta = space.to_theta(np.stack([space.values(pj_gains) for pj_gains in _thesis(trajs)]))
+    theta = theta + 0.03 * np.arange(theta.size).reshape(theta.shape) / theta.size
+    with programs.recording() as rec:
+        both = Problem(space, trajs, lay, duration=0.2, substeps=1, report_substeps=2)
+        exact = both.exact_loss(theta)
+        report = both.report_metrics(theta, 2)
+    assert [r.name for r in rec.records].count("tuning.metrics[pid]") == 1
+    alone1 = Problem(space, trajs, lay, duration=0.2, substeps=1)
+    alone2 = Problem(space, trajs, lay, duration=0.2, substeps=2)
+    np.testing.assert_array_equal(exact, alone1.exact_loss(theta))
+    for got, want in zip(report, alone2.report_metrics(theta, 2), strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(both.thesis_rmse, alone1.thesis_rmse)
+    assert not np.array_equal(report[0], alone1.report_metrics(theta, 1)[0])  # counts differ
+    with programs.recording() as rec:
+        three = both.report_metrics(theta, 3)
+    assert [r.name for r in rec.records] == ["tuning.metrics[pid]"]
+    assert np.all(np.isfinite(three[0])) and not np.array_equal(three[0], report[0])
+
+
+def _thesis(trajs):
+    from pneujax.controllers import reference_gains
+
+    return [reference_gains("pid", t) for t in trajs]

@@ -29,8 +29,9 @@ plants, base gains, the thesis' normalisers) arrive as arguments (:attr:`Problem
 identical :func:`tuning.autotune` call in one process compiles nothing. Every forward run
 (the search's exact evaluations, the thesis' normalisers and nominal caps, the report, the
 validation pick and the held-out report) is rows of (gain set, trajectory) through one forward
-metrics program per controller and substep count (:func:`row_outputs`); the pick's and the
-report's plants are its data, fed in chunks of the tuning ensemble's size (:class:`Evaluator`).
+metrics program per controller, which holds both the search's and the report's substep counts
+(:func:`row_outputs`); the pick's and the report's plants are its data, fed in chunks of the
+tuning ensemble's size (:class:`Evaluator`).
 """
 
 from __future__ import annotations
@@ -205,6 +206,11 @@ class Spec:
         shapes: Shape of each tuned leaf, or None (a plain space: scalar log leaves).
         factors: Per tuned leaf, ``s`` of ``value = s·θ`` (linear leaf) or 0.0 (log leaf,
             ``value = exp(θ)``), or None (a plain space); :class:`tuning.space.GainSpace`.
+        metric_substeps: The substep counts the forward metrics program holds (sorted; the
+            count a call runs is data, :func:`row_outputs`): a search's and its report's, so
+            that one program serves both; ``()``: the count of each call alone. Not part of
+            the spec's equality (the gradient programs do not depend on it): it keys the
+            forward metrics program beside the spec (:func:`_rows_fn`).
     """
 
     controller: str
@@ -222,6 +228,7 @@ class Spec:
     front: bool = False
     shapes: tuple | None = None
     factors: tuple | None = None
+    metric_substeps: tuple = dataclasses.field(default=(), compare=False)
 
     @property
     def layout(self) -> Layout:
@@ -477,7 +484,8 @@ ROWS = 24
 exact evaluation (a CMA-ES population, the gradient's exact checks, the reseed's cross
 evaluation, the thesis' normalisers and their nominal numbers, the report, the validation pick
 and the held-out report) goes through it in chunks of this many rows, the last chunk padded,
-so that it is one compiled program per controller and substep count, whatever the batch."""
+so that it is one compiled program per controller (for the search's and the report's substep
+counts: :attr:`Spec.metric_substeps`), whatever the batch."""
 
 
 def core_spec(spec: Spec) -> Spec:
@@ -489,14 +497,20 @@ def core_spec(spec: Spec) -> Spec:
 
 
 @lru_cache(maxsize=64)
-def _rows_fn(spec: Spec, substeps: int):
-    """Jitted ``(theta (B, P), traj (B,), thesis (B,) bool, given (B,) bool, gains (B,), data)
-    -> RowOutputs``: the exact run of each row's gains on its trajectory. A row's gains are
-    its trajectory's base gains with the tuned leaves set from ``theta``; ``thesis``: the base
-    gains themselves; ``given``: the row of ``gains`` (a gains pytree with leading axis ``B``),
-    as they are (``theta`` ignored in both)."""
+def _rows_fn(spec: Spec, counts: tuple):
+    """Jitted ``(theta (B, P), traj (B,), thesis (B,) bool, given (B,) bool, gains (B,), data,
+    which ()) -> RowOutputs``: the exact run of each row's gains on its trajectory at
+    ``counts[which]`` integrator substeps. A row's gains are its trajectory's base gains with
+    the tuned leaves set from ``theta``; ``thesis``: the base gains themselves; ``given``: the
+    row of ``gains`` (a gains pytree with leading axis ``B``), as they are (``theta`` ignored
+    in both).
 
-    def rows(theta, traj, thesis, given, gains, data):
+    ``counts`` (static, sorted) are the substep counts the program holds: with two (a
+    search's and its report's), ``which`` is an unbatched ``lax.switch`` index, so one program
+    serves both (its outputs are each count's own program's, bit for bit:
+    benchmarks/metrics_substeps.py, tests/test_programs.py); with one, ``which`` is unused."""
+
+    def rows(theta, traj, thesis, given, gains, data, which):
         def where(mask, a, b):
             return jax.tree_util.tree_map(
                 lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (y.ndim - 1)), x, y),
@@ -506,10 +520,27 @@ def _rows_fn(spec: Spec, substeps: int):
         base = jax.tree_util.tree_map(lambda b: b[traj], data[3])
         tuned = _gains_at(spec, data[3], theta, traj)
         run = where(given, gains, where(thesis, base, tuned))
-        return _exact_batch(spec, data[2], run, data[0][traj], data[1][traj], substeps, traj,
-                            _n_valid(data))  # fmt: skip
+
+        def at(substeps):
+            return _exact_batch(spec, data[2], run, data[0][traj], data[1][traj], substeps,
+                                traj, _n_valid(data))  # fmt: skip
+
+        if len(counts) == 1:
+            return at(counts[0])
+        return jax.lax.switch(which, [partial(at, n) for n in counts])
 
     return _jit(spec, rows, "metrics")
+
+
+def metric_counts(spec: Spec, substeps: int) -> tuple:
+    """``(counts, which)``: the substep counts of the forward metrics program a call at
+    ``substeps`` runs through (:attr:`Spec.metric_substeps` when they hold it, else that count
+    alone) and the index of ``substeps`` among them."""
+    substeps = int(substeps)
+    counts = tuple(spec.metric_substeps)
+    if substeps not in counts:
+        counts = (substeps,)
+    return counts, counts.index(substeps)
 
 
 def _stack_gains(rows, like):
@@ -540,7 +571,9 @@ def row_outputs(spec: Spec, data, theta, traj, substeps: int, thesis=None,
         raise ValueError(f"{len(gains)} gain sets for {n} trajectory indices")
     thesis = np.zeros(n, bool) if thesis is None else np.asarray(thesis, bool)
     flag = np.full(n, given)
-    fn = _rows_fn(core_spec(spec), int(substeps))
+    counts, which = metric_counts(spec, substeps)
+    fn = _rows_fn(core_spec(spec), counts)
+    which = np.int32(which)
     pending = []
     for start in range(0, n, ROWS):
         idx = np.minimum(np.arange(start, start + ROWS), n - 1)
@@ -550,7 +583,7 @@ def row_outputs(spec: Spec, data, theta, traj, substeps: int, thesis=None,
             rows = jax.tree_util.tree_map(
                 lambda b: np.zeros((ROWS,) + tuple(b.shape[1:]), b.dtype), base
             )
-        pending.append(fn(theta[idx], traj[idx], thesis[idx], flag[idx], rows, data))
+        pending.append(fn(theta[idx], traj[idx], thesis[idx], flag[idx], rows, data, which))
     parts = [[np.asarray(x) for x in out] for out in pending]
     return RowOutputs(*(np.concatenate([p[k] for p in parts])[:n] for k in range(6)))
 
@@ -661,8 +694,14 @@ def search_evaluator(controller: str, trajectories, config, fields=None) -> Eval
         True,
         None if space.plain else tuple(space.shapes),
         None if space.plain else space.factors,
+        _counts(config.substeps, config.report_substeps),
     )
     return Evaluator(core_spec(spec), trajectories, int(config.ensemble) or None)
+
+
+def _counts(*substeps) -> tuple:
+    """:attr:`Spec.metric_substeps` of a search at these substep counts (None: none)."""
+    return tuple(sorted({int(n) for n in substeps if n is not None}))
 
 
 # -- the compiled functions, one per spec (and substep count) --------------------------------
@@ -708,6 +747,11 @@ class Problem:
             constraint. A front problem (``w < 1`` or ``μ > 0``) has ``w``, ``μ`` and the caps
             as data: every weight and constraint shares one compiled program.
         constraint_margin: Caps at ``1 − margin`` of the thesis' numbers, in ``[0, 1)``.
+        report_substeps: The substep count the results will be reported at (None: only
+            ``substeps`` known): the forward metrics program then holds both counts, one
+            program for the search's exact evaluations and the report
+            (:attr:`Spec.metric_substeps`); another count still works, through a program of
+            its own.
 
     Compilation: the jitted functions are the module's cached ones for :attr:`spec`; every
     array is in :attr:`data` (module docstring).
@@ -738,6 +782,7 @@ class Problem:
         front_weight: float = 1.0,
         constraint_weight: float = 0.0,
         constraint_margin: float = 0.0,
+        report_substeps: int | None = None,
     ):
         if not (np.isfinite(front_weight) and 0.0 <= front_weight <= 1.0):
             raise ValueError(f"front_weight must be in [0, 1], got {front_weight!r}")
@@ -788,6 +833,7 @@ class Problem:
             front,
             None if space.plain else tuple(space.shapes),
             None if space.plain else space.factors,
+            _counts(substeps, report_substeps),
         )
         self.replicated = self.spec.replicated
         self.front_weight = float(front_weight)
@@ -896,6 +942,7 @@ class Problem:
             front_weight=config.front_weight if ensemble is not None else 1.0,
             constraint_weight=config.constraint_weight if ensemble is not None else 0.0,
             constraint_margin=config.constraint_margin,
+            report_substeps=config.report_substeps,
         )
 
     def _place(self, tree):

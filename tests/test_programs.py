@@ -322,3 +322,39 @@ def _thesis(trajs):
     from pneujax.controllers import reference_gains
 
     return [reference_gains("pid", t) for t in trajs]
+
+
+def test_the_figures_runs_are_one_recorded_program_and_jax_compiles_no_other():
+    # The figures of a robust run: every gain set (Python-float thesis gains, numpy tuned
+    # gains) on the nominal plant and the ensemble is one recorded program, and JAX's own log
+    # shows no other simulation compiled for them (the unrecorded vmapped rollout is gone).
+    from pneujax import PlantParams, thesis_gains
+    from pneujax.cli.plots import tracking_runs
+    from tuning.robust import draw_ensemble
+
+    nominal = PlantParams()
+    ens = draw_ensemble(3, seed=2, nominal=nominal)
+    thesis = thesis_gains("pid", "yd2")
+    tuned = jax.tree_util.tree_map(lambda x: np.float64(x) * 1.1, thesis)
+
+    class _Compiles(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.DEBUG)
+            self.names = []
+
+        def emit(self, record):
+            msg = record.getMessage()
+            if msg.startswith("Compiling "):
+                self.names.append(msg.split()[1])
+
+    handler, log = _Compiles(), logging.getLogger("jax")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles(), programs.recording() as rec:
+            runs = [tracking_runs("pid", g, "yd2", nominal, ens, 0.2) for g in (thesis, tuned)]
+    finally:
+        log.removeHandler(handler)
+    assert [r.name for r in rec.records] == ["plots.rollout"]
+    assert [n for n in handler.names if "rollout" in n or "runs" in n] == ["jit(_runs)"]
+    (nom_a, err_a), (nom_b, err_b) = runs
+    assert err_a.shape == (3, nom_a.t.shape[0]) and not np.array_equal(err_a, err_b)

@@ -246,8 +246,8 @@ def _show(plan, dist):
 
 def _warm_plots(plan) -> None:
     """The figures' runs of one trajectory per controller, for the background builder
-    (:func:`tuning.run_plan`'s ``prefetch_extra``; the vmapped band runs, not a recorded
-    program, really run there)."""
+    (:func:`tuning.run_plan`'s ``prefetch_extra``): it builds their one recorded program per
+    controller (``plots.rollout`` on a robust run, :func:`pneujax.rollout` on a nominal one)."""
     from ..controllers import reference_gains
     from .plots import tracking_runs, tuning_ensemble
 

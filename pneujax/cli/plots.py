@@ -71,20 +71,84 @@ def tuning_ensemble(config, params):
     return draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
 
 
-def tracking_runs(controller, gains, trajectory, params, ensemble=None, duration=None):
-    """One gain set on one trajectory: ``(nominal SimResult, errors (n_plants, n) m or None)``,
-    the second the tracking error on every plant of ``ensemble``."""
+def _plant_table(nominal, ensemble):
+    """``(plants, in_axes)``: the nominal plant first, then every plant of ``ensemble`` (a
+    :class:`tuning.robust.Ensemble` or a batched :class:`~pneujax.PlantParams`), as one batched
+    :class:`~pneujax.PlantParams` of numpy fields (a field is batched where the ensemble's is,
+    or where its value differs from the nominal's)."""
+    from .._pytree import fields_of
+    from ..params import PlantParams
+
+    plants, axes = _ensemble_axes(ensemble)
+    n = next(np.shape(getattr(plants, f))[0] for f, ax in fields_of(axes) if ax is not None)
+    values, mapped = {}, {}
+    for f, ax in fields_of(axes):
+        nom, ens = np.asarray(getattr(nominal, f)), np.asarray(getattr(plants, f))
+        if ax is None and np.array_equal(nom, ens):
+            values[f] = nom
+            continue
+        ens = ens if ax is not None else np.broadcast_to(ens, (n,) + ens.shape)
+        values[f] = np.concatenate([nom[None].astype(ens.dtype), ens])
+        mapped[f] = 0
+    table = object.__new__(PlantParams)  # the table's values are the plants' own: checked
+    for f, v in values.items():
+        object.__setattr__(table, f, v)
+    return table, PlantParams.axes(None, **mapped)
+
+
+def _runs(controller, gains, ref, y0, plants, axes):
+    """The figures' runs of one gain set on one trajectory: :func:`pneujax.rollout` on every
+    plant of the table ``plants`` (vmap ``axes``), traces ``(1 + n, samples)``."""
     import jax
 
+    from .._simulate import rollout
+
+    return jax.vmap(lambda prm: rollout(controller, gains, ref, y0, prm), in_axes=(axes,))(plants)
+
+
+_FIGURE_RUNS = None
+
+
+def _figure_runs():
+    """The recorded program ``plots.rollout`` (:func:`pneujax.programs.jit`) of :func:`_runs`:
+    one per controller and plant table, keyed like any program (the table's shapes), so a
+    robust run's figures build one program per controller and the record sees it."""
+    global _FIGURE_RUNS
+    if _FIGURE_RUNS is None:
+        from .. import programs
+
+        _FIGURE_RUNS = programs.jit(
+            _runs, name="plots.rollout", static_argnames=("controller", "axes")
+        )
+    return _FIGURE_RUNS
+
+
+def _as_arrays(gains):
+    """``gains`` with every leaf a numpy array of its own dtype (Python floats become float64,
+    not weakly typed), so that every gain set of a controller keys the same program."""
+    import jax
+
+    return jax.tree_util.tree_map(np.asarray, gains)
+
+
+def tracking_runs(controller, gains, trajectory, params, ensemble=None, duration=None):
+    """One gain set on one trajectory: ``(nominal SimResult, errors (n_plants, n) m or None)``,
+    the second the tracking error on every plant of ``ensemble``.
+
+    With an ensemble, the nominal plant and the ensemble's run in one recorded program
+    (``plots.rollout``: the nominal plant first in one plant table), whose nominal row is the
+    nominal run (numpy fields); without one, the recorded :func:`pneujax.rollout`."""
     from .._simulate import reference_arrays, rollout
 
     ref, y0 = reference_arrays(trajectory, duration=duration)
-    nominal = rollout(controller, gains, ref, y0, params)
+    ref, y0, gains = np.asarray(ref), np.asarray(y0), _as_arrays(gains)
     if ensemble is None:
-        return nominal, None
-    plants, axes = _ensemble_axes(ensemble)
-    err = jax.vmap(lambda prm: rollout(controller, gains, ref, y0, prm).error, in_axes=(axes,))
-    return nominal, np.asarray(err(plants))
+        return rollout(controller, gains, ref, y0, params), None
+    plants, axes = _plant_table(params, ensemble)
+    out = _figure_runs()(controller, gains, ref, y0, plants, axes=axes)
+    out = type(out)(*(np.asarray(x) for x in out))
+    nominal = type(out)(*(x[0] for x in out))
+    return nominal, out.error[1:]
 
 
 def tracking_before_after(
@@ -123,8 +187,10 @@ def tracking_before_after(
         if result.shared is not None:
             sets.append(("tuned shared", result.shared, "C2"))
         for i, (name, gains, color) in enumerate(sets):
-            band = ensemble if name != "tuned shared" else None
-            nom, err = tracking_runs(c, gains, t, params, band, duration)
+            # one program per controller: every set runs on the table (the shared set's band
+            # is not drawn)
+            nom, err = tracking_runs(c, gains, t, params, ensemble, duration)
+            err = err if name != "tuned shared" else None
             tt = np.asarray(nom.t)
             if i == 0:
                 ax_y.plot(tt, np.asarray(nom.y_d) * 1e3, "k:", lw=1, label="desired")

@@ -31,7 +31,6 @@ import time
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from pneujax import programs
@@ -677,7 +676,7 @@ def _result(problem: Problem, best_theta, state: TuneState, status, t_call, subs
     the thesis' gains stay a candidate (tuned gains are never reported worse than them)."""
     trajs, layout = problem.trajectories, problem.layout
     rmse_best, du_best, rmse_thesis, du_thesis = problem.report_metrics(
-        jnp.asarray(best_theta), substeps
+        np.asarray(best_theta, float), substeps
     )
     w = problem.chatter_weight
     t = layout.sim_traj

@@ -107,8 +107,12 @@ class Layout:
         return np.flatnonzero(self.sim_member == member)
 
     def member_loss(self, sim_rmse, norm_rmse):
-        """Member losses ``(M,)``: ``Σ w_s RMSE_s / norm_rmse[traj_s]`` per member (jnp, works on
-        numpy too), from simulation RMSEs ``(S,)`` and a normalising RMSE per trajectory."""
+        """Member losses ``(M,)``: ``Σ w_s RMSE_s / norm_rmse[traj_s]`` per member (jnp; numpy
+        in, numpy out, with no JAX dispatch), from simulation RMSEs ``(S,)`` and a normalising
+        RMSE per trajectory."""
+        if isinstance(sim_rmse, np.ndarray) and isinstance(norm_rmse, np.ndarray):
+            contrib = self.sim_weight * sim_rmse / norm_rmse[self.sim_traj]
+            return np.bincount(self.sim_member, weights=contrib, minlength=self.n_members)
         contrib = jnp.asarray(self.sim_weight) * sim_rmse / norm_rmse[self.sim_traj]
         return jax.ops.segment_sum(contrib, jnp.asarray(self.sim_member), self.n_members)
 

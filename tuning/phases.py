@@ -330,11 +330,13 @@ def inner_optimizer(method) -> optax.GradientTransformation:
 def init_carry(tx, theta0, loss0=None) -> TuneCarry:
     """The carry at log-gains ``theta0`` ``(M, P)`` with best-so-far ``(theta0, loss0)``
     (``loss0`` None: inf)."""
-    theta0 = jnp.asarray(theta0)
+    # numpy (JAX's dtypes) where it can be: an eager jnp op compiles a program of its own
+    theta0 = np.asarray(theta0, jax.dtypes.canonicalize_dtype(np.result_type(theta0)))
     m = theta0.shape[0]
-    loss0 = jnp.full(m, jnp.inf, theta0.dtype) if loss0 is None else loss0
-    loss0 = jnp.asarray(loss0, theta0.dtype)  # not weakly typed: the jitted step's own types
-    return TuneCarry(theta0, tx.init(theta0), theta0, loss0, jnp.zeros(m, jnp.asarray(0).dtype))
+    loss0 = np.full(m, np.inf, theta0.dtype) if loss0 is None else loss0
+    loss0 = np.asarray(loss0, theta0.dtype)  # not weakly typed: the jitted step's own types
+    count = np.zeros(m, jax.dtypes.canonicalize_dtype(np.int64))
+    return TuneCarry(theta0, tx.init(theta0), theta0, loss0, count)
 
 
 def _update_step(spec: Spec, tx):

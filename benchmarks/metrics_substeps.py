@@ -1,15 +1,18 @@
 """Build and run cost of the forward metrics program: one per substep count, or one for both.
 
-A default robust run builds the forward metrics program (``tuning.metrics[c]``) twice per
-controller: at 1 substep (the search's exact evaluations) and at 2 (the report, the validation
-pick, the held-out report). This script measures, for one controller at the default run's
-shapes (6 trajectories of 20 s, an 8-plant ensemble with its nominal plant, 24 rows a call):
+A default robust run needs the forward metrics program (``tuning.metrics[c]``) at 1 substep
+(the search's exact evaluations) and at 2 (the report, the validation pick, the held-out
+report). It builds one program holding both (:attr:`tuning.objective.Spec.metric_substeps`:
+the count an unbatched ``lax.switch`` index, data). This script measures, for one controller at
+the default run's shapes (6 trajectories of 20 s, an 8-plant ensemble with its nominal plant,
+24 rows a call):
 
-* ``two``: the two programs as the run builds them (trace, lower and XLA seconds each);
-* ``cond``: one program holding both, the substep count an unbatched ``lax.cond`` predicate
-  (data), its build seconds and its run at each count against the two programs';
-* the seconds of one call at 1 and at 2 substeps, i.e. what a search at 2 substeps (one
-  program, no second build) would pay per exact evaluation.
+* ``two``: the two one-count programs (trace, lower and XLA seconds each), as the run built
+  them before;
+* ``one``: the library's program for both counts (``_rows_fn(spec, (1, 2))``), its build
+  seconds and its run at each count against the two programs';
+* the seconds of one call at 1 and at 2 substeps, i.e. what a search at 2 substeps would pay
+  per exact evaluation.
 
 Every number is measured in this process (no persistent cache: the library sets none), best of
 ``--repeats`` calls after a warm-up.
@@ -71,29 +74,19 @@ def main():
     rows = jax.tree_util.tree_map(lambda b: np.zeros((ROWS,) + b.shape[1:], b.dtype), data[3])
     args = (theta, traj, off, off, rows, data)
 
-    jax.clear_caches()  # the thesis' rows built the 1-substep program: build afresh below
-    g1, g2 = (_rows_fn(spec, s).jitted for s in (1, 2))
-
-    def f1(*x):
-        return g1(*x)
-
-    def f2(*x):
-        return g2(*x)
+    jax.clear_caches()  # the thesis' rows built the program: build afresh below
+    fns = {c: _rows_fn(spec, c).jitted for c in ((1,), (2,), (1, 2))}
 
     builds, exes = {}, {}
-    for s, f in ((1, f1), (2, f2)):
-        exes[s], *builds[s] = timed_build(f, *args)
-
-    def both(sub, *args):
-        return jax.lax.cond(sub == 1, lambda: f1(*args), lambda: f2(*args))
-
-    exe_c, *build_c = timed_build(both, np.int32(1), *args)
-    run = {s: best_time(exes[s], *args, repeats=a.repeats) for s in (1, 2)}
-    run_c = {s: best_time(exe_c, np.int32(s), *args, repeats=a.repeats) for s in (1, 2)}
+    for s in (1, 2):
+        exes[s], *builds[s] = timed_build(fns[(s,)], *args, np.int32(0))
+    exe_c, *build_c = timed_build(fns[(1, 2)], *args, np.int32(0))
+    run = {s: best_time(exes[s], *args, np.int32(0), repeats=a.repeats) for s in (1, 2)}
+    run_c = {s: best_time(exe_c, *args, np.int32(s - 1), repeats=a.repeats) for s in (1, 2)}
     same = all(
         np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
         for s in (1, 2)
-        for x, y in zip(exes[s](*args), exe_c(np.int32(s), *args), strict=True)
+        for x, y in zip(exes[s](*args, np.int32(0)), exe_c(*args, np.int32(s - 1)), strict=True)
     )
 
     def show(label, b):
@@ -104,16 +97,15 @@ def main():
     print(show("metrics @2 substeps", builds[2]))
     two = np.add(builds[1], builds[2])
     print(show("two programs, sum", two))
-    print(show("one program, lax.cond", build_c))
-    # The one program traces both bodies: here their jaxprs were cached by the two builds
-    # (its trace_s is near 0), so its build counts the two programs' tracing.
+    print(show("one program, lax.switch", build_c))
+    # The one program traces both bodies; their jaxprs may be cached by the two builds before
+    # it (its trace_s then near 0): read the XLA ratio, and the build ratio as a lower bound.
     print(f"XLA ratio one/two: {build_c[2] / two[2]:.2f}")
-    one = two[0] + build_c[1] + build_c[2]
-    print(f"build ratio one/two (the two's tracing, lowering + XLA): {one / sum(two):.2f}")
-    print(f"run @1: {run[1]:.2f} s (own) {run_c[1]:.2f} s (cond), ratio {run_c[1] / run[1]:.2f}")
-    print(f"run @2: {run[2]:.2f} s (own) {run_c[2]:.2f} s (cond), ratio {run_c[2] / run[2]:.2f}")
+    print(f"build ratio one/two (trace + lower + XLA): {sum(build_c) / sum(two):.2f}")
+    print(f"run @1: {run[1]:.2f} s (own) {run_c[1]:.2f} s (one), ratio {run_c[1] / run[1]:.2f}")
+    print(f"run @2: {run[2]:.2f} s (own) {run_c[2]:.2f} s (one), ratio {run_c[2] / run[2]:.2f}")
     print(f"a search at 2 substeps pays {run[2] / run[1]:.2f}x per exact evaluation")
-    print(f"cond program gives the two programs' outputs bit for bit: {same}")
+    print(f"the one program gives the two programs' outputs bit for bit: {same}")
 
 
 if __name__ == "__main__":

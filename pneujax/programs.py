@@ -53,6 +53,7 @@ import jax
 import numpy as np
 from jax._src.array import ArrayImpl
 from jax._src.core import Tracer
+from jax.extend.core import Literal
 from jax.sharding import SingleDeviceSharding
 
 __all__ = [
@@ -61,6 +62,7 @@ __all__ = [
     "Record",
     "Recorder",
     "building",
+    "host_eval",
     "jit",
     "precompile",
     "prefetch",
@@ -456,6 +458,60 @@ def precompile(jobs, workers: int | None = None) -> int:
     for (prog, key, _, tr, lo), (exe, co, hit) in zip(todo, built, strict=True):
         prog._store(key, exe, tr, lo, co, hit)
     return len(todo)
+
+
+def _broadcast_in_dim(x, *, shape, broadcast_dimensions, **_):
+    expanded = [1] * len(shape)
+    for i, d in enumerate(broadcast_dimensions):
+        expanded[d] = x.shape[i]
+    return np.broadcast_to(x.reshape(expanded), shape).copy()
+
+
+_HOST_RULES = {
+    "broadcast_in_dim": _broadcast_in_dim,
+    "convert_element_type": lambda x, *, new_dtype, **_: np.asarray(x, new_dtype),
+    "copy": lambda x, **_: np.array(x),
+    "copy_p": lambda x, **_: np.array(x),
+    "neg": lambda x, **_: np.negative(x),
+    "add": lambda x, y, **_: np.add(x, y),
+    "sub": lambda x, y, **_: np.subtract(x, y),
+    "mul": lambda x, y, **_: np.multiply(x, y),
+}
+"""The primitives :func:`host_eval` evaluates with numpy: the ones that make arrays of a shape
+(zeros, ones, a value broadcast) and exact scalar arithmetic."""
+
+
+def host_eval(fn, *args):
+    """``fn(*args)`` on concrete arrays, evaluated with numpy (outputs numpy, in the dtypes JAX
+    gives) when its jaxpr holds only the primitives of :data:`_HOST_RULES`, else called as it
+    is. An eager ``jnp`` operation compiles a small XLA program of its own per shape; an
+    optimiser's ``init`` (zeros and ones of the parameters' shape, its hyperparameters) is such
+    a function, and on a loaded machine its compilations cost seconds. Only tracing is done
+    here (``jax.make_jaxpr``), nothing compiles."""
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    jaxpr = closed.jaxpr
+    if any(e.primitive.name not in _HOST_RULES for e in jaxpr.eqns):
+        return fn(*args)
+    env = {}
+
+    def read(v):
+        if isinstance(v, Literal):
+            return np.asarray(v.val, v.aval.dtype)
+        return env[v]
+
+    for v, c in zip(jaxpr.constvars, closed.consts, strict=True):
+        env[v] = np.asarray(c)
+    for v, a in zip(jaxpr.invars, jax.tree_util.tree_leaves(args), strict=True):
+        env[v] = np.asarray(a, v.aval.dtype)
+    for e in jaxpr.eqns:
+        out = _HOST_RULES[e.primitive.name](*map(read, e.invars), **e.params)
+        (v,) = e.outvars
+        env[v] = np.asarray(out, v.aval.dtype)
+    outs = [read(v) for v in jaxpr.outvars]
+    for o, v in zip(outs, jaxpr.outvars, strict=True):
+        if o.shape != v.aval.shape:  # a rule's shape is not JAX's: let JAX compute it
+            return fn(*args)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes), outs)
 
 
 class _Stopped(Exception):

@@ -29,6 +29,19 @@ class _Log(logging.Handler):
             self.lines.append(record.getMessage())
 
 
+class _Compiles(logging.Handler):
+    """The names of the programs ``jax.log_compiles`` says it compiles (cache hits too)."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.names = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.names.append(msg.split()[1])
+
+
 def _scaled(x, y, n):
     return jnp.sin(x) * n + y
 
@@ -337,16 +350,6 @@ def test_the_figures_runs_are_one_recorded_program_and_jax_compiles_no_other():
     thesis = thesis_gains("pid", "yd2")
     tuned = jax.tree_util.tree_map(lambda x: np.float64(x) * 1.1, thesis)
 
-    class _Compiles(logging.Handler):
-        def __init__(self):
-            super().__init__(logging.DEBUG)
-            self.names = []
-
-        def emit(self, record):
-            msg = record.getMessage()
-            if msg.startswith("Compiling "):
-                self.names.append(msg.split()[1])
-
     handler, log = _Compiles(), logging.getLogger("jax")
     log.addHandler(handler)
     try:
@@ -358,3 +361,32 @@ def test_the_figures_runs_are_one_recorded_program_and_jax_compiles_no_other():
     assert [n for n in handler.names if "rollout" in n or "runs" in n] == ["jit(_runs)"]
     (nom_a, err_a), (nom_b, err_b) = runs
     assert err_a.shape == (3, nom_a.t.shape[0]) and not np.array_equal(err_a, err_b)
+
+
+def test_host_eval_gives_the_eager_result_and_compiles_nothing():
+    # An optimiser's init (zeros, ones, hyperparameters) evaluated with numpy: the same values,
+    # dtypes, shapes and structure as JAX's eager call, with no XLA compilation in JAX's log;
+    # a function with another primitive is called as it is.
+    import optax
+
+    from tuning.phases import make_optimizer
+
+    theta = np.arange(12.0).reshape(4, 3) / 7.0
+    for tx in (make_optimizer(0.05), optax.inject_hyperparams(optax.adam)(learning_rate=0.3)):
+        handler, log = _Compiles(), logging.getLogger("jax")
+        log.addHandler(handler)
+        try:
+            with jax.log_compiles():
+                got = programs.host_eval(tx.init, theta)
+        finally:
+            log.removeHandler(handler)
+        assert handler.names == []
+        want = tx.init(jnp.asarray(theta))
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want),
+                        strict=True):  # fmt: skip
+            assert isinstance(g, np.ndarray) and g.dtype == w.dtype and g.shape == w.shape
+            np.testing.assert_array_equal(g, np.asarray(w))
+    out = programs.host_eval(lambda x: (jnp.sin(x), x * 2.0), theta)
+    np.testing.assert_array_equal(out[0], np.sin(theta))
+    np.testing.assert_array_equal(out[1], theta * 2.0)

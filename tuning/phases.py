@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from pneujax import programs
+
 from .cmaes import BAD, member_rows
 from .objective import Problem, Spec, _jit, _member_loss, _sim_metrics, value_and_grad_fn
 from .optim import build_injected, method_of, static_part
@@ -331,12 +333,14 @@ def init_carry(tx, theta0, loss0=None) -> TuneCarry:
     """The carry at log-gains ``theta0`` ``(M, P)`` with best-so-far ``(theta0, loss0)``
     (``loss0`` None: inf)."""
     # numpy (JAX's dtypes) where it can be: an eager jnp op compiles a program of its own
-    theta0 = np.asarray(theta0, jax.dtypes.canonicalize_dtype(np.result_type(theta0)))
+    theta0 = np.array(theta0, jax.dtypes.canonicalize_dtype(np.result_type(theta0)))
     m = theta0.shape[0]
     loss0 = np.full(m, np.inf, theta0.dtype) if loss0 is None else loss0
-    loss0 = np.asarray(loss0, theta0.dtype)  # not weakly typed: the jitted step's own types
+    loss0 = np.array(loss0, theta0.dtype)  # not weakly typed: the jitted step's own types
+    for x in (theta0, loss0):  # copies, read-only as JAX's arrays were
+        x.setflags(write=False)
     count = np.zeros(m, jax.dtypes.canonicalize_dtype(np.int64))
-    return TuneCarry(theta0, tx.init(theta0), theta0, loss0, count)
+    return TuneCarry(theta0, programs.host_eval(tx.init, theta0), theta0, loss0, count)
 
 
 def _update_step(spec: Spec, tx):

@@ -52,17 +52,18 @@ DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
 DEFAULT_HELDOUT = 32
 """Plants of the held-out report (fresh draws, ``--heldout``)."""
 
-PROGRAM_BUDGET = 5
+PROGRAM_BUDGET = 4
 """Most programs a robust run may use per controller (:class:`pneujax.programs.Recorder`
-``used``): the forward metrics program at the search's and the report's substeps (every
+``used``): the forward metrics program, one for the search's and the report's substeps (every
 forward run: the searches' exact evaluations, the nominal caps, the report, the validation pick
 and the held-out report), the two jobs' gradient ``steps`` programs (K optimiser steps per
 dispatch, the reseed's restart inside; the w = 1 job and the constrained one differ in members
-and run length) and the figures' rollout. Measured: 15 for the default three-controller run
-(its ``programs.json``; 33 before the pick, the held-out report and the nominal caps went
+and run length) and the figures' rollout (the nominal plant and the ensemble in one program,
+``plots.rollout``). Measured: 12 for the default three-controller run (15 with a metrics
+program per substep count; 33 before the pick, the held-out report and the nominal caps went
 through the metrics program and the restart into the steps program). A ceiling, checked by the
-suite, so that a new shape cannot creep in unseen; it is not the target of 3 per controller
-plus 3 shared (not reached yet)."""
+suite, so that a new shape cannot creep in unseen; with one steps program for both jobs it
+becomes 3, the target (3 per controller plus 3 shared)."""
 
 
 BUILDERS = 2

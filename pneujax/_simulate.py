@@ -528,7 +528,8 @@ def stack_references(references, dt=TS, duration: float | None = None):
     lengths = {int(s.shape[0]) for s, _ in pairs}
     if len(lengths) != 1:
         raise ValueError(f"references have different lengths {sorted(lengths)}; pass duration")
-    return jnp.stack([s for s, _ in pairs]), jnp.asarray([y for _, y in pairs])
+    # numpy: an eager jnp.stack compiles a program of its own per shape
+    return np.stack([np.asarray(s) for s, _ in pairs]), np.asarray([y for _, y in pairs], float)
 
 
 def simulate(

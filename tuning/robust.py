@@ -213,7 +213,8 @@ def draw_ensemble(
             factors[f] = factors[leader]
     fields = sorted(factors)
     values = {f: float(getattr(nominal, f)) * factors[f] for f in fields}
-    params = nominal.replace(**{f: jnp.asarray(v) for f, v in values.items()})  # checked here
+    # numpy (an eager jnp.asarray compiles a program per shape); checked here
+    params = nominal.replace(**{f: np.asarray(v, float) for f, v in values.items()})
     mesh = ensemble_mesh(n) if shard else None  # unsharded: every process holds all plants
     if mesh is not None:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("plants"))

@@ -59,11 +59,12 @@ forward run: the searches' exact evaluations, the nominal caps, the report, the 
 and the held-out report), the two jobs' gradient ``steps`` programs (K optimiser steps per
 dispatch, the reseed's restart inside; the w = 1 job and the constrained one differ in members
 and run length) and the figures' rollout (the nominal plant and the ensemble in one program,
-``plots.rollout``). Measured: 12 for the default three-controller run (15 with a metrics
-program per substep count; 33 before the pick, the held-out report and the nominal caps went
-through the metrics program and the restart into the steps program). A ceiling, checked by the
-suite, so that a new shape cannot creep in unseen; with one steps program for both jobs it
-becomes 3, the target (3 per controller plus 3 shared)."""
+``plots.rollout``). Measured: 4 for the default run of the PID (``--controllers pid``, its
+``programs.json``; 5 with a metrics program per substep count); 15 for the three controllers
+with a metrics program per substep count, 33 before the pick, the held-out report and the
+nominal caps went through the metrics program and the restart into the steps program. A
+ceiling, checked by the suite, so that a new shape cannot creep in unseen; with one steps
+program for both jobs it becomes 3, the target (3 per controller plus 3 shared)."""
 
 
 BUILDERS = 2

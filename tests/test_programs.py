@@ -29,6 +29,19 @@ class _Log(logging.Handler):
             self.lines.append(record.getMessage())
 
 
+class _Compiles(logging.Handler):
+    """The names of the programs ``jax.log_compiles`` says it compiles (cache hits too)."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.names = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.names.append(msg.split()[1])
+
+
 def _scaled(x, y, n):
     return jnp.sin(x) * n + y
 
@@ -285,3 +298,95 @@ def test_a_masked_prefix_is_the_shorter_run_in_one_program():
     d_mask = jax.grad(loss)(g.kp, poisoned, np.int32(n))
     np.testing.assert_allclose(d_mask, d_ref, rtol=1e-10)
     assert np.isfinite(d_mask)
+
+
+def test_one_metrics_program_holds_the_search_and_the_report_substeps():
+    # A problem that knows its report's substep count builds one forward metrics program for
+    # its exact evaluations (1 substep) and its report (2): each count's outputs are those of
+    # a problem holding that count alone (its own program), bit for bit, and a count outside
+    # the pair still runs, through a program of its own.
+    from tuning.objective import Problem, make_layout
+    from tuning.space import make_space
+
+    trajs = ("yd1", "yd3")
+    space = make_space("pid", trajs, 10.0)
+    lay = make_layout(2, 1, 0)
+    theta = space.to_theta(np.stack([space.values(pj_gains) for pj_gains in _thesis(trajs)]))
+    theta = theta + 0.03 * np.arange(theta.size).reshape(theta.shape) / theta.size
+    with programs.recording() as rec:
+        both = Problem(space, trajs, lay, duration=0.2, substeps=1, report_substeps=2)
+        exact = both.exact_loss(theta)
+        report = both.report_metrics(theta, 2)
+    assert [r.name for r in rec.records].count("tuning.metrics[pid]") == 1
+    alone1 = Problem(space, trajs, lay, duration=0.2, substeps=1)
+    alone2 = Problem(space, trajs, lay, duration=0.2, substeps=2)
+    np.testing.assert_array_equal(exact, alone1.exact_loss(theta))
+    for got, want in zip(report, alone2.report_metrics(theta, 2), strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(both.thesis_rmse, alone1.thesis_rmse)
+    assert not np.array_equal(report[0], alone1.report_metrics(theta, 1)[0])  # counts differ
+    with programs.recording() as rec:
+        three = both.report_metrics(theta, 3)
+    assert [r.name for r in rec.records] == ["tuning.metrics[pid]"]
+    assert np.all(np.isfinite(three[0])) and not np.array_equal(three[0], report[0])
+
+
+def _thesis(trajs):
+    from pneujax.controllers import reference_gains
+
+    return [reference_gains("pid", t) for t in trajs]
+
+
+def test_the_figures_runs_are_one_recorded_program_and_jax_compiles_no_other():
+    # The figures of a robust run: every gain set (Python-float thesis gains, numpy tuned
+    # gains) on the nominal plant and the ensemble is one recorded program, and JAX's own log
+    # shows no other simulation compiled for them (the unrecorded vmapped rollout is gone).
+    from pneujax import PlantParams, thesis_gains
+    from pneujax.cli.plots import tracking_runs
+    from tuning.robust import draw_ensemble
+
+    nominal = PlantParams()
+    ens = draw_ensemble(3, seed=2, nominal=nominal)
+    thesis = thesis_gains("pid", "yd2")
+    tuned = jax.tree_util.tree_map(lambda x: np.float64(x) * 1.1, thesis)
+
+    handler, log = _Compiles(), logging.getLogger("jax")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles(), programs.recording() as rec:
+            runs = [tracking_runs("pid", g, "yd2", nominal, ens, 0.2) for g in (thesis, tuned)]
+    finally:
+        log.removeHandler(handler)
+    assert [r.name for r in rec.records] == ["plots.rollout"]
+    assert [n for n in handler.names if "rollout" in n or "runs" in n] == ["jit(_runs)"]
+    (nom_a, err_a), (nom_b, err_b) = runs
+    assert err_a.shape == (3, nom_a.t.shape[0]) and not np.array_equal(err_a, err_b)
+
+
+def test_host_eval_gives_the_eager_result_and_compiles_nothing():
+    # An optimiser's init (zeros, ones, hyperparameters) evaluated with numpy: the same values,
+    # dtypes, shapes and structure as JAX's eager call, with no XLA compilation in JAX's log;
+    # a function with another primitive is called as it is.
+    import optax
+
+    from tuning.phases import make_optimizer
+
+    theta = np.arange(12.0).reshape(4, 3) / 7.0
+    for tx in (make_optimizer(0.05), optax.inject_hyperparams(optax.adam)(learning_rate=0.3)):
+        handler, log = _Compiles(), logging.getLogger("jax")
+        log.addHandler(handler)
+        try:
+            with jax.log_compiles():
+                got = programs.host_eval(tx.init, theta)
+        finally:
+            log.removeHandler(handler)
+        assert handler.names == []
+        want = tx.init(jnp.asarray(theta))
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want),
+                        strict=True):  # fmt: skip
+            assert isinstance(g, np.ndarray) and g.dtype == w.dtype and g.shape == w.shape
+            np.testing.assert_array_equal(g, np.asarray(w))
+    out = programs.host_eval(lambda x: (jnp.sin(x), x * 2.0), theta)
+    np.testing.assert_array_equal(out[0], np.sin(theta))
+    np.testing.assert_array_equal(out[1], theta * 2.0)

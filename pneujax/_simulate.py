@@ -110,6 +110,10 @@ class LoopOptions(NamedTuple):
             always has a finite gradient; identical to the true derivative below the bound.
         guard_bound: That bound, in the carry's units per unit of the loss
             (:data:`pneujax._guard.GUARD_BOUND`, 1e50).
+        chunks: With ``n_valid``: 0 skips each sample past it with its own ``lax.cond``
+            (cheap forward, ~4.5 plain runs in reverse mode); ``C > 0`` runs the scan as
+            ``C`` chunks, each under one unbatched ``lax.cond`` (:func:`_chunked_scan`), so a
+            gradient through a prefix costs about that of the prefix's own run.
     """
 
     substeps: int = 2
@@ -119,6 +123,7 @@ class LoopOptions(NamedTuple):
     checkpoint: bool = True
     grad_guard: str = "reverse"
     guard_bound: float = GUARD_BOUND
+    chunks: int = 0
 
 
 class SimResult(NamedTuple):
@@ -260,7 +265,14 @@ def _loop(
             return inner(guard(carry, options.grad_guard, options.guard_bound), inp)
 
     count, count_du = n, max(n - 1, 1)
-    if n_valid is not None:
+    if options.chunks and not options.record:
+        n_valid = jnp.asarray(n if n_valid is None else n_valid)
+        cut = options.grad_guard != "forward"
+        carry, _ = _chunked_scan(body, carry0, xs, n_valid, options.chunks, unroll, cut)
+        (_, _, sq, sq_du, _, bad, hit), out = carry, None
+        count = n_valid.astype(dtype)
+        count_du = jnp.maximum(count - 1, 1)
+    elif n_valid is not None:
         if options.record:
             raise ValueError("n_valid is for the traceless runs (tracking_rmse/metrics)")
         n_valid = jnp.asarray(n_valid)
@@ -274,11 +286,82 @@ def _loop(
 
         count = n_valid.astype(dtype)
         count_du = jnp.maximum(count - 1, 1)
-    (_, _, sq, sq_du, _, bad, hit), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
+    if not (options.chunks and not options.record):
+        (_, _, sq, sq_du, _, bad, hit), out = jax.lax.scan(body, carry0, xs, unroll=unroll)
     rmse = jnp.where(bad, jnp.nan, jnp.sqrt(sq / count))
     du_rms = jnp.where(bad, jnp.nan, jnp.sqrt(sq_du / count_du))
     status = jnp.where(bad, STATUS_NONFINITE, jnp.where(hit, STATUS_BOUNDED, STATUS_OK))
     return rmse, du_rms, bad, status.astype(jnp.int32), out
+
+
+@jax.custom_vjp
+def _cut(carry, consts, valid):
+    """Identity; in reverse mode the cotangents are zeroed where ``not valid`` (a select, so a
+    non-finite partial of a masked sample cannot reach the gradient as ``0·inf``)."""
+    return carry, consts
+
+
+def _cut_fwd(carry, consts, valid):
+    return (carry, consts), valid
+
+
+def _cut_bwd(valid, cts):
+    zero = jax.tree_util.tree_map(lambda c: jnp.where(valid, c, jnp.zeros_like(c)), cts)
+    return (*zero, None)
+
+
+_cut.defvjp(_cut_fwd, _cut_bwd)
+
+
+def _chunked_scan(body, carry0, xs, n_valid, chunks: int, unroll: int = 1, cut: bool = True):
+    """``lax.scan(body, carry0, xs)`` over the first ``n_valid`` samples only, as ``chunks``
+    chunks of ``L = ceil(n / chunks)`` samples.
+
+    Each chunk runs under one unbatched ``lax.cond`` on ``chunk start < n_valid`` (its other
+    branch is the identity on the carry), so the chunks past ``n_valid`` cost nothing forward
+    and nearly nothing in reverse mode, where one ``lax.cond`` per sample costs ~4.5 plain runs
+    (benchmarks/prefix_cost.py). Inside a running chunk, a sample ``k >= n_valid`` (the last
+    chunk's tail, and the padding up to ``chunks·L``) keeps the carry: ``where(k < n_valid,
+    body(c), c)``. Its body still runs (at most ``L − 1`` samples), on inputs cut from the
+    reverse-mode derivative (``cut``: the cotangents of the carry and of every differentiable
+    value ``body`` closes over, through ``jax.closure_convert``, zeroed by a select there, and
+    nothing in the forward pass), so that a non-finite partial there cannot reach the gradient
+    (``0·inf``): the prefix's value and gradient are those of its own run. ``cut=False`` for
+    forward mode (``jax.jvp``), where the select on the carry already keeps them apart.
+
+    ``body(carry, x) -> (carry, None)``; ``n_valid`` a traced int in ``[0, n]``. Returns
+    ``(carry, None)``.
+    """
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    length = -(-n // chunks)
+    pad = chunks * length - n
+
+    def split(a):  # (n, ...) -> (chunks, L, ...), padded with the last sample
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((chunks, length) + a.shape[1:])
+
+    xs_c = jax.tree_util.tree_map(split, xs)
+    x0 = jax.tree_util.tree_map(lambda a: a[0], xs)
+    flat, consts = jax.closure_convert(lambda c, x: body(c, x)[0], carry0, x0)
+    index = jnp.arange(chunks * length, dtype=n_valid.dtype).reshape(chunks, length)
+
+    def sample(carry, inp):
+        x, k = inp
+        valid = k < n_valid
+        if cut:
+            c_in, k_in = _cut(carry, tuple(consts), valid)
+        else:  # forward mode: the select below already keeps a masked sample's tangent out
+            c_in, k_in = carry, consts
+        new = flat(c_in, x, *k_in)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(valid, a, b), new, carry), None
+
+    def chunk(carry, inp):
+        def run(c):
+            return jax.lax.scan(sample, c, inp, unroll=unroll)[0]
+
+        return jax.lax.cond(inp[1][0] < n_valid, run, lambda c: c, carry), None
+
+    return jax.lax.scan(chunk, carry0, (xs_c, index))
 
 
 def _mask_after_failure(xs, u, y_hat, bad_k):
@@ -428,16 +511,19 @@ class Metrics(NamedTuple):
     status: jax.Array
 
 
-_METRIC_STATICS = ("controller", "substeps", "integrator", "unroll", "checkpoint", "grad_guard")
+_METRIC_STATICS = (
+    "controller", "substeps", "integrator", "unroll", "checkpoint", "grad_guard", "chunks",
+)  # fmt: skip
 
 
 def _metrics(controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator,
-             meas_noise, unroll, checkpoint, key, grad_guard, n_valid=None) -> Metrics:  # fmt: skip
+             meas_noise, unroll, checkpoint, key, grad_guard, n_valid=None,
+             chunks=0) -> Metrics:  # fmt: skip
     """The traceless run behind :func:`tracking_metrics` and :func:`tracking_rmse` (whatever a
     caller does not use, XLA drops)."""
     options = LoopOptions(
         substeps=substeps, integrator=integrator, unroll=unroll, record=False,
-        checkpoint=checkpoint, grad_guard=grad_guard,
+        checkpoint=checkpoint, grad_guard=grad_guard, chunks=chunks,
     )  # fmt: skip
     ctrl, ref_samples = _prepare(controller, gains, ref_samples, options)
     rmse, du_rms, _, status, _ = _loop(
@@ -465,12 +551,13 @@ def tracking_metrics(
     key=None,
     grad_guard: str = "reverse",
     n_valid=None,
+    chunks: int = 0,
 ) -> Metrics:
     """RMSE and command chatter of a closed-loop run without storing traces (:class:`Metrics`;
     arguments as :func:`tracking_rmse`)."""
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard, n_valid,
+        unroll, checkpoint, key, grad_guard, n_valid, chunks,
     )  # fmt: skip
 
 
@@ -492,12 +579,14 @@ def tracking_rmse(
     key=None,
     grad_guard: str = "reverse",
     n_valid=None,
+    chunks: int = 0,
 ):
     """RMSE (5.7) of a closed-loop run, m, without storing traces (arguments as :func:`rollout`).
 
     ``n_valid`` (traced int, or None: every sample): the RMSE of the first ``n_valid`` samples
     only, the run of that length, in the program of the whole length (the later samples are
-    skipped, not computed).
+    skipped, not computed). ``chunks`` (static): 0 skips the later samples one ``lax.cond``
+    each; ``C > 0`` in ``C`` chunks (:class:`LoopOptions`), the cheap way in reverse mode.
 
     ``checkpoint`` (static, default True) rematerialises the scan body in reverse mode; False
     gives the plain scan (for the gradient-cost benchmark). ``key``: the sensor-noise key and
@@ -509,7 +598,7 @@ def tracking_rmse(
     """
     return _metrics(
         controller, gains, ref_samples, y0, params, dt, substeps, smoothing, integrator, meas_noise,
-        unroll, checkpoint, key, grad_guard, n_valid,
+        unroll, checkpoint, key, grad_guard, n_valid, chunks,
     ).rmse  # fmt: skip
 
 

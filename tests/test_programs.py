@@ -390,3 +390,55 @@ def test_host_eval_gives_the_eager_result_and_compiles_nothing():
     out = programs.host_eval(lambda x: (jnp.sin(x), x * 2.0), theta)
     np.testing.assert_array_equal(out[0], np.sin(theta))
     np.testing.assert_array_equal(out[1], theta * 2.0)
+
+
+def test_a_chunked_prefix_is_the_shorter_run_value_and_gradient():
+    # The prefix as data through chunks under one lax.cond each (the gradient's way): value and
+    # gradient of the first n samples equal the run of n samples, whether the chunk length
+    # divides n or not (the tail of the last running chunk is masked); NaN in the samples after
+    # the prefix, which that tail still runs, reaches neither; the gradient matches central
+    # finite differences; every prefix length is one program.
+    from pneujax import PlantParams, reference_arrays, thesis_gains, tracking_metrics
+
+    g = thesis_gains("pid", "yd1")
+    short, y0 = reference_arrays("yd1", duration=0.3)
+    long, _ = reference_arrays("yd1", duration=0.6)
+    n = short.shape[0]
+    chunks = 7  # chunks of 58 samples: neither n (200) nor n + 7 falls on a chunk's edge
+    assert n % -(-long.shape[0] // chunks) and (n + 7) % -(-long.shape[0] // chunks)
+    poisoned = jnp.asarray(long).at[n:].set(jnp.nan)
+
+    def metrics(kp, samples, prm, **kw):
+        return tracking_metrics("pid", g._replace(kp=kp), samples, y0, prm, substeps=1, **kw)
+
+    prm = PlantParams.test_bed()
+    ref = metrics(g.kp, short, prm)
+    with programs.recording() as rec:
+        cut = metrics(g.kp, poisoned, prm, n_valid=np.int32(n), chunks=chunks)
+        other = metrics(g.kp, long, prm, n_valid=np.int32(n + 7), chunks=chunks)
+    assert [r.name for r in rec.records] == ["simulate.tracking_metrics"]
+    np.testing.assert_allclose(cut.rmse, ref.rmse, rtol=1e-12)
+    np.testing.assert_allclose(cut.du_rms, ref.du_rms, rtol=1e-12)
+    assert int(cut.status) == int(ref.status)
+    np.testing.assert_allclose(other.rmse, metrics(g.kp, long[: n + 7], prm).rmse, rtol=1e-12)
+
+    def loss(kp, samples, prm, **kw):
+        return metrics(kp, samples, prm, **kw).rmse
+
+    d_ref = jax.grad(loss)(g.kp, short, prm)
+    d_cut = jax.grad(loss)(g.kp, poisoned, prm, n_valid=np.int32(n), chunks=chunks)
+    assert np.isfinite(d_cut)
+    np.testing.assert_allclose(d_cut, d_ref, rtol=1e-10)
+    # forward mode (grad_guard="forward", no cut): the same derivative
+    _, t_cut = jax.jvp(
+        lambda k: loss(k, poisoned, prm, n_valid=np.int32(n), chunks=chunks, grad_guard="forward"),
+        (g.kp,), (1.0,),
+    )  # fmt: skip
+    np.testing.assert_allclose(t_cut, d_ref, rtol=1e-10)
+    # finite differences on the nominal plant (the test bed's quantisers make it flat at small
+    # steps)
+    nominal = PlantParams()
+    d = jax.grad(loss)(g.kp, poisoned, nominal, n_valid=np.int32(n), chunks=chunks)
+    h = 1e-4 * g.kp
+    fd = (loss(g.kp + h, short, nominal) - loss(g.kp - h, short, nominal)) / (2 * h)
+    np.testing.assert_allclose(d, fd, rtol=1e-5)

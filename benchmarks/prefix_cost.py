@@ -13,10 +13,11 @@ checks that the prefix's value and gradient equal the plain run's (max relative 
 and the chunked gradient against central finite differences.
 
 Usage: python benchmarks/prefix_cost.py [--seconds 2.0] [--batch 8] [--controllers pid,npid]
-    [--chunks 4,8,20]
+    [--chunks 4,8,20] [--repeats 15] [--cpu-time]
 """
 
 import argparse
+import time
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,13 @@ from pneujax import PlantParams, reference_arrays, thesis_gains, tracking_rmse
 def _rel(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def _cpu_time(fn, *args) -> float:
+    """CPU seconds of this process (all its threads) for one waited-for call of ``fn``."""
+    t0 = time.process_time()
+    jax.block_until_ready(fn(*args))
+    return time.process_time() - t0
 
 
 def bench(controller, a, prm):
@@ -58,12 +66,15 @@ def bench(controller, a, prm):
         fwd, vg = jax.jit(f), jax.jit(jax.value_and_grad(f))
         jax.block_until_ready((fwd(ks, n), vg(ks, n)))  # compile
         fns.append((fwd, vg))
-    # interleaved rounds (every variant once a round), best per variant: robust to other load
+    # interleaved rounds (every variant once a round), best per variant: robust to other load;
+    # --cpu-time: this process's CPU seconds instead of wall seconds (a machine shared with
+    # other work slows the wall clock, much less the CPU time of the work itself)
+    clock = _cpu_time if a.cpu_time else (lambda f, *x: best_time(f, *x, repeats=1))
     times = np.full((a.repeats, len(fns), 2), np.inf)
     for r in range(a.repeats):
         for i, (fwd, vg) in enumerate(fns):
-            times[r, i, 0] = best_time(fwd, ks, n, repeats=1)
-            times[r, i, 1] = best_time(vg, ks, n, repeats=1)
+            times[r, i, 0] = clock(fwd, ks, n)
+            times[r, i, 1] = clock(vg, ks, n)
     best = times.min(axis=0)
     ratio = np.median(times / times[:, :1, :], axis=0)  # per-round ratio to the plain run
     v0, g0_ = fns[0][1](ks, n)
@@ -71,7 +82,9 @@ def bench(controller, a, prm):
     for (name, _), (fwd, vg), (tf, tg), (rf, rg) in zip(variants, fns, best, ratio, strict=True):
         v, gr = vg(ks, n)
         rows.append((name, tf, tg, rf, rg, _rel(v, v0), _rel(gr, g0_)))
-    print(f"\n{controller}: batch {a.batch}, T = {a.seconds} s, 1 substep, test-bed plant")
+    clock = "CPU" if a.cpu_time else "wall"
+    print(f"\n{controller}: batch {a.batch}, T = {a.seconds} s, 1 substep, test-bed plant "
+          f"({clock} ms)")  # fmt: skip
     print(f"{'run':<22} {'fwd ms':>8} {'ratio':>6} {'median':>6} {'v&g ms':>8} {'ratio':>6} "
           f"{'median':>6} {'value rel':>10} {'grad rel':>10}")  # fmt: skip
     f0, g0 = rows[0][1], rows[0][2]
@@ -101,6 +114,7 @@ def main():
     ap.add_argument("--chunks", default="4,8,20")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--no-compiled-loops", action="store_true")
+    ap.add_argument("--cpu-time", action="store_true")
     a = ap.parse_args()
     a.chunks = [int(c) for c in a.chunks.split(",")]
     if not a.no_compiled_loops:  # as the commands run (pneujax.enable_compiled_cpu_loops)

@@ -110,10 +110,12 @@ class LoopOptions(NamedTuple):
             always has a finite gradient; identical to the true derivative below the bound.
         guard_bound: That bound, in the carry's units per unit of the loss
             (:data:`pneujax._guard.GUARD_BOUND`, 1e50).
-        chunks: With ``n_valid``: 0 skips each sample past it with its own ``lax.cond``
-            (cheap forward, ~4.5 plain runs in reverse mode); ``C > 0`` runs the scan as
-            ``C`` chunks, each under one unbatched ``lax.cond`` (:func:`_chunked_scan`), so a
-            gradient through a prefix costs about that of the prefix's own run.
+        chunks: With ``n_valid``: 0 skips each sample past it with its own ``lax.cond``;
+            ``C > 0`` runs the scan as ``C`` chunks, each under one unbatched ``lax.cond``
+            (:func:`_chunked_scan`). Measured on the ``2T`` s arrays of a ``T`` s run, in CPU
+            time against the plain ``T`` s run (benchmarks/prefix_cost.py --cpu-time, PID and
+            NPID): ``value_and_grad`` 1.8–2.0× per sample, 1.4–1.8× in 8 or 20 chunks;
+            forward 1.1× and 1.2–1.3×.
     """
 
     substeps: int = 2
@@ -318,16 +320,17 @@ def _chunked_scan(body, carry0, xs, n_valid, chunks: int, unroll: int = 1, cut: 
     chunks of ``L = ceil(n / chunks)`` samples.
 
     Each chunk runs under one unbatched ``lax.cond`` on ``chunk start < n_valid`` (its other
-    branch is the identity on the carry), so the chunks past ``n_valid`` cost nothing forward
-    and nearly nothing in reverse mode, where one ``lax.cond`` per sample costs ~4.5 plain runs
-    (benchmarks/prefix_cost.py). Inside a running chunk, a sample ``k >= n_valid`` (the last
-    chunk's tail, and the padding up to ``chunks·L``) keeps the carry: ``where(k < n_valid,
-    body(c), c)``. Its body still runs (at most ``L − 1`` samples), on inputs cut from the
-    reverse-mode derivative (``cut``: the cotangents of the carry and of every differentiable
-    value ``body`` closes over, through ``jax.closure_convert``, zeroed by a select there, and
-    nothing in the forward pass), so that a non-finite partial there cannot reach the gradient
-    (``0·inf``): the prefix's value and gradient are those of its own run. ``cut=False`` for
-    forward mode (``jax.jvp``), where the select on the carry already keeps them apart.
+    branch is the identity on the carry), so the chunks past ``n_valid`` are not run; the
+    nested loops and the per-sample masks still cost 1.4–1.8× the plain run's
+    ``value_and_grad`` (:class:`LoopOptions`, benchmarks/prefix_cost.py). Inside a running
+    chunk, a sample ``k >= n_valid`` (the last chunk's tail, and the padding up to
+    ``chunks·L``) keeps the carry: ``where(k < n_valid, body(c), c)``. Its body still runs (at
+    most ``L − 1`` samples), on inputs cut from the reverse-mode derivative (``cut``: the
+    cotangents of the carry and of every differentiable value ``body`` closes over, through
+    ``jax.closure_convert``, zeroed by a select there, and nothing in the forward pass), so that
+    a non-finite partial there cannot reach the gradient (``0·inf``): the prefix's value and
+    gradient are those of its own run. ``cut=False`` for forward mode (``jax.jvp``), where the
+    select on the carry already keeps them apart.
 
     ``body(carry, x) -> (carry, None)``; ``n_valid`` a traced int in ``[0, n]``. Returns
     ``(carry, None)``.

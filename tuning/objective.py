@@ -857,9 +857,11 @@ class Problem:
         # One run length per trajectory set for the forward metrics program: a tuned prefix
         # shorter than the report's run is data (the samples counted, n_valid), so the exact
         # evaluations of a search of any length and the report share the arrays' shapes and
-        # hence the program. The gradient program keeps arrays of the tuned length: through a
-        # skipped sample (lax.cond) reverse mode costs 4.5x the plain run, measured
-        # (benchmarks/prefix_cost.py), while the forward run costs no more.
+        # hence the program. The gradient program keeps arrays of the tuned length: with the
+        # run length as data its value_and_grad costs 1.8-2.0x the plain run through one
+        # lax.cond per sample and 1.4-1.8x through 20 chunks (CPU seconds,
+        # benchmarks/prefix_cost.py --cpu-time), and a layout common to both jobs would double
+        # the constrained job's simulations: the two jobs' steps programs stay apart.
         refs, y0 = stack_references(self.trajectories, dt, duration)
         r_refs, m_refs = refs, refs
         n_valid = np.asarray(refs.shape[1], np.int32)

@@ -235,7 +235,109 @@ def test_warm_up_stops_waiting_at_the_deadline_and_a_later_call_waits_for_it():
 
     ph = Slow()
     t0 = time.perf_counter()
-    _warm_up([ph], [t0 + 0.2])
+    (ready,) = _warm_up([ph], [t0 + 0.2], [])
+    assert not ready(t0 + 0.2)
     assert time.perf_counter() - t0 < 0.7 and ph.calls == 1
-    _warm_up([ph], [time.perf_counter() + 10.0])
-    assert ph.calls == 2 and ph.most == 1 and ph.running == 0
+    (again,) = _warm_up([ph], [time.perf_counter() + 10.0], [])
+    assert again(time.perf_counter() + 10.0)
+    assert ph.calls == 1 and ph.most == 1 and ph.running == 0
+
+
+def test_a_phase_not_built_by_its_deadline_takes_no_step_and_the_next_one_runs():
+    clock = FakeClock()
+    first, second = FakePhase(5, clock), FakePhase(2, clock)
+    asked = []
+
+    def not_built(end):
+        asked.append(end)
+        clock.now = end  # waited for its build until the deadline
+        return False
+
+    state = TuneState(0, (0, 0), [])
+    out, status = run_phases(
+        [first, second], state, deadlines=[4.0, 10.0], open_ended=[True, False],
+        ready=[not_built, lambda end: True], clock=clock, t_call=0.0,
+    )  # fmt: skip
+    assert asked == [4.0] and status == RESULTS.time_budget
+    assert [r["phase_step"] for r in out.history] == [1, 2] and out.phase == 2
+    # without deadlines nothing is waited for: the counts decide
+    out, status = run_phases([FakePhase(2, clock)], TuneState(0, (0,), []), ready=[not_built])
+    assert len(out.history) == 2 and status == RESULTS.successful and len(asked) == 1
+
+
+def test_a_budget_that_ends_before_the_metrics_programs_returns_the_start_unsimulated(
+    monkeypatch,
+):
+    """No compilation here: the set-up is held until the call has returned."""
+    import importlib
+    import threading
+
+    from pneujax.controllers import reference_gains
+
+    at = importlib.import_module("tuning.autotune")  # the module (tuning.autotune: the function)
+
+    release = threading.Event()
+    monkeypatch.setattr(at, "_walk", lambda problem: None)
+    monkeypatch.setattr(at, "_set_up", lambda problem, t_call, done: release.wait(30))
+    monkeypatch.setattr(at, "_budget_end", lambda config, t_call: t_call)
+    try:
+        res = autotune("pid", TRAJS, mode="both", steps=4, n_starts=2, method="gradient",
+                       time_budget=5.0)  # fmt: skip
+    finally:
+        release.set()
+    assert res.status == RESULTS.time_budget and res.steps_done == 0 and not res.history
+    assert res.per_trajectory == {t: reference_gains("pid", t) for t in TRAJS}
+    assert res.shared == reference_gains("pid", TRAJS[0])
+    assert all(np.isnan(v) for v in res.rmse_thesis.values())
+    assert all(np.isnan(v) for v in res.rmse_per_trajectory.values())
+    assert res.note.startswith("budget spent building: 0 of 3 programs built")
+    assert "not simulated" in res.note
+
+
+def test_build_note_names_what_was_not_built():
+    from tuning.autotune import _build_note
+
+    assert _build_note([("a", True), ("b", True)]) == ""
+    note = _build_note([("a", True), ("b", False), ("c", False)])
+    assert note == "budget spent building: 1 of 3 programs built (not in time: b; c)"
+
+
+def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searches_gains(
+    monkeypatch,
+):
+    """No compilation: the pick's set-up is held past the budget and the jobs are stand-ins.
+    gains.json then holds the w = 1 searches' gains, with no front nor held-out report, and the
+    notes say what was left out."""
+    import importlib
+    import threading
+    import types
+
+    import pneujax as pj
+    import tuning
+
+    product = importlib.import_module("tuning.product")
+    plan = tuning.plan_robust(["pid"], ["yd3"], params=pj.PlantParams.test_bed(), duration=0.3,
+                              ensemble=2, n_heldout=2, n_validation=3, time_budget=5.0)  # fmt: skip
+    release, budgets = threading.Event(), []
+    monkeypatch.setattr(product, "_post_reserve", lambda plan: release.wait(30))
+    monkeypatch.setattr(product, "WRITE_RESERVE", 4.9)  # the post waited for 0.1 s at most
+
+    def jobs(plan, ckpt, resume, progress, budget, ahead):
+        budgets.append(budget)
+        gains = {"yd3": {"kp": 1.0}}
+        ran = types.SimpleNamespace(per_trajectory=gains, shared=None, note="")
+        late = types.SimpleNamespace(per_trajectory={}, shared=None, note="budget spent x")
+        return {("pid", 1.0): ran, ("pid", "constrained"): late}, RESULTS.time_budget
+
+    monkeypatch.setattr(product, "_run_jobs", jobs)
+    try:
+        res = product.run_plan(plan, background_compile=False)
+    finally:
+        release.set()
+    assert res.front is None and res.heldout is None
+    assert res.gains == {"pid": {"per_trajectory": {"yd3": {"kp": 1.0}}, "shared": None}}
+    assert res.notes == (product.POST_NOTE, "pid (w = constrained): budget spent x")
+    assert res.status == RESULTS.time_budget and budgets[0] < 0.1
+    # in time: its seconds are kept for it
+    monkeypatch.setattr(product, "_post_reserve", lambda plan: 1.5)
+    assert product._budgeted_post_reserve(plan, time.perf_counter() + 30.0) == 1.5

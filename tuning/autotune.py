@@ -29,6 +29,7 @@ import dataclasses
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +43,7 @@ from pneujax.status import RESULTS
 
 from .cmaes import popsize_for
 from .driver import TuneState, initial_state, run_phases, template_state
-from .objective import GRAD_METHODS, Problem, make_layout, normalised_loss
+from .objective import GRAD_METHODS, Problem, make_layout, normalised_loss, start_gains
 from .optim import CAP_GROUPS, check_method, method_of
 from .phases import CMAES, Explore, Gradient, initial_theta
 from .robust import check_risk, draw_ensemble, nominal_plant, validate_ranges
@@ -104,13 +105,19 @@ class TuneConfig:
             ``cma_generations``); ``explore_samples`` and a hybrid's ``cma_generations`` stay
             maximums (the time they leave goes to the next phase). Compilation counts in
             the budget (:attr:`TuneResult.build_s` says how much of it): every program the
-            run may call is compiled (and run once) before the clock-bound loop starts, so
-            what is compiled does not depend on where the clock stops; a phase whose
-            programs are not built by its deadline takes no step, and their compilation goes
-            on in the background for the next call. The forward metrics programs of the
-            problem's normalisers and report come first: a cold call whose budget they
-            exceed returns late, with the start's gains. In a ``jax.distributed`` run
-            process 0's clock decides for all processes (:func:`tuning.collective.agree`).
+            run may call starts building at the call, on background threads the call stops
+            waiting for at its deadlines, so what is compiled does not depend on where the
+            clock stops. The forward metrics programs come first (the one at ``substeps``
+            gives the normalisers, the thesis' RMSEs; the one at ``report_substeps`` the
+            report), the two side by side; a call whose budget ends less than 0.5 s after
+            they are built returns the start's gains unsimulated (NaN RMSEs, no step; a cold
+            call on a 2-core CPU needs 30-60 s for them). A phase whose programs are not built
+            by its deadline takes no step (a hybrid's CMA-ES searches while the gradient's
+            steps program builds). Either way ``status`` is ``time_budget`` and
+            :attr:`TuneResult.note` says what was not built; the builds go on (daemon
+            threads: they never delay the process's exit) and serve a next call. In a
+            ``jax.distributed`` run every build is waited for, and process 0's clock decides
+            for all processes (:func:`tuning.collective.agree`).
         cma_generations: CMA-ES generations (``"cmaes"``, and the first phase of ``"hybrid"``).
         explore_samples: Random log-uniform points per member evaluated before CMA-ES
             (``"cmaes"``, ``"hybrid"``; :class:`tuning.phases.Explore`), in batches of the
@@ -327,10 +334,13 @@ class TuneResult:
         chatter_per_trajectory: ``{trajectory: Δu_RMS V}`` of the tuned per-trajectory gains.
         chatter_shared: ``{trajectory: Δu_RMS V}`` of the tuned shared gains.
         build_s: Seconds of the call spent building programs (tracing, lowering and XLA
-            compilation, :func:`pneujax.programs.recording`; 0 on a warm process). Under a
-            ``time_budget`` they are part of the budget: a cold call whose programs take
-            longer than its budget returns the start's gains (``status`` ``time_budget``, no
-            step taken) once they are built.
+            compilation, :func:`pneujax.programs.recording`; 0 on a warm process; under a
+            budget, those finished by the return). Under a ``time_budget`` they are part of
+            the budget (:attr:`TuneConfig.time_budget`).
+        note: ``""``, or under a ``time_budget`` what it could not build in time: ``"budget
+            spent building: N of M programs built (not in time: ...)"``, with ``"; the start's
+            gains, not simulated"`` when not even the forward metrics programs were built (the
+            per-trajectory gains are then the thesis', the RMSEs NaN).
     """
 
     controller: str
@@ -353,6 +363,7 @@ class TuneResult:
     chatter_per_trajectory: dict = dataclasses.field(default_factory=dict)
     chatter_shared: dict = dataclasses.field(default_factory=dict)
     build_s: float = 0.0
+    note: str = ""
 
 
 def best_summary(best, n_traj: int, n_per: int, n_shared: int) -> tuple[float, float]:
@@ -501,15 +512,23 @@ def autotune(
     if config.ensemble:
         params = nominal_plant() if params is None else params
         ensemble = draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
+    problem = (space, trajectories, mode, config, params, ensemble)
     with programs.recording() as built:
-        phases, final = build_phases(space, trajectories, mode, config, params, ensemble)
+        if config.time_budget is None:
+            phases, final = build_phases(*problem)
+            deadlines, ready, stages = [None] * len(phases), None, None
+        else:
+            setup, stages = _budgeted_setup(problem, t_call)
+            if setup is None:  # the budget ended before the metrics programs were built
+                res = _unbuilt_result(problem, t_call, stages)
+                res.build_s = float(sum(r.total_s for r in built.records))
+                return res
+            phases, final, deadlines = setup
+            ready = _warm_up(phases, deadlines, stages)
         state = initial_state(phases) if resume is None else _checked(resume, phases)
-        deadlines = _deadlines(config, phases, final, t_call)
-        if config.time_budget is not None:
-            _warm_up(phases, deadlines)
         state, status = run_phases(
             phases, state, deadlines=deadlines, callback=callback, on_state=on_state,
-            t_call=t_call, open_ended=_open_ended(config, phases),
+            t_call=t_call, open_ended=_open_ended(config, phases), ready=ready,
         )  # fmt: skip
         last = min(state.phase, len(phases) - 1)
         best = phases[last].best(state.states[last])
@@ -517,6 +536,8 @@ def autotune(
             best = phases[-1].best(phases[-1].init(best))
         res = _result(final, np.asarray(best[0]), state, status, t_call, config.report_substeps)
     res.build_s = float(sum(r.total_s for r in built.records))
+    if stages is not None:
+        res.note = _build_note(stages)
     return res
 
 
@@ -574,9 +595,11 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
 
 
 class _Warming:
-    """A phase's warm-up (compile, one step, finish) on a thread of its own, so that a budgeted
-    call can stop waiting for it at its deadline while the compilation goes on (its programs
-    then serve the next call). Not a daemon thread: the process waits for it at exit."""
+    """A piece of a budgeted call's building (compile, and where it is a phase's warm-up run
+    once) on a thread of its own, so that the call can stop waiting for it at its deadline
+    while the compilation goes on (its programs then serve the next call). A daemon thread:
+    it never keeps the process alive once the caller is done (an XLA compilation cannot be cut
+    short, and one that a budget gave up on is of no use to a process that is ending)."""
 
     def __init__(self, fn):
         self._out, self._done = None, threading.Event()
@@ -589,7 +612,7 @@ class _Warming:
             finally:
                 self._done.set()
 
-        threading.Thread(target=run, name="pneujax-warm-up").start()
+        threading.Thread(target=run, name="pneujax-warm-up", daemon=True).start()
 
     def wait(self, end: float) -> bool:
         """Whether it finished by ``end`` (a ``time.perf_counter()`` value; inf: wait)."""
@@ -608,50 +631,177 @@ _WARMING: dict = {}
 """Warm-ups a budgeted call stopped waiting for, by the phase's ``warm_key``: a later call of
 the same problem waits for the one in flight instead of compiling its programs again."""
 
+SETUP_SLACK = 0.5
+"""Seconds before the end of its budget by which a budgeted call's set-up (its problems'
+normalisers and the timing of its report, :func:`_budgeted_setup`) must be done for the call to
+search at all: the final report, run once more after the search, must still fit in the
+budget's last second."""
 
-def _warm_phase(ph, s, end: float):
-    """``ph``'s warm-up from state ``s``: the state after one step and the finish, or None when
-    it had not finished by ``end`` (it goes on in the background). In a ``jax.distributed``
-    run it is always waited for: each process has its own clock, and a warm-up's step runs
-    the collectives every process must run alike."""
+
+def _budget_end(config: TuneConfig, t_call: float) -> float:
+    """The ``time.perf_counter()`` value by which a budgeted call's set-up must be done (inf in
+    a ``jax.distributed`` run: every process must build and run the same programs)."""
     if jax.process_count() > 1:
-        end = float("inf")
+        return float("inf")
+    return t_call + config.time_budget - SETUP_SLACK
+
+
+def _walk(problem) -> None:
+    """The programs of a budgeted call in the order it needs them after the normalisers: the
+    report's metrics program (at ``report_substeps``), then each gradient phase's steps
+    program; for :func:`pneujax.programs.prefetch` (it builds them and runs none). Walked
+    beside the call's own set-up, which builds the normalisers' metrics program meanwhile, so
+    that two XLA compilations use both cores."""
+    space, trajectories, mode, config, params, ensemble = problem
+    phases, final = build_phases(*problem)
+    final.report_metrics(np.zeros((final.layout.n_members, space.size)), config.report_substeps)
+    prev = None
+    for ph in phases:
+        s = ph.init(prev)
+        if isinstance(ph, Gradient):
+            s, _ = ph.step(s)
+        prev = ph.best(s)
+
+
+def _budgeted_setup(problem, t_call: float):
+    """``((phases, final problem, deadlines), stages)`` of a budgeted call, or ``(None,
+    stages)`` when its set-up is not done by :func:`_budget_end`. The set-up (the problems,
+    whose normalisers run the forward metrics program at ``substeps``, and :func:`_deadlines`,
+    which builds and times the report's at ``report_substeps``) runs on a :class:`_Warming`
+    thread, and the later
+    programs are built beside it (:func:`_walk` on a background builder): compilation counts
+    in the budget, and the call stops waiting for it at the budget's end; what was not built
+    then goes on building in the background for a next call. ``stages``: ``[(what, built)]``,
+    the programs the call needs in order (:func:`_build_note`)."""
+    config = problem[3]
+    ahead = programs.prefetch([partial(_walk, problem)], 1) if _one_device() else None
+    done = {"normalisers": False}
+    job = _Warming(lambda: _set_up(problem, t_call, done))
+    stages = [(f"the metrics program at {config.substeps} substep(s)", True)]
+    if config.report_substeps != config.substeps:
+        stages.append((f"the metrics program at {config.report_substeps} substep(s)", True))
+    if not job.wait(_budget_end(config, t_call)):
+        stages = [(what, i == 0 and done["normalisers"]) for i, (what, _) in enumerate(stages)]
+        if config.method in ("gradient", "hybrid"):
+            stages.append(("the gradient steps program", False))
+        return None, stages
+    phases, final, deadlines = job.result()
+    if ahead is not None:
+        ahead.stop(timeout=0.0)  # its phases' programs are the warm-ups' from here
+    return (phases, final, deadlines), stages
+
+
+def _set_up(problem, t_call: float, done: dict):
+    phases, final = build_phases(*problem)
+    done["normalisers"] = True
+    return phases, final, _deadlines(problem[3], phases, final, t_call)
+
+
+def _one_device() -> bool:
+    return jax.process_count() == 1 and jax.device_count() == 1
+
+
+def _build_note(stages) -> str:
+    """``""`` when every program of ``stages`` was built in time, else ``"budget spent
+    building: N of M programs built (not: ...)"``."""
+    missing = [what for what, ok in stages if not ok]
+    if not missing:
+        return ""
+    n, m = len(stages) - len(missing), len(stages)
+    return f"budget spent building: {n} of {m} programs built (not in time: {'; '.join(missing)})"
+
+
+def _unbuilt_result(problem, t_call: float, stages) -> TuneResult:
+    """What a budgeted call returns when its budget ends before its forward metrics programs
+    are built: the start's gains (the thesis' per trajectory; the first trajectory's as the
+    shared set), no RMSE (NaN: nothing could be simulated), ``status`` ``time_budget`` and a
+    :attr:`TuneResult.note` that says so. The builds go on in the background (daemon threads)
+    and serve a next call of the same problem."""
+    space, trajectories, mode, config, _, _ = problem
+    n_per, n_shared = member_counts(mode, config.n_starts)
+    run = config.duration
+    starts = {t: start_gains(space.controller, t, run) for t in trajectories}
+    nan = {t: float("nan") for t in trajectories}
+    note = _build_note(stages) + "; the start's gains, not simulated"
+    return TuneResult(
+        controller=space.controller,
+        trajectories=tuple(trajectories),
+        fields=space.fields,
+        per_trajectory=starts if n_per else {},
+        shared=starts[trajectories[0]] if n_shared else None,
+        rmse_thesis=dict(nan),
+        rmse_per_trajectory=dict(nan) if n_per else {},
+        rmse_shared=dict(nan) if n_shared else {},
+        at_box_edge={},
+        history=[],
+        nan_events=0,
+        steps_done=0,
+        status=RESULTS.time_budget,
+        wall_s=time.perf_counter() - t_call,
+        n_per=n_per,
+        n_shared=n_shared,
+        note=note,
+    )
+
+
+def _warm_phase(ph, s):
+    """``ph``'s warm-up from state ``s`` (one step and the finish, on throwaway states) as a
+    :class:`_Warming` job; a later call of a problem whose warm-up is still in flight shares
+    it (:data:`_WARMING`)."""
     key = getattr(ph, "warm_key", None)
     pending = _WARMING.get(key) if key is not None else None
-    if pending is not None and not pending.wait(end):
-        return None
+    if pending is not None:
+        return pending
     job = _Warming(lambda: ph.finish(ph.step(s)[0]))
     if key is not None:
         _WARMING[key] = job
-    if not job.wait(end):
-        return None
-    if key is not None:
-        _WARMING.pop(key, None)
-    return job.result()
+    return job
 
 
-def _warm_up(phases, deadlines) -> None:
-    """Compile (and run once, on throwaway states) every program a budgeted run may call, so
-    that what is compiled does not depend on where its clock stops: one step and the finish of
-    each phase in turn. For the gradient phase that is every program it has: its one
-    :func:`tuning.phases.steps_fn` program serves any number of steps per dispatch and holds
-    the reseed's restart, and the reseed's ``cross_rmse`` runs the forward metrics program
-    its exact evaluations use. The time this takes is part of the budget (the clock starts
-    at the call). The run itself starts from its own state: the phases are pure functions of
-    their states (CMA-ES rebuilds its strategies from its log), so a budgeted run takes the
-    same steps as one without the warm-up.
+def _warm_up(phases, deadlines, stages: list):
+    """Start building (and running once, on throwaway states) every program a budgeted run may
+    call, so that what is compiled does not depend on where its clock stops: one step and the
+    finish of each phase, each on its own :class:`_Warming` thread, all started at once (a
+    later phase's programs build while an earlier phase searches). For the gradient phase
+    that is every program it has: its one :func:`tuning.phases.steps_fn` program serves any
+    number of steps per dispatch and holds the reseed's restart, and the reseed's
+    ``cross_rmse`` runs the forward metrics program its exact evaluations use. The time this
+    takes is part of the budget (the clock starts at the call). The run itself starts from its
+    own state: the phases are pure functions of their states (CMA-ES rebuilds its strategies
+    from its log), so a budgeted run takes the same steps as one without the warm-up.
 
-    Each warm-up runs on a thread (:class:`_Warming`) that the call waits for until the
-    phase's deadline: a phase whose programs are not built by then (a cold compile longer
-    than the budget) takes no step, and its compilation goes on in the background for the
-    next call (which waits for it rather than compiling again). So a cold call keeps its
-    budget where the programs it cannot do without (the forward metrics programs of the
-    problem's normalisers and report) fit in it."""
-    prev = None
-    for ph, end in zip(phases, deadlines, strict=True):
+    Returns the driver's ``ready`` (:func:`tuning.driver.run_phases`): before a phase's first
+    step the call waits for its warm-up until the phase's deadline; a phase whose programs are
+    not built by then (a cold compile longer than what is left) takes no step, ``stages``
+    records it (:func:`_build_note`), and its compilation goes on in the background for the
+    next call (which waits for it rather than compiling again). In a ``jax.distributed`` run
+    a warm-up is always waited for: each process has its own clock, and a warm-up's step runs
+    the collectives every process must run alike."""
+    jobs, prev = [], None
+    for ph in phases:
         s = ph.init(prev)
-        warmed = None if time.perf_counter() >= end else _warm_phase(ph, s, end)
-        prev = ph.best(s if warmed is None else warmed)
+        jobs.append(_warm_phase(ph, s))
+        prev = ph.best(s)
+    ready = []
+    for ph, job in zip(phases, jobs, strict=True):
+        index = len(stages)
+        if isinstance(ph, Gradient):
+            stages.append(("the gradient steps program", True))
+
+        def wait(end, job=job, ph=ph, index=index):
+            end = float("inf") if jax.process_count() > 1 else end
+            if not job.wait(end):
+                if isinstance(ph, Gradient):
+                    stages[index] = (stages[index][0], False)
+                return False
+            key = getattr(ph, "warm_key", None)
+            if _WARMING.get(key) is job:
+                _WARMING.pop(key, None)
+            job.result()  # a failed warm-up raises here, as the step itself would
+            return True
+
+        ready.append(wait)
+    return ready
 
 
 def _widen(history: list, layout) -> list:

@@ -76,6 +76,7 @@ def run_phases(
     on_state: Callable | None = None,
     t_call: float | None = None,
     open_ended: Sequence[bool] | None = None,
+    ready: Sequence[Callable[[float], bool] | None] | None = None,
     clock: Callable[[], float] = time.perf_counter,
 ) -> tuple[TuneState, RESULTS]:
     """Run ``phases`` from ``state`` to the end of the last one.
@@ -95,6 +96,10 @@ def run_phases(
             until the deadline stops it, or at its ``capacity`` where it has one (its records'
             ``phase_steps`` is then None; the run says ``time_budget``). A phase without a
             deadline always stops at its count.
+        ready: Per phase, None or ``ready(end) -> bool``, called once before the phase's first
+            dispatch where it has a deadline ``end``: whether its programs are built by then
+            (:func:`tuning.autotune._warm_up`; it may wait until ``end``). False: the phase
+            takes no step (the run says ``time_budget``) and the next starts from its start.
         clock: The time source of the deadlines and records (``time.perf_counter``; tests
             inject a fake one).
 
@@ -114,6 +119,9 @@ def run_phases(
             end = deadlines[i]
             unbounded = end is not None and open_ended[i]
             cap = getattr(ph, "capacity", None) if unbounded else ph.count
+            wait = None if ready is None or end is None else ready[i]
+            if wait is not None and (cap is None or ph.done(s) < cap) and not wait(end):
+                status, cap = RESULTS.time_budget, 0  # not built by its deadline: no step
             while cap is None or ph.done(s) < cap:
                 limit = None if cap is None else cap - ph.done(s)
                 if end is not None:

@@ -146,6 +146,10 @@ class RobustResult:
             ``errors`` kept) when ``background_compile`` was on, else None. Stopped, unless
             it still builds ``prefetch_extra``'s programs (then ``stop()`` it when those are
             used).
+        notes: What a ``time_budget`` left out, one line each: a job's
+            :attr:`tuning.TuneResult.note` (``"budget spent building: ..."``), and
+            :data:`POST_NOTE` when the pick and the held-out report were not built in time
+            (``gains`` is then the ``w = 1`` searches' own, ``front`` and ``heldout`` None).
     """
 
     controllers: tuple
@@ -163,6 +167,7 @@ class RobustResult:
     wall_s: float
     status: RESULTS
     background: object = None
+    notes: tuple = ()
 
     @property
     def results(self) -> dict:
@@ -316,10 +321,15 @@ def tune_robust(
         nominal_gains: ``{controller: {trajectory: gains}}`` of a nominal run, added to the
             held-out report.
         time_budget: Optional wall-clock cap, s, on the whole call (machine-dependent; None:
-            the run stops by its counts). A robust run first keeps what its pick and held-out
-            report need (run once on stand-in gains to compile and time them,
-            :func:`_post_reserve`); the rest is shared equally by the jobs still to run, each
-            of which uses its share (:func:`tuning.autotune`'s open-ended gradient phase).
+            the run stops by its counts). Compilation counts in it: the call returns within
+            about ``time_budget`` + 1 s, whatever is built by then. It keeps
+            :data:`WRITE_RESERVE` for the writers; a robust run then keeps what its pick and
+            held-out report need (run once on stand-in gains to compile and time them,
+            :func:`_post_reserve`, waited for at most until the writers' share: when they are
+            not built by then, no pick is made and ``gains`` holds the ``w = 1`` searches'
+            gains); the rest is shared equally by the jobs still to run, each of which uses
+            its share (:func:`tuning.autotune`'s open-ended gradient phase) and says in its
+            ``note`` what it could not build in time (:attr:`RobustResult.notes`).
         checkpoint_dir: Folder of the per-job checkpoints (written after every step; None:
             none). In a ``jax.distributed`` run give it in one process only.
         resume: True: continue every job from its checkpoint in ``checkpoint_dir``
@@ -371,15 +381,31 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from pneujax import programs
 
         ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra), BUILDERS)
+    notes, post = [], True
     try:
-        reserve = _post_reserve(plan) if plan.time_budget is not None and plan.robust else 0.0
-        budget = None
+        budget = end = None
         if plan.time_budget is not None:
-            budget = plan.time_budget - (time.perf_counter() - t_call) - reserve
+            end = t_call + plan.time_budget - WRITE_RESERVE
+            reserve = 0.0
+            if plan.robust:
+                reserve = _budgeted_post_reserve(plan, end)
+                post = reserve is not None
+                if not post:
+                    notes.append(POST_NOTE)
+            budget = end - time.perf_counter() - (reserve or 0.0)
         jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead)
         tune_s = time.perf_counter() - t_call
         results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-        front, held, picks = _pick_and_report(plan, jobs, results)
+        notes += [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
+        if post and end is not None and plan.robust and time.perf_counter() > end:
+            post = False  # the jobs ran late: the pick would end past the budget
+            notes.append(POST_NOTE)
+        if post:
+            front, held, picks = _pick_and_report(plan, jobs, results)
+        else:  # the w = 1 searches' own gains
+            front, held, picks = None, None, {c: r.per_trajectory for c, r in results.items()}
+        if notes and status == RESULTS.successful:
+            status = RESULTS.time_budget
     except BaseException:
         if ahead is not None:  # start no more builds (one in progress ends on its own)
             ahead.stop(timeout=0.0)
@@ -402,6 +428,7 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         wall_s=time.perf_counter() - t_call,
         status=status,
         background=ahead,
+        notes=tuple(notes),
     )
 
 
@@ -491,6 +518,31 @@ def _post_reserve(plan: RobustPlan) -> float:
     t0 = time.perf_counter()
     _pick_and_report(plan, jobs, results)
     return 2.0 * (time.perf_counter() - t0) + 0.5
+
+
+WRITE_RESERVE = 1.0
+"""Seconds a budgeted run keeps at the end of its budget for its writers (``gains.json``, the
+tables, the histories; the command decides on its figures by what is left,
+:mod:`pneujax.cli.autotune`)."""
+
+POST_NOTE = ("budget spent building: the pick and the held-out report were not built in time; "
+             "gains.json holds the w = 1 searches' gains")  # fmt: skip
+
+
+def _budgeted_post_reserve(plan: RobustPlan, end: float) -> float | None:
+    """:func:`_post_reserve` on a daemon thread that a budgeted run stops waiting for at
+    ``end`` (a ``time.perf_counter()`` value; in a ``jax.distributed`` run it is always waited
+    for): its seconds, or None when its programs (the forward metrics programs at the report's
+    substeps, which the ``w = 1`` searches' reports use too) were not built by then. Its builds
+    then go on (daemon threads), and the searches find what they have built."""
+    import jax
+
+    from .autotune import _Warming
+
+    job = _Warming(lambda: _post_reserve(plan))
+    if not job.wait(float("inf") if jax.process_count() > 1 else end):
+        return None
+    return job.result()
 
 
 def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,

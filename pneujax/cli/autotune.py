@@ -64,7 +64,7 @@ from ..status import RESULTS, exit_code
 from .autotune_args import NO_CACHE_ENV, constraint_of, extended_names, front_weights_of
 from .autotune_args import add_parser as _add_parser
 from .autotune_args import robust_changes as _robust_changes
-from .autotune_outputs import print_summary, write_outputs
+from .autotune_outputs import figures_under_budget, print_summary, write_outputs
 from .common import (
     CLIError,
     OutputDir,
@@ -284,7 +284,8 @@ def run(args) -> int:
             if out is not None:
                 out.discard()
             return exit_code(result.status)
-        table_md = write_outputs(out, result, plant, plots=not args.no_plots)
+        plots, why = figures_under_budget(args, plan, result, t_all, len(extra))
+        table_md = write_outputs(out, result, plant, plots=plots)
         if result.background is not None:  # its last items (the figures) are used: stop it
             done = result.status == RESULTS.successful  # else it may build what is not needed
             result.background.stop(timeout=60.0 if done else 0.0)
@@ -295,5 +296,5 @@ def run(args) -> int:
         if out is not None:
             out.discard()
         raise
-    print_summary(table_md, result, path, programs.summary(wall, built))
+    print_summary(table_md, result, path, programs.summary(wall, built), why)
     return exit_code(result.status)

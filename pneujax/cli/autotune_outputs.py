@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import time
 
 import numpy as np
 
@@ -72,6 +73,36 @@ def write_outputs(out, result, plant: str, plots: bool = True) -> str:
     return table_md
 
 
+FIGURE_SECONDS = 2.0
+"""Seconds a budgeted command expects to spend on the figures per controller (matplotlib,
+and the tracking runs once their programs are built): measured about 1-2 s warm, under load."""
+
+BUDGET_SLACK = 1.0
+"""Seconds past ``--time-budget`` the writers of a budgeted command may end at (the command's
+target is the budget + 5 s, the process's start and end included)."""
+
+
+def figures_under_budget(args, plan, result, t_start: float, n_extra: int) -> tuple[bool, str]:
+    """``(write the figures?, why not)`` of the command (``--no-plots``: never): with
+    ``--time-budget``, only when the background builder walked the figures' runs (its last
+    ``n_extra`` items, after :func:`tuning.product.prefetch_items`'s; their programs cost
+    seconds to build) and :data:`FIGURE_SECONDS` per controller still fit before ``t_start``
+    + the budget + :data:`BUDGET_SLACK`."""
+    from tuning.product import prefetch_items
+
+    if args.no_plots or args.time_budget is None:
+        return not args.no_plots, ""
+    ahead, n_items = getattr(result, "background", None), len(prefetch_items(plan)) + n_extra
+    if ahead is None or not ahead.wait(n_items - 1, 0.0):
+        return False, "figures not written: their programs were not built within --time-budget"
+    left = t_start + args.time_budget + BUDGET_SLACK - time.perf_counter()
+    need = FIGURE_SECONDS * len(result.results)
+    if left < need:
+        return False, (f"figures not written: {max(left, 0):.1f} s of --time-budget left, "
+                       f"they need about {need:.0f} s")  # fmt: skip
+    return True, ""
+
+
 def history_document(controller: str, r) -> dict:
     """``history_<controller>.json`` of a :class:`tuning.TuneResult`."""
     return {
@@ -86,7 +117,7 @@ def history_document(controller: str, r) -> dict:
     }
 
 
-def print_summary(table_md: str, result, path, compiled: str = "") -> None:
+def print_summary(table_md: str, result, path, compiled: str = "", *notes: str) -> None:
     """The RMSE table, box edges, the program budget line (:func:`pneujax.programs.summary`),
     the time and folder, and how the run ended, on stdout."""
     from pneujax.status import RESULTS, message
@@ -104,6 +135,8 @@ def print_summary(table_md: str, result, path, compiled: str = "") -> None:
         print(compiled)
     names = ", ".join(result.results) or "nothing"
     print(f"tuned {names} in {result.tune_s:.1f} s; wrote {path}/")
+    for note in (*getattr(result, "notes", ()), *filter(None, notes)):
+        print(note)
     if result.status != RESULTS.successful:
         print(message(result.status))
     if result.status == RESULTS.interrupted:

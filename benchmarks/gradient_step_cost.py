@@ -26,7 +26,10 @@ problem instead, for each ``B``: a cold call (a fresh process, no persistent com
 every program compiled in the budget), a count-bounded call that waits for what the cold one
 left compiling (``primed``, cap 600 s as a safety stop only), and a warm budgeted call. It
 prints each call's wall time, its overrun ``wall − B`` (the target: <= 1 s), the gradient
-steps it took, and the programs it compiled (``programs.recording()``) with their seconds.
+steps it took, and the programs it compiled (``programs.recording()``) with their seconds; then
+the note of each call that could not build everything in time, and, for a fresh process that
+makes only the cold call and ends, how long after the call's return the process was gone (what
+the budget left building runs on daemon threads: it must not delay the exit).
 
 ``--programs``: the programs a default ``tuning.autotune`` builds (the PID's preset: robust,
 hybrid, 2 starts, both modes; on y_d1 and y_d3, 0.5 s runs and 2 plants to keep it short), from
@@ -68,7 +71,7 @@ def one_budget(args) -> None:
     from tuning import autotune
 
     name, fields, trajs, cfg = problem(args)
-    for call in ("cold", "primed", "warm"):
+    for call in ("cold",) if args.exit_after_cold else ("cold", "primed", "warm"):
         # primed: the counts' run, its cap only a safety stop; it waits for what the cold call
         # left compiling, so that the warm call finds every program built
         budget = 600.0 if call == "primed" else args.one_budget
@@ -82,7 +85,8 @@ def one_budget(args) -> None:
             "call": call, "budget": budget, "wall": wall, "status": res.status.name,
             "steps": res.steps_done, "programs": len(built),
             "build_s": sum(r.trace_s + r.lower_s + r.compile_s for r in built),
-            "names": sorted({r.name for r in built}),
+            "names": sorted({r.name for r in built}), "note": res.note,
+            "t_return": time.time(),
         }), flush=True)  # fmt: skip
 
 
@@ -107,19 +111,34 @@ def overruns(args) -> None:
     import subprocess
     import sys
 
-    rows = []
+    rows, exits = [], []
     for b in [float(x) for x in args.budgets.split(",")]:
         cmd = [sys.executable, __file__, "--one-budget", str(b), "--n", str(args.n),
                "--trajectory", args.trajectory, "--duration", str(args.duration),
                "--starts", str(args.starts), "--steps", str(args.steps)]  # fmt: skip
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         rows += [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+        # a process that makes the cold call and ends: does what the budget left building
+        # (daemon threads) delay its exit?
+        out = subprocess.run([*cmd, "--exit-after-cold"], capture_output=True, text=True,
+                             check=True).stdout  # fmt: skip
+        t_end = time.time()
+        (row,) = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+        exits.append((b, row["wall"], t_end - row["t_return"], row["note"]))
     print(f"{'call':<6}{'B s':>6}{'wall s':>9}{'overrun s':>11}{'steps':>7}{'programs':>10}"
           f"{'build s':>9}  status")  # fmt: skip
     for r in rows:
         print(f"{r['call']:<6}{r['budget']:>6g}{r['wall']:>9.2f}{r['wall'] - r['budget']:>11.2f}"
               f"{r['steps']:>7}{r['programs']:>10}{r['build_s']:>9.1f}  {r['status']} "
               f"{r['names']}")  # fmt: skip
+    for r in rows:
+        if r["note"]:
+            print(f"{r['call']} B = {r['budget']:g}: {r['note']}")
+    for b, wall, gone, note in exits:
+        print(
+            f"cold call, then the process ends: B = {b:g}, call {wall:.2f} s, the process "
+            f"gone {gone:.2f} s after the call returned ({note or 'everything built'})"
+        )
 
 
 def main() -> None:
@@ -134,6 +153,7 @@ def main() -> None:
     ap.add_argument("--budgets", default=None, help="comma-separated budgets, s (overrun mode)")
     ap.add_argument("--programs", action="store_true", help="a default autotune's programs")
     ap.add_argument("--one-budget", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--exit-after-cold", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.budgets:
         return overruns(args)

@@ -40,6 +40,7 @@ program it answers still counts here (``cache_hit`` True, small ``compile_s``).
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import inspect
 import json
@@ -60,6 +61,8 @@ __all__ = [
     "Prefetch",
     "Record",
     "Recorder",
+    "background_alive",
+    "background_thread",
     "building",
     "jit",
     "precompile",
@@ -383,6 +386,9 @@ class Program:
             return self.jitted(*args, **kwargs)
         if key is None:  # inside a caller's trace: inline the plain jitted function
             return self.jitted(*args, **kwargs)
+        if _SHUTDOWN.is_set() and getattr(threading.current_thread(), "_pneujax_background",
+                                          False):  # fmt: skip
+            raise _Stopped  # the process is ending: no new build nor run on this thread
         if getattr(_LOCAL, "building", False):  # build only (building(), prefetch())
             stop = getattr(_LOCAL, "stop", None)
             if stop is not None and stop.is_set():
@@ -459,7 +465,48 @@ def precompile(jobs, workers: int | None = None) -> int:
 
 
 class _Stopped(Exception):
-    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped."""
+    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped, and in a
+    background thread (:func:`background_thread`) at its next program call once the process
+    is ending."""
+
+
+_SHUTDOWN = threading.Event()  # set at interpreter exit: background threads stop
+_THREADS: list = []  # live background threads (background_thread)
+
+
+def background_thread(target, name: str) -> threading.Thread:
+    """Start ``target()`` on a daemon thread that the process does not wait for while it
+    works, and that stops at its next program call once the interpreter exits (an ``atexit``
+    hook then waits for the builds already running, so that no thread is inside XLA while the
+    interpreter tears down: a daemon thread killed inside a C++ call aborts the process)."""
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    with _LOCK:
+        _THREADS[:] = [t for t in _THREADS if t.is_alive()]
+        _THREADS.append(thread)
+    thread._pneujax_background = True
+    thread.start()
+    return thread
+
+
+def background_alive() -> int:
+    """How many background threads (:func:`background_thread`: prefetch walks, budgeted
+    set-ups and warm-ups) are still running: what a command that is done may end without
+    waiting for (``os._exit``, :func:`pneujax.cli.main`)."""
+    with _LOCK:
+        return sum(t.is_alive() for t in _THREADS)
+
+
+def _drain() -> None:
+    """At exit: no background thread starts another program (each raises at its next program
+    call), and those inside a build or a run are waited for."""
+    _SHUTDOWN.set()
+    with _LOCK:
+        threads = list(_THREADS)
+    for t in threads:
+        t.join()
+
+
+atexit.register(_drain)
 
 
 @contextmanager
@@ -495,11 +542,8 @@ class Prefetch:
         self._next = 0
         self._running = max(1, int(workers))
         self._threads = [
-            threading.Thread(target=self._run, name="pneujax-prefetch", daemon=True)
-            for _ in range(max(1, int(workers)))
+            background_thread(self._run, "pneujax-prefetch") for _ in range(max(1, int(workers)))
         ]
-        for t in self._threads:
-            t.start()
 
     def _take(self):
         with _LOCK:

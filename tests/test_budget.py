@@ -341,3 +341,29 @@ def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searche
     # in time: its seconds are kept for it
     monkeypatch.setattr(product, "_post_reserve", lambda plan: 1.5)
     assert product._budgeted_post_reserve(plan, time.perf_counter() + 30.0) == 1.5
+
+
+def test_a_background_thread_starts_no_program_once_the_process_ends(monkeypatch):
+    """At exit (programs._drain) a background thread raises at its next program call instead
+    of building or running it; other threads are not affected. No compilation: the call
+    raises before building, and the main thread's call is of a program built already."""
+    import threading
+
+    from pneujax import programs
+
+    prog = programs.jit(lambda x: x + 1, name="test.shutdown")
+    assert float(prog(np.float64(1.0))) == 2.0
+    monkeypatch.setattr(programs, "_SHUTDOWN", threading.Event())
+    programs._SHUTDOWN.set()
+    seen = []
+
+    def work():
+        try:
+            prog(np.float64(1.0))
+            seen.append("ran")
+        except programs._Stopped:
+            seen.append("stopped")
+
+    programs.background_thread(work, "test").join()
+    assert seen == ["stopped"] and programs.background_alive() == 0
+    assert float(prog(np.float64(2.0))) == 3.0  # the caller's own thread still runs

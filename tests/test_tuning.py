@@ -13,6 +13,7 @@ import pytest
 
 import pneujax
 from pneujax import programs, simulate, thesis_gains
+from pneujax.controllers import reference_gains
 from pneujax.status import RESULTS
 from tuning import TuneConfig, autotune, make_space
 from tuning.autotune import best_summary, state_template
@@ -365,14 +366,21 @@ def test_cmaes_and_hybrid_methods_and_time_budget():
     for t in TRAJS:
         assert c.rmse_per_trajectory[t] <= c.rmse_thesis[t]
         assert h.rmse_per_trajectory[t] <= c.rmse_per_trajectory[t] * (1 + 1e-9)
-    # A budget that is already spent: no step is taken, the start's gains are returned.
+    # A budget that is already spent: no step is taken, the start's gains are returned (not
+    # simulated when even the set-up did not fit in it, tests/test_budget.py).
     g = autotune(
         "pid", TRAJS, mode="per_trajectory", config=TuneConfig(), steps=5, n_starts=1,
         duration=0.3, time_budget=1e-3,
     )  # fmt: skip
     assert g.steps_done == 0 and g.status == RESULTS.time_budget
-    for t in TRAJS:  # the thesis' gains, through exp(log(gain)): equal to rounding
-        assert g.rmse_per_trajectory[t] == pytest.approx(g.rmse_thesis[t], rel=1e-12)
+    for t in TRAJS:  # the thesis' gains (through exp(log(gain)) if simulated: to rounding)
+        got, want = (jax.tree_util.tree_leaves(x) for x in (g.per_trajectory[t],
+                                                            reference_gains("pid", t)))  # fmt: skip
+        assert got == pytest.approx(want, rel=1e-12)
+        if g.note:
+            assert np.isnan(g.rmse_per_trajectory[t])
+        else:
+            assert g.rmse_per_trajectory[t] == pytest.approx(g.rmse_thesis[t], rel=1e-12)
     with pytest.raises(ValueError, match="method"):
         autotune("pid", TRAJS, method="annealing")
     with pytest.raises(ValueError, match="time_budget"):

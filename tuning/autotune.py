@@ -597,9 +597,10 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
 class _Warming:
     """A piece of a budgeted call's building (compile, and where it is a phase's warm-up run
     once) on a thread of its own, so that the call can stop waiting for it at its deadline
-    while the compilation goes on (its programs then serve the next call). A daemon thread:
-    it never keeps the process alive once the caller is done (an XLA compilation cannot be cut
-    short, and one that a budget gave up on is of no use to a process that is ending)."""
+    while the compilation goes on (its programs then serve the next call). A
+    :func:`pneujax.programs.background_thread`: it does not keep a working process alive, and
+    at exit it stops at its next program call (the exit waits for a build in progress only;
+    the command does not wait at all)."""
 
     def __init__(self, fn):
         self._out, self._done = None, threading.Event()
@@ -612,7 +613,7 @@ class _Warming:
             finally:
                 self._done.set()
 
-        threading.Thread(target=run, name="pneujax-warm-up", daemon=True).start()
+        programs.background_thread(run, "pneujax-warm-up")
 
     def wait(self, end: float) -> bool:
         """Whether it finished by ``end`` (a ``time.perf_counter()`` value; inf: wait)."""
@@ -775,12 +776,15 @@ def _warm_up(phases, deadlines, stages: list):
     not built by then (a cold compile longer than what is left) takes no step, ``stages``
     records it (:func:`_build_note`), and its compilation goes on in the background for the
     next call (which waits for it rather than compiling again). In a ``jax.distributed`` run
-    a warm-up is always waited for: each process has its own clock, and a warm-up's step runs
-    the collectives every process must run alike."""
-    jobs, prev = [], None
+    the warm-ups run one after the other and are always waited for: each process has its own
+    clock, and a warm-up's step runs the collectives every process must run alike, in one
+    order."""
+    jobs, prev, collective = [], None, jax.process_count() > 1
     for ph in phases:
         s = ph.init(prev)
         jobs.append(_warm_phase(ph, s))
+        if collective:  # one at a time: every process must run the collectives in one order
+            jobs[-1].wait(float("inf"))
         prev = ph.best(s)
     ready = []
     for ph, job in zip(phases, jobs, strict=True):

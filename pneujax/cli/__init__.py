@@ -52,7 +52,25 @@ def _one_cpu_device_per_core() -> None:
 
 
 def main(argv=None) -> int:
-    """Entry point of the ``pneujax`` command; returns the exit code."""
+    """Entry point of the ``pneujax`` command; returns the exit code. As the command itself
+    (``argv`` None: the process's own arguments) it ends the process once its work is done and
+    written when builds that a ``--time-budget`` gave up on are still running on background
+    threads (:func:`pneujax.programs.background_alive`): it flushes its output and exits
+    without waiting for them (their programs would serve no later call)."""
+    code = _main(argv)
+    if argv is None:
+        from .. import programs
+
+        if programs.background_alive():
+            import os
+
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    return code
+
+
+def _main(argv) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)  # argparse itself exits with 2 on a usage error

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 from .common import CLIError
 
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     written when builds that a ``--time-budget`` gave up on are still running on background
     threads (:func:`pneujax.programs.background_alive`): it flushes its output and exits
     without waiting for them (their programs would serve no later call)."""
-    code = _main(argv)
+    code = _main(argv, process_age() if argv is None else 0.0)
     if argv is None:
         from .. import programs
 
@@ -70,10 +71,24 @@ def main(argv=None) -> int:
     return code
 
 
-def _main(argv) -> int:
+def process_age() -> float:
+    """Seconds since this process started (Linux's ``/proc``; 0 where it cannot be read): the
+    imports before :func:`main`, which a ``--time-budget`` of the command counts in."""
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+def _main(argv, age: float) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)  # argparse itself exits with 2 on a usage error
+    args.started = time.perf_counter() - age  # when the command started (its budget's origin)
     args.argv = argv  # a multi-process run re-runs it in a supervised child (cli/distributed.py)
     if getattr(args, "grid", None):
         _one_cpu_device_per_core()

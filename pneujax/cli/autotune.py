@@ -55,6 +55,7 @@ under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the 
 
 from __future__ import annotations
 
+import os
 import time
 from functools import partial
 from pathlib import Path
@@ -87,8 +88,6 @@ __all__ = ["NO_CACHE_ENV", "add_parser", "compile_cache_dir", "enable_compile_ca
 
 def compile_cache_dir() -> Path:
     """``$XDG_CACHE_HOME/pneujax/jax``, or ``~/.cache/pneujax/jax`` (the user's cache folder)."""
-    import os
-
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "pneujax" / "jax"
 
@@ -97,14 +96,10 @@ def enable_compile_cache(args) -> Path | None:
     """Turn on JAX's persistent compilation cache for this command (CLI only, never at import),
     so that a second ``pneujax autotune`` does not compile again. Off with
     ``--no-compile-cache`` or ``PNEUJAX_NO_COMPILE_CACHE=1``. Returns the folder, or None."""
-    import os
-
     import jax
 
-    if getattr(args, "no_compile_cache", False) or os.environ.get(NO_CACHE_ENV, "") not in (
-        "",
-        "0",
-    ):
+    off = os.environ.get(NO_CACHE_ENV) not in (None, "", "0")
+    if off or getattr(args, "no_compile_cache", False):
         return None
     path = compile_cache_dir()
     try:
@@ -261,6 +256,8 @@ def _warm_plots(plan) -> None:
 def run(args) -> int:
     from tuning.product import run_plan
 
+    from .autotune_args import budget_left
+
     plan, plant = _parse_inputs(args)
     check_distributed_args(args)
     code = supervise_if_needed(args)  # a multi-process run: in a watched child
@@ -273,6 +270,7 @@ def run(args) -> int:
 
     n_before = len(programs.records())  # this run's programs: those recorded from here on
     t_all = time.perf_counter()
+    plan = budget_left(plan, args, t_all)  # the command's start counts in --time-budget
     try:
         ckpt = Path(args.out) / "checkpoint" if dist.is_writer else None
         extra = () if args.no_plots else (partial(_warm_plots, plan),)

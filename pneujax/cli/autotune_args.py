@@ -356,3 +356,15 @@ def constraint_of(args, robust) -> tuple:
     elif not (np.isfinite(margin) and 0.0 <= margin < 1.0):
         raise CLIError(f"--constraint-margin must be in [0, 1), got {margin:g}")
     return (float(mu), float(margin))
+
+
+def budget_left(plan, args, now: float):
+    """``plan`` with its ``time_budget`` (``--time-budget``) less the seconds since the command
+    started (``args.started``, :func:`pneujax.cli.main`: the imports and the set-up before
+    ``now``, a ``time.perf_counter()`` value), at least 1 ms; unchanged without a budget."""
+    import dataclasses
+
+    if plan.time_budget is None:
+        return plan
+    left = plan.time_budget - (now - getattr(args, "started", now))
+    return dataclasses.replace(plan, time_budget=max(left, 1e-3))

@@ -87,15 +87,16 @@ def figures_under_budget(args, plan, result, t_start: float, n_extra: int) -> tu
     ``--time-budget``, only when the background builder walked the figures' runs (its last
     ``n_extra`` items, after :func:`tuning.product.prefetch_items`'s; their programs cost
     seconds to build) and :data:`FIGURE_SECONDS` per controller still fit before ``t_start``
-    + the budget + :data:`BUDGET_SLACK`."""
+    + the budget (``plan.time_budget``, what was left of ``--time-budget`` at ``t_start``) +
+    :data:`BUDGET_SLACK`."""
     from tuning.product import prefetch_items
 
-    if args.no_plots or args.time_budget is None:
+    if args.no_plots or plan.time_budget is None:
         return not args.no_plots, ""
     ahead, n_items = getattr(result, "background", None), len(prefetch_items(plan)) + n_extra
     if ahead is None or not ahead.wait(n_items - 1, 0.0):
         return False, "figures not written: their programs were not built within --time-budget"
-    left = t_start + args.time_budget + BUDGET_SLACK - time.perf_counter()
+    left = t_start + plan.time_budget + BUDGET_SLACK - time.perf_counter()
     need = FIGURE_SECONDS * len(result.results)
     if left < need:
         return False, (f"figures not written: {max(left, 0):.1f} s of --time-budget left, "

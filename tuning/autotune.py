@@ -17,10 +17,12 @@ candidate of the final choice. Every reported RMSE and every "best" is measured 
 
 A run stops by its counts (same seed, same gains, on any machine); ``time_budget`` is an
 optional cap that the run uses: under it the gradient phase steps until the clock stops it, and
-every program the run may call is compiled before its clock-bound loop (compilation counts in
-the budget). A ``KeyboardInterrupt`` returns the best so far (``status`` ``interrupted``), and
-``resume=`` continues from a :class:`~tuning.driver.TuneState` (e.g. a checkpoint,
-:mod:`tuning.checkpoint`) to the gains of an uninterrupted run, bit for bit, in any phase.
+every program the run may call starts building at the call, on background threads that the
+call stops waiting for at its deadlines (compilation counts in the budget; what was not built
+in time is said in ``note``). A ``KeyboardInterrupt`` returns the best so far (``status``
+``interrupted``), and ``resume=`` continues from a :class:`~tuning.driver.TuneState` (e.g. a
+checkpoint, :mod:`tuning.checkpoint`) to the gains of an uninterrupted run, bit for bit, in any
+phase.
 """
 
 from __future__ import annotations

@@ -367,3 +367,46 @@ def test_a_background_thread_starts_no_program_once_the_process_ends(monkeypatch
     programs.background_thread(work, "test").join()
     assert seen == ["stopped"] and programs.background_alive() == 0
     assert float(prog(np.float64(2.0))) == 3.0  # the caller's own thread still runs
+
+
+def test_the_command_counts_its_start_in_the_budget_and_writes_figures_only_if_they_fit():
+    """No compilation: a plan is data, and the background builder is a stand-in."""
+    import argparse
+    import types
+
+    import tuning
+    from pneujax.cli.autotune_args import budget_left
+    from pneujax.cli.autotune_outputs import FIGURE_SECONDS, figures_under_budget
+    from tuning.product import prefetch_items
+
+    plan = tuning.plan_robust(["pid", "smc"], ["yd3"], duration=0.3, time_budget=60.0)
+    args = argparse.Namespace(started=100.0, no_plots=False, time_budget=60.0)
+    assert budget_left(plan, args, 107.5).time_budget == 52.5
+    assert budget_left(plan, args, 500.0).time_budget == 1e-3
+    free = tuning.plan_robust(["pid"], ["yd3"], duration=0.3)
+    assert budget_left(free, args, 107.5) is free
+
+    class Ahead:
+        def __init__(self, walked):
+            self.walked, self.asked = walked, []
+
+        def wait(self, index, timeout):
+            self.asked.append((index, timeout))
+            return self.walked
+
+    def result(walked):
+        return types.SimpleNamespace(background=Ahead(walked), results={"pid": 0, "smc": 0})
+
+    now = time.perf_counter()
+    n = len(prefetch_items(plan)) + 1
+    ok = result(True)
+    assert figures_under_budget(args, plan, ok, now, 1) == (True, "")
+    assert ok.background.asked == [(n - 1, 0.0)]  # the figures' item: the builder's last
+    plots, why = figures_under_budget(args, plan, result(False), now, 1)
+    assert not plots and "not built" in why
+    late = now - plan.time_budget - 1.0 + 2 * FIGURE_SECONDS - 0.5  # 0.5 s short of two plots
+    plots, why = figures_under_budget(args, plan, result(True), late, 1)
+    assert not plots and "they need about 4 s" in why
+    assert figures_under_budget(args, free, result(False), now, 1) == (True, "")
+    off = argparse.Namespace(no_plots=True)
+    assert figures_under_budget(off, plan, result(True), now, 1) == (False, "")

@@ -134,6 +134,7 @@ def main() -> None:
     pneujax("autotune", "--controllers", "npid", "--plant", out / "fit" / "params.json",
             "--trajectory-file", out / "mine.csv", "--out", out / "tune", *tune)  # fmt: skip
 
+    t_judge = time.perf_counter()
     ref = pj.Reference.from_csv(out / "mine.csv", dt=pj.TS)
     tuned = load_gains(out / "tune" / "gains.json", "npid", "mine")
     start = reference_gains("npid", "mine")
@@ -153,6 +154,15 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     (out / "own_bench.md").write_text(text)
     print(text)
+    print(f"# judging on the unseen plant: {time.perf_counter() - t_judge:.0f} s", flush=True)
+    from pneujax import programs
+
+    if programs.background_alive():  # what a --time-budget left building: not waited for
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 if __name__ == "__main__":

@@ -69,6 +69,7 @@ __all__ = [
     "prefetch",
     "records",
     "recording",
+    "stop_background",
     "summary",
     "write_record",
 ]
@@ -386,9 +387,9 @@ class Program:
             return self.jitted(*args, **kwargs)
         if key is None:  # inside a caller's trace: inline the plain jitted function
             return self.jitted(*args, **kwargs)
-        if _SHUTDOWN.is_set() and getattr(threading.current_thread(), "_pneujax_background",
-                                          False):  # fmt: skip
-            raise _Stopped  # the process is ending: no new build nor run on this thread
+        serial = getattr(threading.current_thread(), "_pneujax_serial", None)
+        if serial is not None and (_SHUTDOWN.is_set() or serial < _STOP_BELOW[0]):
+            raise _Stopped  # the process is ending, or its run is done: no new build nor run
         if getattr(_LOCAL, "building", False):  # build only (building(), prefetch())
             stop = getattr(_LOCAL, "stop", None)
             if stop is not None and stop.is_set():
@@ -472,6 +473,8 @@ class _Stopped(Exception):
 
 _SHUTDOWN = threading.Event()  # set at interpreter exit: background threads stop
 _THREADS: list = []  # live background threads (background_thread)
+_SERIALS = iter(range(1, 1 << 62))  # each background thread's serial number
+_STOP_BELOW = [0]  # background threads of a lower serial stop (stop_background)
 
 
 def background_thread(target, name: str) -> threading.Thread:
@@ -484,8 +487,20 @@ def background_thread(target, name: str) -> threading.Thread:
         _THREADS[:] = [t for t in _THREADS if t.is_alive()]
         _THREADS.append(thread)
     thread._pneujax_background = True
+    with _LOCK:
+        thread._pneujax_serial = next(_SERIALS)
     thread.start()
     return thread
+
+
+def stop_background() -> None:
+    """Every background thread started so far (:func:`background_thread`) starts no other
+    program: it raises at its next program call (a build or run in progress ends first). For
+    a budgeted run that is done (:func:`tuning.run_plan`): what it gave up on would only take
+    the interpreter lock and the cores from what the caller does next. Later threads are not
+    affected."""
+    with _LOCK:
+        _STOP_BELOW[0] = next(_SERIALS)
 
 
 def background_alive() -> int:
@@ -539,6 +554,7 @@ class Prefetch:
         self.errors: list = []
         self._stop = threading.Event()
         self._walked = [threading.Event() for _ in self._items]
+        self._whole = [False] * len(self._items)  # walked to its end (not stopped, no error)
         self._next = 0
         self._running = max(1, int(workers))
         self._threads = [
@@ -560,6 +576,7 @@ class Prefetch:
                 while (i := self._take()) is not None:
                     try:
                         self._walk(self._items[i])
+                        self._whole[i] = True
                     except _Stopped:
                         return
                     except Exception as err:  # never lost, never fatal: the caller builds it
@@ -598,6 +615,11 @@ class Prefetch:
             if not ev.wait(left):
                 return False
         return True
+
+    def walked(self, index: int) -> bool:
+        """Whether items ``0 … index`` were each walked to their end (not stopped, no error):
+        their programs are built."""
+        return all(self._whole[: index + 1])
 
     def join(self, timeout: float | None = None) -> bool:
         """Wait for the walk to end (at most ``timeout`` s); returns :attr:`done`."""

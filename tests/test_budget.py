@@ -180,7 +180,7 @@ def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():
         duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
     )  # fmt: skip
     plain = tuning.tune_robust(["pid"], ["yd3"], **kw)  # compiles the shapes' programs
-    budget = 8.0
+    budget = 12.0  # pick, report, writers and two jobs, each job more than its set-up
     t0 = time.perf_counter()
     res = tuning.tune_robust(["pid"], ["yd3"], time_budget=budget, **kw)
     wall = time.perf_counter() - t0
@@ -388,11 +388,14 @@ def test_the_command_counts_its_start_in_the_budget_and_writes_figures_only_if_t
 
     class Ahead:
         def __init__(self, walked):
-            self.walked, self.asked = walked, []
+            self.walked_all, self.asked = walked, []
 
         def wait(self, index, timeout):
             self.asked.append((index, timeout))
-            return self.walked
+            return True  # the walk ended (walked, or stopped: only `walked` tells)
+
+        def walked(self, index):
+            return self.walked_all
 
     def result(walked):
         return types.SimpleNamespace(background=Ahead(walked), results={"pid": 0, "smc": 0})
@@ -410,3 +413,34 @@ def test_the_command_counts_its_start_in_the_budget_and_writes_figures_only_if_t
     assert figures_under_budget(args, free, result(False), now, 1) == (True, "")
     off = argparse.Namespace(no_plots=True)
     assert figures_under_budget(off, plan, result(True), now, 1) == (False, "")
+
+
+def test_stop_background_stops_the_threads_started_before_it_only():
+    """A budgeted run that is done stops what it left building (programs.stop_background): a
+    thread started before raises at its next program call, one started after runs, and a
+    stopped prefetch walk does not count as walked. No compilation: the program is built
+    first, on this thread."""
+    import threading
+
+    from pneujax import programs
+
+    prog = programs.jit(lambda x: x * 2, name="test.stop_background")
+    assert float(prog(np.float64(1.0))) == 2.0
+    go, seen = threading.Event(), []
+
+    def work():
+        go.wait(30)
+        try:
+            prog(np.float64(1.0))
+            seen.append("ran")
+        except programs._Stopped:
+            seen.append("stopped")
+
+    before = programs.background_thread(work, "test-before")
+    walk = programs.prefetch([lambda: go.wait(30) and prog(np.float64(1.0))])
+    programs.stop_background()
+    after = programs.background_thread(work, "test-after")
+    go.set()
+    before.join(), after.join(), walk.join(30)
+    assert sorted(seen) == ["ran", "stopped"]
+    assert walk.wait(0, 0.0) and not walk.walked(0)

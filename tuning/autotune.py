@@ -510,14 +510,10 @@ def autotune(
     config = dataclasses.replace(config, **overrides)
     config.validate()
     space = make_space(ctrl.name, trajectories, config.band, fields, bounds)
-    ensemble = None
-    if config.ensemble:
-        params = nominal_plant() if params is None else params
-        ensemble = draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
-    problem = (space, trajectories, mode, config, params, ensemble)
+    problem = (space, trajectories, mode, config, params)  # and the ensemble (_with_ensemble)
     with programs.recording() as built:
         if config.time_budget is None:
-            phases, final = build_phases(*problem)
+            phases, final = build_phases(*_with_ensemble(problem))
             deadlines, ready, stages = [None] * len(phases), None, None
         else:
             setup, stages = _budgeted_setup(problem, t_call)
@@ -649,14 +645,27 @@ def _budget_end(config: TuneConfig, t_call: float) -> float:
     return t_call + config.time_budget - SETUP_SLACK
 
 
+def _with_ensemble(problem) -> tuple:
+    """``problem`` ``(space, trajectories, mode, config, params)`` with its plant ensemble
+    (:func:`tuning.robust.draw_ensemble`; None without one) and nominal plant: the arguments
+    of :func:`build_phases`. Under a budget drawn on the set-up's thread (its first draw costs
+    about a second of small compilations)."""
+    space, trajectories, mode, config, params = problem
+    ensemble = None
+    if config.ensemble:
+        params = nominal_plant() if params is None else params
+        ensemble = draw_ensemble(config.ensemble, config.ensemble_seed, config.uncertainty, params)
+    return space, trajectories, mode, config, params, ensemble
+
+
 def _walk(problem) -> None:
     """The programs of a budgeted call in the order it needs them after the normalisers: the
     report's metrics program (at ``report_substeps``), then each gradient phase's steps
     program; for :func:`pneujax.programs.prefetch` (it builds them and runs none). Walked
     beside the call's own set-up, which builds the normalisers' metrics program meanwhile, so
     that two XLA compilations use both cores."""
-    space, trajectories, mode, config, params, ensemble = problem
-    phases, final = build_phases(*problem)
+    space, config = problem[0], problem[3]
+    phases, final = build_phases(*_with_ensemble(problem))
     final.report_metrics(np.zeros((final.layout.n_members, space.size)), config.report_substeps)
     prev = None
     for ph in phases:
@@ -695,7 +704,7 @@ def _budgeted_setup(problem, t_call: float):
 
 
 def _set_up(problem, t_call: float, done: dict):
-    phases, final = build_phases(*problem)
+    phases, final = build_phases(*_with_ensemble(problem))
     done["normalisers"] = True
     return phases, final, _deadlines(problem[3], phases, final, t_call)
 
@@ -720,7 +729,7 @@ def _unbuilt_result(problem, t_call: float, stages) -> TuneResult:
     shared set), no RMSE (NaN: nothing could be simulated), ``status`` ``time_budget`` and a
     :attr:`TuneResult.note` that says so. The builds go on in the background (daemon threads)
     and serve a next call of the same problem."""
-    space, trajectories, mode, config, _, _ = problem
+    space, trajectories, mode, config, _ = problem
     n_per, n_shared = member_counts(mode, config.n_starts)
     run = config.duration
     starts = {t: start_gains(space.controller, t, run) for t in trajectories}

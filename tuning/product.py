@@ -412,6 +412,10 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         raise
     if ahead is not None and not prefetch_extra:  # nothing left that it builds for
         ahead.stop(timeout=0.0)
+    if plan.time_budget is not None:  # what the budget gave up on: no more builds
+        from pneujax import programs
+
+        programs.stop_background()
     return RobustResult(
         controllers=plan.controllers,
         trajectories=plan.trajectories,

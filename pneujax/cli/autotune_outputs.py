@@ -94,7 +94,7 @@ def figures_under_budget(args, plan, result, t_start: float, n_extra: int) -> tu
     if args.no_plots or plan.time_budget is None:
         return not args.no_plots, ""
     ahead, n_items = getattr(result, "background", None), len(prefetch_items(plan)) + n_extra
-    if ahead is None or not ahead.wait(n_items - 1, 0.0):
+    if ahead is None or not (ahead.wait(n_items - 1, 0.0) and ahead.walked(n_items - 1)):
         return False, "figures not written: their programs were not built within --time-budget"
     left = t_start + plan.time_budget + BUDGET_SLACK - time.perf_counter()
     need = FIGURE_SECONDS * len(result.results)

@@ -40,6 +40,7 @@ program it answers still counts here (``cache_hit`` True, small ``compile_s``).
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import inspect
 import json
@@ -61,6 +62,8 @@ __all__ = [
     "Prefetch",
     "Record",
     "Recorder",
+    "background_alive",
+    "background_thread",
     "building",
     "host_eval",
     "jit",
@@ -68,6 +71,7 @@ __all__ = [
     "prefetch",
     "records",
     "recording",
+    "stop_background",
     "summary",
     "write_record",
 ]
@@ -385,6 +389,9 @@ class Program:
             return self.jitted(*args, **kwargs)
         if key is None:  # inside a caller's trace: inline the plain jitted function
             return self.jitted(*args, **kwargs)
+        serial = getattr(threading.current_thread(), "_pneujax_serial", None)
+        if serial is not None and (_SHUTDOWN.is_set() or serial < _STOP_BELOW[0]):
+            raise _Stopped  # the process is ending, or its run is done: no new build nor run
         if getattr(_LOCAL, "building", False):  # build only (building(), prefetch())
             stop = getattr(_LOCAL, "stop", None)
             if stop is not None and stop.is_set():
@@ -515,7 +522,62 @@ def host_eval(fn, *args):
 
 
 class _Stopped(Exception):
-    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped."""
+    """Raised inside a prefetch walk when its :class:`Prefetch` was stopped, and in a
+    background thread (:func:`background_thread`) at its next program call once the process
+    is ending."""
+
+
+_SHUTDOWN = threading.Event()  # set at interpreter exit: background threads stop
+_THREADS: list = []  # live background threads (background_thread)
+_SERIALS = iter(range(1, 1 << 62))  # each background thread's serial number
+_STOP_BELOW = [0]  # background threads of a lower serial stop (stop_background)
+
+
+def background_thread(target, name: str) -> threading.Thread:
+    """Start ``target()`` on a daemon thread that the process does not wait for while it
+    works, and that stops at its next program call once the interpreter exits (an ``atexit``
+    hook then waits for the builds already running, so that no thread is inside XLA while the
+    interpreter tears down: a daemon thread killed inside a C++ call aborts the process)."""
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    with _LOCK:
+        _THREADS[:] = [t for t in _THREADS if t.is_alive()]
+        _THREADS.append(thread)
+    thread._pneujax_background = True
+    with _LOCK:
+        thread._pneujax_serial = next(_SERIALS)
+    thread.start()
+    return thread
+
+
+def stop_background() -> None:
+    """Every background thread started so far (:func:`background_thread`) starts no other
+    program: it raises at its next program call (a build or run in progress ends first). For
+    a budgeted run that is done (:func:`tuning.run_plan`): what it gave up on would only take
+    the interpreter lock and the cores from what the caller does next. Later threads are not
+    affected."""
+    with _LOCK:
+        _STOP_BELOW[0] = next(_SERIALS)
+
+
+def background_alive() -> int:
+    """How many background threads (:func:`background_thread`: prefetch walks, budgeted
+    set-ups and warm-ups) are still running: what a command that is done may end without
+    waiting for (``os._exit``, :func:`pneujax.cli.main`)."""
+    with _LOCK:
+        return sum(t.is_alive() for t in _THREADS)
+
+
+def _drain() -> None:
+    """At exit: no background thread starts another program (each raises at its next program
+    call), and those inside a build or a run are waited for."""
+    _SHUTDOWN.set()
+    with _LOCK:
+        threads = list(_THREADS)
+    for t in threads:
+        t.join()
+
+
+atexit.register(_drain)
 
 
 @contextmanager
@@ -548,14 +610,12 @@ class Prefetch:
         self.errors: list = []
         self._stop = threading.Event()
         self._walked = [threading.Event() for _ in self._items]
+        self._whole = [False] * len(self._items)  # walked to its end (not stopped, no error)
         self._next = 0
         self._running = max(1, int(workers))
         self._threads = [
-            threading.Thread(target=self._run, name="pneujax-prefetch", daemon=True)
-            for _ in range(max(1, int(workers)))
+            background_thread(self._run, "pneujax-prefetch") for _ in range(max(1, int(workers)))
         ]
-        for t in self._threads:
-            t.start()
 
     def _take(self):
         with _LOCK:
@@ -572,6 +632,7 @@ class Prefetch:
                 while (i := self._take()) is not None:
                     try:
                         self._walk(self._items[i])
+                        self._whole[i] = True
                     except _Stopped:
                         return
                     except Exception as err:  # never lost, never fatal: the caller builds it
@@ -610,6 +671,11 @@ class Prefetch:
             if not ev.wait(left):
                 return False
         return True
+
+    def walked(self, index: int) -> bool:
+        """Whether items ``0 … index`` were each walked to their end (not stopped, no error):
+        their programs are built."""
+        return all(self._whole[: index + 1])
 
     def join(self, timeout: float | None = None) -> bool:
         """Wait for the walk to end (at most ``timeout`` s); returns :attr:`done`."""

@@ -55,6 +55,7 @@ under SLURM / Open MPI; :mod:`pneujax.cli.distributed`): every process runs the 
 
 from __future__ import annotations
 
+import os
 import time
 from functools import partial
 from pathlib import Path
@@ -64,7 +65,7 @@ from ..status import RESULTS, exit_code
 from .autotune_args import NO_CACHE_ENV, constraint_of, extended_names, front_weights_of
 from .autotune_args import add_parser as _add_parser
 from .autotune_args import robust_changes as _robust_changes
-from .autotune_outputs import print_summary, write_outputs
+from .autotune_outputs import figures_under_budget, print_summary, write_outputs
 from .common import (
     CLIError,
     OutputDir,
@@ -87,8 +88,6 @@ __all__ = ["NO_CACHE_ENV", "add_parser", "compile_cache_dir", "enable_compile_ca
 
 def compile_cache_dir() -> Path:
     """``$XDG_CACHE_HOME/pneujax/jax``, or ``~/.cache/pneujax/jax`` (the user's cache folder)."""
-    import os
-
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "pneujax" / "jax"
 
@@ -97,14 +96,10 @@ def enable_compile_cache(args) -> Path | None:
     """Turn on JAX's persistent compilation cache for this command (CLI only, never at import),
     so that a second ``pneujax autotune`` does not compile again. Off with
     ``--no-compile-cache`` or ``PNEUJAX_NO_COMPILE_CACHE=1``. Returns the folder, or None."""
-    import os
-
     import jax
 
-    if getattr(args, "no_compile_cache", False) or os.environ.get(NO_CACHE_ENV, "") not in (
-        "",
-        "0",
-    ):
+    off = os.environ.get(NO_CACHE_ENV) not in (None, "", "0")
+    if off or getattr(args, "no_compile_cache", False):
         return None
     path = compile_cache_dir()
     try:
@@ -261,6 +256,8 @@ def _warm_plots(plan) -> None:
 def run(args) -> int:
     from tuning.product import run_plan
 
+    from .autotune_args import budget_left
+
     plan, plant = _parse_inputs(args)
     check_distributed_args(args)
     code = supervise_if_needed(args)  # a multi-process run: in a watched child
@@ -273,6 +270,7 @@ def run(args) -> int:
 
     n_before = len(programs.records())  # this run's programs: those recorded from here on
     t_all = time.perf_counter()
+    plan = budget_left(plan, args, t_all)  # the command's start counts in --time-budget
     try:
         ckpt = Path(args.out) / "checkpoint" if dist.is_writer else None
         extra = () if args.no_plots else (partial(_warm_plots, plan),)
@@ -284,7 +282,8 @@ def run(args) -> int:
             if out is not None:
                 out.discard()
             return exit_code(result.status)
-        table_md = write_outputs(out, result, plant, plots=not args.no_plots)
+        plots, why = figures_under_budget(args, plan, result, t_all, len(extra))
+        table_md = write_outputs(out, result, plant, plots=plots)
         if result.background is not None:  # its last items (the figures) are used: stop it
             done = result.status == RESULTS.successful  # else it may build what is not needed
             result.background.stop(timeout=60.0 if done else 0.0)
@@ -295,5 +294,5 @@ def run(args) -> int:
         if out is not None:
             out.discard()
         raise
-    print_summary(table_md, result, path, programs.summary(wall, built))
+    print_summary(table_md, result, path, programs.summary(wall, built), why)
     return exit_code(result.status)

@@ -64,8 +64,19 @@ simulate-grad 7.98x (PID, forward 37 ms) and 4.97x (NPID, 57 ms); unrolled by 2,
 10.6x. Unrolling doubles the reverse pass's cost, so nothing changed; the checkpoint policy and
 the guard's residuals were not tried this turn (no quiet machine to judge a 10-20 % change on).
 
+Issue 23 item 2, gradcost helper (docs/gradient_cost.md has the table): ``--public-api`` now
+times a second forward reference, ``forward-tracking_rmse`` (the same loss through
+:func:`pneujax.tracking_rmse`, no traces), and every ratio is to the faster of the two forwards,
+so that the denominator is the fastest forward measured in the run (simulate's was 0.83-0.90x as
+fast as tracking_rmse's on the PID). ``--clock process`` times by the process's CPU time instead
+of the wall clock: on this 2-core machine at a load average of ~30 the same run gave the PID's
+value_and_grad 16.4x its forward by the wall clock and 4.1x by CPU time, in one run of
+``benchmarks/checkpoint_policies.py`` (a long call is preempted more often than a short one, so
+the wall-clock ratio grows with the load). Checkpoint policies and ``_split_transpose``:
+``benchmarks/checkpoint_policies.py``.
+
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
-[--public-api]``
+[--public-api] [--clock process]``
 """
 
 from __future__ import annotations
@@ -177,7 +188,8 @@ def measure_public(args) -> dict:
     table = {
         "header": f"mean of {len(THESIS_TRAJECTORIES)} simulate(...).rmse at simulate's defaults "
         f"(2 substeps, {args.duration:g} s), float64, {jax.devices()[0].platform}, best of "
-        f"{args.repeats} interleaved rounds, compiled CPU loops: {compiled_cpu_loops()}",
+        f"{args.repeats} interleaved rounds ({args.clock} clock), ratios to the faster forward, "
+        f"compiled CPU loops: {compiled_cpu_loops()}",
         "rows": [],
     }
     arrays = [reference_arrays(t, duration=args.duration) for t in THESIS_TRAJECTORIES]
@@ -210,6 +222,7 @@ def measure_public(args) -> dict:
 
         fns = {
             "forward-only": jax.jit(loss_sim),
+            "forward-tracking_rmse": jax.jit(loss_trm),
             "simulate-grad": jax.jit(jax.value_and_grad(loss_sim)),
             "simulate-grad-unguarded": jax.jit(
                 jax.value_and_grad(lambda th, f=loss_sim: f(th, "none"))
@@ -222,25 +235,34 @@ def measure_public(args) -> dict:
                 jax.value_and_grad(lambda th, f=loss_sim: f(th, "reverse", 4))
             ),
         }
-        chosen = ["forward-only"] + [m for m in args.methods.split(",") if m in fns]
-        _interleaved(fns, chosen, theta0, args, table, name, len(idx))
+        chosen = ["forward-only", "forward-tracking_rmse"]
+        chosen += [m for m in args.methods.split(",") if m in fns and m not in chosen]
+        _interleaved(fns, chosen, theta0, args, table, name, len(idx), FORWARDS)
     return table
 
 
-def _interleaved(fns, chosen, theta0, args, table, name, n_par) -> None:
-    """Best-of-``args.repeats`` interleaved wall times of ``fns[m](theta0)``, appended as rows."""
+FORWARDS = ("forward-only", "forward-tracking_rmse")
+"""``--public-api``'s two forward references (the same loss through ``simulate`` and through the
+traceless ``tracking_rmse``): each ratio is to the faster of them, measured in the same run."""
+
+
+def _interleaved(fns, chosen, theta0, args, table, name, n_par, refs=("forward-only",)) -> None:
+    """Best-of-``args.repeats`` interleaved wall times of ``fns[m](theta0)``, appended as rows
+    with their ratio to the fastest of the forward references ``refs``."""
     import jax
 
     for m in chosen:
         jax.block_until_ready(fns[m](theta0))  # compile
+    clock = time.process_time if args.clock == "process" else time.perf_counter
     best = {m: float("inf") for m in chosen}
     for _ in range(args.repeats):
         for m in chosen:
-            t0 = time.perf_counter()
+            t0 = clock()
             jax.block_until_ready(fns[m](theta0))
-            best[m] = min(best[m], time.perf_counter() - t0)
+            best[m] = min(best[m], clock() - t0)
+    ref = min(best[m] for m in refs)
     for m in chosen:
-        table["rows"].append((name, m, n_par, best[m], best[m] / best["forward-only"]))
+        table["rows"].append((name, m, n_par, best[m], best[m] / ref))
 
 
 def print_table(table, speedup=None) -> None:
@@ -274,6 +296,13 @@ def main(argv=None) -> None:
         type=int,
         default=1,
         help="simulate the six trajectories this many times over",
+    )
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "process"),
+        default="wall",
+        help="time by the wall clock or by the process's CPU time (all its threads; steadier "
+        "on a loaded machine, where a long call is preempted more often than a short one)",
     )
     ap.add_argument("--compare-xla", action="store_true", help="also time without the XLA option")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # child process mode

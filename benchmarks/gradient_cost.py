@@ -67,12 +67,12 @@ the guard's residuals were not tried this turn (no quiet machine to judge a 10-2
 Issue 23 item 2, gradcost helper (docs/gradient_cost.md has the table): ``--public-api`` now
 times a second forward reference, ``forward-tracking_rmse`` (the same loss through
 :func:`pneujax.tracking_rmse`, no traces), and every ratio is to the faster of the two forwards,
-so that the denominator is the fastest forward measured in the run (simulate's was 0.83-0.90x as
-fast as tracking_rmse's on the PID). ``--clock process`` times by the process's CPU time instead
-of the wall clock: on this 2-core machine at a load average of ~30 the same run gave the PID's
-value_and_grad 16.4x its forward by the wall clock and 4.1x by CPU time, in one run of
-``benchmarks/checkpoint_policies.py`` (a long call is preempted more often than a short one, so
-the wall-clock ratio grows with the load). Checkpoint policies and ``_split_transpose``:
+so that the denominator is the fastest forward measured in the run (on the PID, simulate's
+forward took 1.01-1.20x tracking_rmse's). ``--clock process`` times by the process's CPU time
+instead of the wall clock: on this 2-core machine at a load average of ~30 one run gave the
+PID's value_and_grad 16.4x its forward by the wall clock and 4.1x by CPU time (a scratch form of
+``benchmarks/checkpoint_policies.py``): a long call is preempted more often than a short one, so
+the wall-clock ratio grows with the load. Checkpoint policies and ``_split_transpose``:
 ``benchmarks/checkpoint_policies.py``.
 
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]

@@ -128,7 +128,9 @@ def run_one(method, controller, trajectories, budget, seed, robust, duration, ch
         curve, cells, seconds = random_search(controller, trajectories, cfg, budget, seed)
         return curve, cells, None, seconds
     if method == "cmaes":  # plain CMA-ES from the thesis' gains until the budget
-        cfg = dataclasses.replace(cfg, method="cmaes", explore_samples=0, cma_generations=10**6)
+        # open-ended under the budget (tuning.autotune: up to its log's capacity; a count of
+        # 10**6 here once sized that log so large that copying it stopped every generation)
+        cfg = dataclasses.replace(cfg, method="cmaes", explore_samples=0)
     res = autotune(controller, trajectories, mode="per_trajectory", config=cfg, time_budget=budget)
     return _curve_from_history(res), _cell_losses(res, cfg), res.per_trajectory, res.wall_s
 

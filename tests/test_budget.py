@@ -192,9 +192,10 @@ def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():
 
 def test_budgeted_cmaes_runs_past_its_generation_count():
     """``method="cmaes"`` under a budget: CMA-ES is the last phase, so its generations are
-    open-ended too (up to CMA_BUDGET_CAPACITY times the count); the first generations are
-    those of a run without a budget."""
-    from tuning.autotune import CMA_BUDGET_CAPACITY
+    open-ended too (up to _cma_capacity(count) generations: 20 times the count, at least
+    2000), so it goes on past 20 times a small count; the first generations are those of a run
+    without a budget."""
+    from tuning.autotune import CMA_BUDGET_CAPACITY, _cma_capacity
 
     kw = dict(method="cmaes", cma_generations=2, n_starts=2, duration=0.3, seed=3)
     cfg = TuneConfig(**kw)
@@ -204,7 +205,8 @@ def test_budgeted_cmaes_runs_past_its_generation_count():
     res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
     wall = time.perf_counter() - t0
     assert wall <= budget + 1.0, wall
-    assert cfg.cma_generations < res.steps_done <= CMA_BUDGET_CAPACITY * cfg.cma_generations
+    assert CMA_BUDGET_CAPACITY * cfg.cma_generations < res.steps_done
+    assert res.steps_done <= _cma_capacity(cfg.cma_generations)
     assert [r["best"] for r in res.history[:2]] == [r["best"] for r in plain.history]
 
 

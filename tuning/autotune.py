@@ -103,7 +103,8 @@ class TuneConfig:
             no step count: it steps until the clock stops it, so the run uses its budget (``steps``
             is then the length of the smoothing schedule, exact steps after it), and so has
             the CMA-ES of ``method="cmaes"`` (up to ``CMA_BUDGET_CAPACITY`` = 20 times
-            ``cma_generations``); ``explore_samples`` and a hybrid's ``cma_generations`` stay
+            ``cma_generations``, at least ``CMA_BUDGET_MIN_GENERATIONS`` = 2000);
+            ``explore_samples`` and a hybrid's ``cma_generations`` stay
             maximums (the time they leave goes to the next phase). Compilation counts in
             the budget (:attr:`TuneResult.build_s` says how much of it): every program the
             run may call starts building at the call, on background threads the call stops
@@ -435,7 +436,7 @@ def build_phases(space, trajectories, mode: str, config: TuneConfig, params=None
         if config.explore_samples:
             phases.append(Explore(pop, config.explore_samples, config.seed + 7919, n_one))
         diagonal = plan["cma"] == "separable"
-        cap = config.cma_generations * CMA_BUDGET_CAPACITY if _cma_open(config, plan) else None
+        cap = _cma_capacity(config.cma_generations) if _cma_open(config, plan) else None
         phases.append(CMAES(pop, config.cma_generations, config.cma_sigma, config.seed, n_one,
                             diagonal, capacity=cap))  # fmt: skip
         if plan["method"] == "cmaes":
@@ -567,7 +568,19 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
 
 CMA_BUDGET_CAPACITY = 20
 """A budgeted ``method="cmaes"`` run's CMA-ES takes up to this many times
-``cma_generations`` generations (the size of its log, :class:`tuning.phases.CMAES`)."""
+``cma_generations`` generations, and at least :data:`CMA_BUDGET_MIN_GENERATIONS` (the size of
+its log, :class:`tuning.phases.CMAES`)."""
+
+CMA_BUDGET_MIN_GENERATIONS = 2000
+"""The least a budgeted ``method="cmaes"`` run's log holds: 20 times the preset's 6
+generations (120) ended a 20 s budget after about 1 s on a 2-trajectory PID problem, leaving
+its budget unused. The log is preallocated (untouched pages cost no memory) and written one row
+per generation; a checkpoint of it holds the whole log."""
+
+
+def _cma_capacity(generations: int) -> int:
+    """Generations a budgeted ``method="cmaes"`` run's CMA-ES may take (its log's size)."""
+    return max(int(generations) * CMA_BUDGET_CAPACITY, CMA_BUDGET_MIN_GENERATIONS)
 
 
 def _cma_open(config: TuneConfig, plan: dict) -> bool:
@@ -582,7 +595,7 @@ def _open_ended(config: TuneConfig, phases) -> list[bool]:
     """Which phases of a budgeted run step until the clock stops them rather than at their
     count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
     0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps), and CMA-ES
-    where it is the last phase (up to :data:`CMA_BUDGET_CAPACITY` times its count: its state
+    where it is the last phase (up to :func:`_cma_capacity` generations: its state
     logs every generation). Explore keeps its count as a maximum, and so does a hybrid's
     CMA-ES: the time they leave goes to the next phase. None with ``budget_caps_only``."""
     on = config.time_budget is not None and not config.budget_caps_only

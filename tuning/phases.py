@@ -243,7 +243,12 @@ class CMAES:
             if told[rows][i] < best_loss[m]:
                 best_loss[m], best_theta[m] = told[rows][i], cands[m][i]
         self._at = g + 1
-        asked, told_log = s.asked.copy(), s.told.copy()
+        # Generation g's row of the log, written in place: rows from ``s.done`` on are unused
+        # by ``s`` (its replay reads rows < done), so ``s`` still means what it meant, and a
+        # generation costs O(1) in the log's capacity (a copy of the whole log per generation
+        # made a budgeted run's large log its cost). A read-only log (a loaded checkpoint's)
+        # is copied once.
+        asked, told_log = _writable(s.asked), _writable(s.told)
         asked[g], told_log[g] = theta, told
         new = s._replace(
             done=_count(g + 1), asked=asked, told=told_log, best_theta=best_theta,
@@ -452,6 +457,11 @@ def initial_theta(problem: Problem, seed: int, spread: float = 3.0) -> np.ndarra
         start = lay.member_start[m]
         rows.append(center if start == 0 else center + rng.uniform(-width, width, center.shape))
     return np.clip(np.array(rows), lo, hi)
+
+
+def _writable(x: np.ndarray) -> np.ndarray:
+    """``x`` itself where numpy may write to it, else a copy."""
+    return x if x.flags.writeable else x.copy()
 
 
 class Gradient:

@@ -210,6 +210,25 @@ def test_budgeted_cmaes_runs_past_its_generation_count():
     assert [r["best"] for r in res.history[:2]] == [r["best"] for r in plain.history]
 
 
+def test_budgeted_hybrid_gives_cmaes_its_share_past_its_count():
+    """A hybrid under a budget: its CMA-ES is open-ended until ``hybrid_fraction`` of the
+    budget (not its count), then the gradient phase has the rest; its first generations are
+    those of a run without a budget."""
+    kw = dict(method="hybrid", cma_generations=2, steps=2, n_starts=2, duration=0.3, seed=3)
+    cfg = TuneConfig(**kw, hybrid_fraction=0.5)
+    plain = autotune("pid", TRAJS, mode="both", config=cfg)
+    budget = 6.0
+    t0 = time.perf_counter()
+    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
+    wall = time.perf_counter() - t0
+    assert wall <= budget + 1.0, wall
+    cma = [r for r in res.history if r["phase"] == "cmaes"]
+    grad = [r for r in res.history if r["phase"] == "gradient"]
+    assert len(cma) > cfg.cma_generations and len(grad) >= 1
+    plain_cma = [r["best"] for r in plain.history if r["phase"] == "cmaes"]
+    assert [r["best"] for r in cma[: len(plain_cma)]] == plain_cma
+
+
 def test_warm_up_stops_waiting_at_the_deadline_and_a_later_call_waits_for_it():
     """A cold compile longer than the budget: the call stops waiting for the phase's warm-up at
     its deadline (the phase then takes no step) and the warm-up goes on; the next call of the

@@ -103,9 +103,9 @@ class TuneConfig:
             no step count: it steps until the clock stops it, so the run uses its budget (``steps``
             is then the length of the smoothing schedule, exact steps after it), and so has
             the CMA-ES of ``method="cmaes"`` (up to ``CMA_BUDGET_CAPACITY`` = 20 times
-            ``cma_generations``, at least ``CMA_BUDGET_MIN_GENERATIONS`` = 2000);
-            ``explore_samples`` and a hybrid's ``cma_generations`` stay
-            maximums (the time they leave goes to the next phase). Compilation counts in
+            ``cma_generations``, at least ``CMA_BUDGET_MIN_GENERATIONS`` = 2000), a
+            hybrid's CMA-ES too, until ``hybrid_fraction`` of the budget; ``explore_samples``
+            stays a maximum (the time it leaves goes to the next phase). Compilation counts in
             the budget (:attr:`TuneResult.build_s` says how much of it): every program the
             run may call starts building at the call, on background threads the call stops
             waiting for at its deadlines, so what is compiled does not depend on where the
@@ -585,23 +585,23 @@ def _cma_capacity(generations: int) -> int:
 
 def _cma_open(config: TuneConfig, plan: dict) -> bool:
     """Whether CMA-ES steps past its count until the clock stops it: under a budget (not
-    ``budget_caps_only``) when it is the last phase (``method="cmaes"``; in a hybrid its time
-    goes to the gradient phase)."""
+    ``budget_caps_only``), in ``method="cmaes"`` (its deadline the call's) and in a hybrid (its
+    deadline at ``hybrid_fraction`` of the budget; the gradient phase has the rest)."""
     return (config.time_budget is not None and not config.budget_caps_only
-            and plan["method"] == "cmaes")  # fmt: skip
+            and plan["method"] in ("cmaes", "hybrid"))  # fmt: skip
 
 
 def _open_ended(config: TuneConfig, phases) -> list[bool]:
     """Which phases of a budgeted run step until the clock stops them rather than at their
     count: the gradient phase (its state has a fixed size; past ``steps`` its smoothing stays
-    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps), and CMA-ES
-    where it is the last phase (up to :func:`_cma_capacity` generations: its state
-    logs every generation). Explore keeps its count as a maximum, and so does a hybrid's
-    CMA-ES: the time they leave goes to the next phase. None with ``budget_caps_only``."""
+    0, :meth:`TuneConfig.smoothing_at`, so the run continues with exact steps), and CMA-ES (up
+    to :func:`_cma_capacity` generations: its state logs every generation), so a hybrid's
+    CMA-ES has its ``hybrid_fraction`` of the budget: at equal time CMA-ES alone had beaten a
+    hybrid whose CMA-ES stopped at its 6 generations (experiments/tuner_comparison.py, PID
+    1.25x, NPID 1.12x). Explore keeps its count as a maximum: the time it leaves goes to the
+    next phase. None with ``budget_caps_only``."""
     on = config.time_budget is not None and not config.budget_caps_only
-    last = len(phases) - 1
-    return [on and (isinstance(ph, Gradient) or (isinstance(ph, CMAES) and i == last))
-            for i, ph in enumerate(phases)]  # fmt: skip
+    return [on and isinstance(ph, (Gradient, CMAES)) for ph in phases]
 
 
 class _Warming:

@@ -32,6 +32,8 @@ the suite short (most of its time is XLA compilation, not simulation):
   given here: the longest groups first, so that the run does not end with one of them alone.
   Module fixtures are built once, since a file never splits (except for the tests
   :data:`GROUPS` moves to another file's group).
+* **One robust run, read by every test that checks its result** (the session fixture
+  ``pid_cli_robust``, built once in the worker of the pid-cli group).
 """
 
 import json
@@ -138,6 +140,34 @@ longest first, measured by ``--durations``; the others follow in their order."""
 def _group(item) -> str:
     name = item.path.name
     return GROUPS.get(f"{name}::{item.originalname}", GROUPS.get(name, name))
+
+
+PID_CLI_ROBUST = dict(
+    method="gradient", steps=1, n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3
+)
+"""The pid-cli group's robust run (:data:`GROUPS`) of the PID on y_d3, on
+``PlantParams.test_bed(M=7.0)``: ``tuning.tune_robust``'s arguments besides those."""
+
+
+@pytest.fixture(scope="session")
+def pid_cli_robust(tmp_path_factory):
+    """That robust run through the library, once per process, for every test that reads it
+    (test_product.py, test_budget.py): ``res`` (the :func:`tuning.tune_robust` result, with
+    the background builder on, the default), ``seen`` (its progress calls: job name, and
+    whether the call was a step's or the job's end), ``checkpoint_dir`` and ``kw`` (the
+    arguments). Read it, never change it."""
+    from types import SimpleNamespace
+
+    import tuning
+
+    kw = dict(params=pneujax.PlantParams.test_bed(M=7.0), **PID_CLI_ROBUST)
+    ckpt = tmp_path_factory.mktemp("pid_cli_ckpt")
+    seen = []
+    res = tuning.tune_robust(
+        ["pid"], ["yd3"], checkpoint_dir=ckpt,
+        progress=lambda job, rec, s: seen.append((job.name, rec is None)), **kw,
+    )  # fmt: skip
+    return SimpleNamespace(res=res, seen=seen, checkpoint_dir=ckpt, kw=kw)
 
 
 @pytest.fixture(autouse=True)

@@ -168,18 +168,14 @@ def test_budgeted_call_returns_in_time_and_uses_its_budget():
     assert capped.per_trajectory == plain.per_trajectory and capped.shared == plain.shared
 
 
-def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report():
+def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report(pid_cli_robust):
     """tune_robust with a budget: the jobs use their shares (more steps than the count), and
     the pick and held-out report fit in what was kept for them (the shapes of
-    tests/test_product.py: PID, yd3, 0.3 s, 1 start, 2 plants)."""
-    import pneujax as pj
+    tests/test_product.py: PID, yd3, 0.3 s, 1 start, 2 plants; the run without a budget is the
+    suite's shared one, conftest ``pid_cli_robust``, which built the shapes' programs)."""
     import tuning
 
-    kw = dict(
-        params=pj.PlantParams.test_bed(M=7.0), method="gradient", steps=1, n_starts=1,
-        duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
-    )  # fmt: skip
-    plain = tuning.tune_robust(["pid"], ["yd3"], **kw)  # compiles the shapes' programs
+    plain, kw = pid_cli_robust.res, pid_cli_robust.kw
     budget = 8.0
     t0 = time.perf_counter()
     res = tuning.tune_robust(["pid"], ["yd3"], time_budget=budget, **kw)

@@ -28,10 +28,12 @@ def _no_compile_cache_in_home(monkeypatch):
     monkeypatch.setenv("PNEUJAX_NO_COMPILE_CACHE", "1")
 
 
-def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys):
+def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys, pid_cli_robust):
     """The same run through ``pneujax autotune`` and through ``tuning.tune_robust`` plus the
     command's writers: gains.json and every table, byte for byte. The robust path: the w = 1
-    job, the constrained job, the front's pick on validation plants, the held-out report."""
+    job, the constrained job, the front's pick on validation plants, the held-out report. The
+    library run is the suite's shared one (conftest ``pid_cli_robust``), on the plant the
+    command reads from its file."""
     bench = tmp_path / "bench.json"
     plant = pj.PlantParams.test_bed(M=7.0)
     plant.save(bench)
@@ -42,17 +44,12 @@ def test_library_entry_writes_the_commands_files_bit_for_bit(tmp_path, capsys):
             "--out", str(cli)]  # fmt: skip
     assert main(argv) == 0, capsys.readouterr().err
 
-    seen = []
-    res = tuning.tune_robust(
-        ["pid"], ["yd3"], params=pj.PlantParams.load(bench), method="gradient", steps=1,
-        n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
-        checkpoint_dir=tmp_path / "lib_ckpt", progress=lambda job, rec, s: seen.append(
-            (job.name, rec is None)),
-    )  # fmt: skip
+    res, seen = pid_cli_robust.res, pid_cli_robust.seen
+    assert pj.PlantParams.load(bench) == pid_cli_robust.kw["params"]
     assert res.status == RESULTS.successful
     assert [k for k in res.jobs] == [("pid", 1.0), ("pid", "constrained")]
     assert ("pid", True) in seen and ("pid_constrained", False) in seen  # steps, then the end
-    assert sorted(p.name for p in (tmp_path / "lib_ckpt").iterdir()) == [
+    assert sorted(p.name for p in pid_cli_robust.checkpoint_dir.iterdir()) == [
         "pid.npz", "pid_constrained.npz"]  # fmt: skip
     lib = tmp_path / "lib"
     out = OutputDir(lib)
@@ -93,12 +90,13 @@ json.dump({"errors": pf.errors, "ahead": len(ahead.records), "ahead_used": len(a
 """
 
 
-def test_background_compile_builds_what_the_run_calls_and_changes_nothing():
+def test_background_compile_builds_what_the_run_calls_and_changes_nothing(pid_cli_robust):
     """In a fresh process (nothing built yet), the background builder's walk of a robust plan
     (the w = 1 and constrained jobs, the pick, the held-out report) builds every program the
     run then calls, running none: the run builds nothing more. And a run with the builder on,
     here, gives the same picks and held-out numbers, bit for bit. The shapes of the CLI tests
-    (the persistent cache of the suite answers them)."""
+    (the persistent cache of the suite answers them); the run with the builder on is the
+    suite's shared one (conftest ``pid_cli_robust``)."""
     import json
     import subprocess
     import sys
@@ -109,11 +107,7 @@ def test_background_compile_builds_what_the_run_calls_and_changes_nothing():
     fresh = json.loads(done.stdout)
     assert fresh["errors"] == [] and fresh["ahead_used"] == 0
     assert fresh["built"] == [] and fresh["ahead"] >= fresh["used"] > 0, fresh
-    res = tuning.tune_robust(
-        ["pid"], ["yd3"], params=pj.PlantParams.test_bed(M=7.0), method="gradient", steps=1,
-        n_starts=1, duration=0.3, ensemble=2, n_heldout=2, n_validation=3,
-        background_compile=True,
-    )  # fmt: skip
+    res = pid_cli_robust.res  # background_compile=True, the default
     assert {t: [float(x) for x in g] for t, g in res.picks["pid"].items()} == fresh["gains"]
     assert [[r["gains"], r["p90"]] for r in res.heldout] == fresh["heldout"]
 

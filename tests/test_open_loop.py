@@ -30,8 +30,17 @@ def _loss(a, shape, params):
     return jnp.mean(res.y) + jnp.mean(res.p1 + res.p2) / 1e6
 
 
-_loss_jit = jax.jit(_loss)
-_grad = jax.jit(jax.grad(_loss, argnums=(0, 1, 2)))
+_value_and_grad = jax.jit(jax.value_and_grad(_loss, argnums=(0, 1, 2)))
+"""The file's one gradient program; the central differences read its values, so the loss
+needs no forward program of its own (the compile is nearly all of these tests' time)."""
+
+
+def _value(a, shape, params):
+    return _value_and_grad(a, shape, params)[0]
+
+
+def _grad(a, shape, params):
+    return _value_and_grad(a, shape, params)[1]
 
 
 def test_smooth_run_stays_mid_stroke():
@@ -44,16 +53,16 @@ def test_smooth_run_stays_mid_stroke():
 def test_gradient_through_20_s_matches_central_differences():
     g_a, _, g_p = _grad(AMPLITUDE, SMOOTH_SHAPE, P)
     h = 1e-4 * AMPLITUDE
-    fd_a = (
-        _loss_jit(AMPLITUDE + h, SMOOTH_SHAPE, P) - _loss_jit(AMPLITUDE - h, SMOOTH_SHAPE, P)
-    ) / (2 * h)
+    fd_a = (_value(AMPLITUDE + h, SMOOTH_SHAPE, P) - _value(AMPLITUDE - h, SMOOTH_SHAPE, P)) / (
+        2 * h
+    )
     assert float(g_a) == pytest.approx(float(fd_a), rel=1e-5)
     assert abs(float(g_a)) > 1e-2  # a real sensitivity, not 0 ≈ 0
 
     hv = 1e-4 * P.Fv
     fd_fv = (
-        _loss_jit(AMPLITUDE, SMOOTH_SHAPE, P.replace(Fv=P.Fv + hv))
-        - _loss_jit(AMPLITUDE, SMOOTH_SHAPE, P.replace(Fv=P.Fv - hv))
+        _value(AMPLITUDE, SMOOTH_SHAPE, P.replace(Fv=P.Fv + hv))
+        - _value(AMPLITUDE, SMOOTH_SHAPE, P.replace(Fv=P.Fv - hv))
     ) / (2 * hv)
     assert float(g_p.Fv) == pytest.approx(float(fd_fv), rel=1e-5)
     assert abs(float(g_p.Fv)) > 1e-5

@@ -93,15 +93,19 @@ def test_integrator_keyword_reaches_every_entry_point():
     assert pj.INTEGRATORS == ("ros2", "rk4") and not hasattr(pj, "METHODS")
     samples, y0 = reference_arrays("yd1", DT, 0.3)
     g = as_f64(pj.thesis_gains("pid", "yd1"))
-    kw = {"substeps": 4, "integrator": "rk4"}
+    kw = {"integrator": "rk4"}  # at the default 2 substeps: finite on this run, and the ROS2
+    # run below, at the same substeps, is test_tracking_rmse_equals_rollout's program
     r = rollout("pid", g, samples, y0, P, **kw)
-    assert float(tracking_rmse("pid", g, samples, y0, P, **kw)) == pytest.approx(float(r.rmse))
+    # rel 1e-12: the same run; a ROS2 run's RMSE is 2e-5 off (relative)
+    assert float(tracking_rmse("pid", g, samples, y0, P, **kw)) == pytest.approx(
+        float(r.rmse), rel=1e-12
+    )
     assert float(pj.tracking_metrics("pid", g, samples, y0, P, **kw).rmse) == pytest.approx(
-        float(r.rmse)
+        float(r.rmse), rel=1e-12
     )
     s = pj.simulate("pid", g, (samples, y0), P, **kw)
     np.testing.assert_array_equal(np.asarray(s.y), np.asarray(r.y))
-    ros2 = rollout("pid", g, samples, y0, P, substeps=4)
+    ros2 = rollout("pid", g, samples, y0, P)
     assert not np.array_equal(np.asarray(ros2.p1), np.asarray(r.p1))  # another integrator ran
 
 

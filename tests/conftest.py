@@ -104,6 +104,8 @@ GROUPS = {
     "test_budget.py::test_budgeted_robust_call_keeps_its_budget_with_pick_and_report": "pid-cli",
     "test_user_files.py": "pid-cli",
     "test_cli_autotune.py": "pid-cli",
+    # its one-process reference runs in this process, on the programs the group built
+    "test_cli_distributed.py::test_robust_autotune_two_processes_equal_one_process": "pid-cli",
     # The tuner's problem (TRAJS, 0.3 s runs, 2 starts, both modes).
     "test_tuning.py": "tuner",
     "test_budget.py": "tuner",

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pneujax import PlantParams
 from pneujax.cli import main
 from pneujax.cli.distributed import detect_cluster
 
@@ -156,17 +157,13 @@ TUNE = [
     "--controllers",
     "pid",
     "--trajectories",
-    "yd1",
-    "--mode",
-    "per_trajectory",
+    "yd3",
     "--duration",
     "0.3",
     "--steps",
-    "2",
+    "1",
     "--starts",
     "1",
-    "--grad",
-    "forward",
     "--method",
     "gradient",
     "--ensemble",
@@ -174,7 +171,7 @@ TUNE = [
     "--heldout",
     "2",
     "--validation",
-    "2",
+    "3",
     "--constraint-weight",
     "0",  # no constrained search: what is checked is the equality of 1 and 2 processes
     "--time-budget",
@@ -182,13 +179,19 @@ TUNE = [
     "--budget-caps-only",  # the counts end the run, so 1 and 2 processes take the same steps
     "--no-plots",
 ]
+"""The robust run of the pid-cli group's shapes (tests/conftest.py: PID, y_d3, 0.3 s, 1 start,
+2 plants; test_product.py, test_budget.py): the one-process reference, run in the pytest
+process, builds no program of its own there."""
 
 
-def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch):
+def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("PNEUJAX_NO_COMPILE_CACHE", "1")  # the children inherit it
+    plant = tmp_path / "bench.json"
+    PlantParams.test_bed(M=7.0).save(plant)  # the pid-cli group's plant file
+    tune = [*TUNE, "--plant", str(plant)]
 
-    def start(out, *extra):  # XLA's LLVM at -O0: a third less compile time, same in every run
-        return cli([*TUNE, "--out", str(out), *extra], "--xla_backend_optimization_level=0")
+    def start(out, *extra):  # XLA at the suite's level: the children inherit its environment
+        return cli([*tune, "--out", str(out), *extra])
 
     def dist(port, i):
         return ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", i]
@@ -209,8 +212,10 @@ def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch):
     assert "cannot write output folder" in refusals[0][2]
     assert "process 0 refused the input" in refusals[1][2]
     procs = [start(two, *dist(port, str(i))) for i in (0, 1)]
-    reference = start(one)  # one process, one device: the ensemble is not sharded
-    results = [finish(p, timeout=900) for p in (*procs, reference)]
+    # The reference: one process, one device (the ensemble is not sharded), here, while the
+    # two compile: its programs are the pid-cli group's, built already in this process.
+    assert main([*tune, "--out", str(one)]) == 0, capsys.readouterr().err[-2000:]
+    results = [finish(p, timeout=900) for p in procs]
     for code, _, err in results:
         assert code == 0, err[-2000:]
     own = [[x for x in out.splitlines() if not x.startswith("[Gloo]")] for _, out, _ in results]
@@ -219,10 +224,10 @@ def test_robust_autotune_two_processes_equal_one_process(tmp_path, monkeypatch):
     for name in ("gains.json", "rmse.csv", "robust_heldout.csv"):
         assert (two / name).read_bytes() == (one / name).read_bytes(), name
     h2, h1 = (json.loads((d / "history_pid.json").read_text()) for d in (two, one))
-    assert h2["steps_done"] == h1["steps_done"] == 2
+    assert h2["steps_done"] == h1["steps_done"] == 1
     for r2, r1 in zip(h2["history"], h1["history"], strict=True):
         assert (r2["loss"], r2["best"]) == (r1["loss"], r1["best"])  # bitwise (JSON repr)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "one", "two"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bench.json", "file", "one", "two"]
 
 
 def test_autotune_ensemble_must_split_over_the_devices_of_a_multiprocess_run(

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pneujax import PlantParams, simulate, thesis_gains
+from pneujax import PlantParams, reference_arrays, thesis_gains, tracking_rmse
 from pneujax.cli import main
 from tuning import make_space
 from tuning.objective import Problem, make_layout
@@ -112,13 +112,16 @@ def test_ensemble_loss_is_the_risk_of_separate_runs():
     g = thesis_gains("pid", "yd3")._replace(
         **{f: float(np.exp(v)) for f, v in zip(space.fields, theta[0], strict=True)}
     )
+    ref, y0 = reference_arrays("yd3", duration=0.3)
     runs = []
     for e in range(3):
         nominal = nominal_plant()
         prm = nominal.replace(
             **{f: float(getattr(nominal, f) * ens.factors[f][e]) for f in ens.factors}
         )
-        runs.append(float(simulate("pid", g, "yd3", prm, duration=0.3, substeps=1).rmse))
+        # one run at a time: test_heldout_table_is_separate_runs_through_the_search_program's
+        # program (the same call), not one of its own
+        runs.append(float(tracking_rmse("pid", g, ref, y0, prm, substeps=1)))
     assert float(rmse[0]) == pytest.approx(np.mean(runs), rel=1e-10)
     assert float(loss[0]) == pytest.approx(np.mean(runs) / p.thesis_rmse[0], rel=1e-10)
 
@@ -178,7 +181,7 @@ def test_heldout_table_is_separate_runs_through_the_search_program():
     builds no program the search did not."""
     import dataclasses
 
-    from pneujax import programs, tracking_rmse
+    from pneujax import programs
     from pneujax import reference_arrays as refs_of
     from tuning.objective import search_evaluator
     from tuning.presets import preset

@@ -1,4 +1,4 @@
-"""``pneujax autotune``'s options (argparse), and their checks: one-line :class:`CLIError`\s
+"""``pneujax autotune``'s options (argparse), and their checks: one-line errors (:class:`CLIError`)
 naming the option, for what argparse's types cannot check alone."""
 
 from __future__ import annotations

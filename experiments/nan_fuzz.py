@@ -89,7 +89,8 @@ def fuzz_tree(controller: str, n: int, duration: float, seed: int, substeps: int
     ctrl = get_controller(controller)
     rng = np.random.default_rng(seed)
     traj = np.arange(n) % len(THESIS_TRAJECTORIES)
-    refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
+    # jax arrays: the vmapped runs index them with a traced trajectory index
+    refs, y0 = map(jnp.asarray, stack_references(THESIS_TRAJECTORIES, duration=duration))
     params = PlantParams()
     specs = [s for s in gain_specs(ctrl) if s.tunable]
     starts = [thesis_gains(ctrl.name, THESIS_TRAJECTORIES[j]) for j in traj]
@@ -143,7 +144,8 @@ def fuzz(
     if extension_of(ctrl) is not None or ctrl.name == "gpi_full":
         return fuzz_tree(controller, n, duration, seed, substeps, grad_guard)
     log_g, traj, base = draw_gains(controller, n, seed)
-    refs, y0 = stack_references(THESIS_TRAJECTORIES, duration=duration)
+    # jax arrays: the vmapped runs index them with a traced trajectory index
+    refs, y0 = map(jnp.asarray, stack_references(THESIS_TRAJECTORIES, duration=duration))
     idx = tuple(ctrl.gain_names.index(f) for f in ctrl.tunable)
     params = PlantParams()
 

@@ -399,8 +399,10 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         tune_s = time.perf_counter() - t_call
         results = {c: r for (c, w), r in jobs.items() if w == 1.0}
         notes += [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
-        if post and end is not None and plan.robust and time.perf_counter() > end:
-            post = False  # the jobs ran late: the pick would end past the budget
+        if post and end is not None and plan.robust and time.perf_counter() + reserve > end:
+            # the jobs ran late (a cold w = 1 search may compile past its share): the pick and
+            # report, which take about ``reserve`` s, would end past the budget
+            post = False
             notes.append(POST_NOTE)
         if post:
             front, held, picks = _pick_and_report(plan, jobs, results)

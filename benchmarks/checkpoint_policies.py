@@ -39,15 +39,14 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
     from pneujax import enable_compiled_cpu_loops
 
     enable_compiled_cpu_loops()
+    from gradient_cost import public_losses
+
     import pneujax._simulate as sim
-    from pneujax import PlantParams, reference_arrays, simulate, thesis_gains, tracking_rmse
-    from pneujax.controllers import get_controller
     from pneujax.dynamics import VALVE_PARTIALS
     from pneujax.references import THESIS_TRAJECTORIES
 
@@ -81,35 +80,8 @@ def main(argv=None) -> None:
 
     sim.jax = _Proxy(jax, checkpoint=checkpoint, lax=_Proxy(jax.lax, scan=scan))
 
-    params = PlantParams()
-    arrays = [reference_arrays(t, duration=args.duration) for t in trajs]
     for name in args.controllers.split(","):
-        ctrl = get_controller(name)
-        base = [thesis_gains(name, t) for t in trajs]
-        idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
-        theta0 = jnp.log(jnp.asarray([[float(b[i]) for i in idx] for b in base]))
-
-        def gains_of(theta, j, base=base, idx=idx):
-            leaves = list(base[j])
-            for k, i in enumerate(idx):
-                leaves[i] = jnp.exp(theta[j, k])
-            return type(base[j])(*leaves)
-
-        def loss_sim(theta, guard="reverse", name=name, gains_of=gains_of):
-            r = [
-                simulate(name, gains_of(theta, j), t, params, duration=args.duration,
-                         grad_guard=guard).rmse
-                for j, t in enumerate(trajs)
-            ]  # fmt: skip
-            return jnp.mean(jnp.stack(r))
-
-        def loss_trm(theta, name=name, gains_of=gains_of):
-            r = [
-                tracking_rmse(name, gains_of(theta, j), s, y, params)
-                for j, (s, y) in enumerate(arrays)
-            ]
-            return jnp.mean(jnp.stack(r))
-
+        theta0, loss_sim, loss_trm = public_losses(name, trajs, args.duration)
         now.update(policy="cur", split=False)
         jax.clear_caches()
         fns = {

@@ -167,24 +167,14 @@ def measure(args) -> dict:
 def measure_public(args) -> dict:
     """The ``--public-api`` table: value-and-gradient through ``pneujax.simulate(...).rmse``."""
     import jax
-    import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
     from pneujax import enable_compiled_cpu_loops
 
     enable_compiled_cpu_loops()
-    from pneujax import (
-        PlantParams,
-        compiled_cpu_loops,
-        reference_arrays,
-        simulate,
-        thesis_gains,
-        tracking_rmse,
-    )
-    from pneujax.controllers import get_controller
+    from pneujax import compiled_cpu_loops
     from pneujax.references import THESIS_TRAJECTORIES
 
-    params = PlantParams()
     table = {
         "header": f"mean of {len(THESIS_TRAJECTORIES)} simulate(...).rmse at simulate's defaults "
         f"(2 substeps, {args.duration:g} s), float64, {jax.devices()[0].platform}, best of "
@@ -192,34 +182,8 @@ def measure_public(args) -> dict:
         f"compiled CPU loops: {compiled_cpu_loops()}",
         "rows": [],
     }
-    arrays = [reference_arrays(t, duration=args.duration) for t in THESIS_TRAJECTORIES]
     for name in args.controllers.split(","):
-        ctrl = get_controller(name)
-        base = [thesis_gains(name, t) for t in THESIS_TRAJECTORIES]
-        idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
-        theta0 = jnp.log(jnp.asarray([[float(b[i]) for i in idx] for b in base]))
-
-        def gains_of(theta, j, base=base, idx=idx):
-            leaves = list(base[j])
-            for k, i in enumerate(idx):
-                leaves[i] = jnp.exp(theta[j, k])
-            return type(base[j])(*leaves)
-
-        def loss_sim(theta, guard="reverse", unroll=1, name=name, gains_of=gains_of):
-            r = [
-                simulate(name, gains_of(theta, j), t, params, duration=args.duration,
-                         grad_guard=guard, unroll=unroll).rmse
-                for j, t in enumerate(THESIS_TRAJECTORIES)
-            ]  # fmt: skip
-            return jnp.mean(jnp.stack(r))
-
-        def loss_trm(theta, name=name, gains_of=gains_of):
-            r = [
-                tracking_rmse(name, gains_of(theta, j), s, y, params)
-                for j, (s, y) in enumerate(arrays)
-            ]
-            return jnp.mean(jnp.stack(r))
-
+        theta0, loss_sim, loss_trm = public_losses(name, THESIS_TRAJECTORIES, args.duration)
         fns = {
             "forward-only": jax.jit(loss_sim),
             "forward-tracking_rmse": jax.jit(loss_trm),
@@ -237,8 +201,50 @@ def measure_public(args) -> dict:
         }
         chosen = ["forward-only", "forward-tracking_rmse"]
         chosen += [m for m in args.methods.split(",") if m in fns and m not in chosen]
-        _interleaved(fns, chosen, theta0, args, table, name, len(idx), FORWARDS)
+        _interleaved(fns, chosen, theta0, args, table, name, theta0.shape[1], FORWARDS)
     return table
+
+
+def public_losses(name: str, trajectories, duration: float):
+    """``(theta0 (T, P), loss_sim, loss_trm)`` of ``--public-api``: the mean over
+    ``trajectories`` of ``simulate(name, g_j, y_dj).rmse`` (``loss_sim(theta, guard="reverse",
+    unroll=1)``, simulate's defaults, nominal plant) and of the same runs through
+    ``tracking_rmse`` (``loss_trm(theta)``), the tunable gains ``exp(theta[j])`` around the
+    thesis' gains of each trajectory (``theta0``: those gains). Shared with
+    benchmarks/checkpoint_policies.py."""
+    import jax.numpy as jnp
+
+    from pneujax import PlantParams, reference_arrays, simulate, thesis_gains, tracking_rmse
+    from pneujax.controllers import get_controller
+
+    params = PlantParams()
+    arrays = [reference_arrays(t, duration=duration) for t in trajectories]
+    ctrl = get_controller(name)
+    base = [thesis_gains(name, t) for t in trajectories]
+    idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
+    theta0 = jnp.log(jnp.asarray([[float(b[i]) for i in idx] for b in base]))
+
+    def gains_of(theta, j):
+        leaves = list(base[j])
+        for k, i in enumerate(idx):
+            leaves[i] = jnp.exp(theta[j, k])
+        return type(base[j])(*leaves)
+
+    def loss_sim(theta, guard="reverse", unroll=1):
+        r = [
+            simulate(name, gains_of(theta, j), t, params, duration=duration, grad_guard=guard,
+                     unroll=unroll).rmse
+            for j, t in enumerate(trajectories)
+        ]  # fmt: skip
+        return jnp.mean(jnp.stack(r))
+
+    def loss_trm(theta):
+        r = [
+            tracking_rmse(name, gains_of(theta, j), s, y, params) for j, (s, y) in enumerate(arrays)
+        ]
+        return jnp.mean(jnp.stack(r))
+
+    return theta0, loss_sim, loss_trm
 
 
 FORWARDS = ("forward-only", "forward-tracking_rmse")

@@ -186,6 +186,17 @@ def test_budgeted_robust_call_keeps_its_budget_with_pick_and_report(pid_cli_robu
     assert all(r.steps_done > 1 for r in res.jobs.values())
 
 
+def _unbudgeted_and_budgeted(cfg, budget):
+    """``(run without a budget, run with time_budget=budget)`` of ``cfg`` on the PID, the
+    budgeted one checked to return within ``budget + 1`` s."""
+    plain = autotune("pid", TRAJS, mode="both", config=cfg)
+    t0 = time.perf_counter()
+    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
+    wall = time.perf_counter() - t0
+    assert wall <= budget + 1.0, wall
+    return plain, res
+
+
 def test_budgeted_cmaes_runs_past_its_generation_count():
     """``method="cmaes"`` under a budget: CMA-ES is the last phase, so its generations are
     open-ended too (up to _cma_capacity(count) generations: 20 times the count, at least
@@ -195,12 +206,7 @@ def test_budgeted_cmaes_runs_past_its_generation_count():
 
     kw = dict(method="cmaes", cma_generations=2, n_starts=2, duration=0.3, seed=3)
     cfg = TuneConfig(**kw)
-    plain = autotune("pid", TRAJS, mode="both", config=cfg)
-    budget = 6.0
-    t0 = time.perf_counter()
-    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
-    wall = time.perf_counter() - t0
-    assert wall <= budget + 1.0, wall
+    plain, res = _unbudgeted_and_budgeted(cfg, budget=6.0)
     assert CMA_BUDGET_CAPACITY * cfg.cma_generations < res.steps_done
     assert res.steps_done <= _cma_capacity(cfg.cma_generations)
     assert [r["best"] for r in res.history[:2]] == [r["best"] for r in plain.history]
@@ -212,12 +218,7 @@ def test_budgeted_hybrid_gives_cmaes_its_share_past_its_count():
     those of a run without a budget."""
     kw = dict(method="hybrid", cma_generations=2, steps=2, n_starts=2, duration=0.3, seed=3)
     cfg = TuneConfig(**kw, hybrid_fraction=0.5)
-    plain = autotune("pid", TRAJS, mode="both", config=cfg)
-    budget = 6.0
-    t0 = time.perf_counter()
-    res = autotune("pid", TRAJS, mode="both", config=cfg, time_budget=budget)
-    wall = time.perf_counter() - t0
-    assert wall <= budget + 1.0, wall
+    plain, res = _unbudgeted_and_budgeted(cfg, budget=6.0)
     cma = [r for r in res.history if r["phase"] == "cmaes"]
     grad = [r for r in res.history if r["phase"] == "gradient"]
     assert len(cma) > cfg.cma_generations and len(grad) >= 1

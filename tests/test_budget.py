@@ -308,7 +308,7 @@ def test_a_budget_that_ends_before_the_metrics_programs_returns_the_start_unsimu
     assert res.shared == reference_gains("pid", TRAJS[0])
     assert all(np.isnan(v) for v in res.rmse_thesis.values())
     assert all(np.isnan(v) for v in res.rmse_per_trajectory.values())
-    assert res.note.startswith("budget spent building: 0 of 3 programs built")
+    assert res.note.startswith("budget spent building: 0 of 2 programs built")
     assert "not simulated" in res.note
 
 

@@ -701,11 +701,11 @@ def _budgeted_setup(problem, t_call: float):
     ahead = programs.prefetch([partial(_walk, problem)], 1) if _one_device() else None
     done = {"normalisers": False}
     job = _Warming(lambda: _set_up(problem, t_call, done))
-    stages = [(f"the metrics program at {config.substeps} substep(s)", True)]
-    if config.report_substeps != config.substeps:
-        stages.append((f"the metrics program at {config.report_substeps} substep(s)", True))
+    counts = sorted({config.substeps, config.report_substeps})
+    # One program: the problem's metrics program holds both counts (Spec.metric_substeps).
+    stages = [(f"the metrics program (at {' and '.join(map(str, counts))} substeps)", True)]
     if not job.wait(_budget_end(config, t_call)):
-        stages = [(what, i == 0 and done["normalisers"]) for i, (what, _) in enumerate(stages)]
+        stages = [(stages[0][0], done["normalisers"])]
         if config.method in ("gradient", "hybrid"):
             stages.append(("the gradient steps program", False))
         return None, stages

@@ -75,6 +75,22 @@ PID's value_and_grad 16.4x its forward by the wall clock and 4.1x by CPU time (a
 the wall-clock ratio grows with the load. Checkpoint policies and ``_split_transpose``:
 ``benchmarks/checkpoint_policies.py``.
 
+Issue 23 item 2, forward mode (fwdgrad helper; docs/gradient_cost.md has the table):
+``--public-api`` also offers, when named, ``simulate-jacfwd`` (value and gradient of the same
+loss by forward mode: one ``jax.jacfwd`` per trajectory over that trajectory's P log-gains,
+``grad_guard="forward"``), ``simulate-jacfwd-unguarded`` (the same with ``grad_guard="none"``:
+the forward guard's cost). A third, ``jax.value_and_grad`` through a ``custom_jvp`` whose rule
+computes that forward Jacobian (``simulate(..., sensitivity="forward")``, built on the branch
+r4-fwdgrad and not shipped: it did not win), is in the numbers below. Measured 05:17–05:45 UTC
+under load (load average 6 → 17, four other helpers), ``--public-api --controllers
+pid,npid[,smc] --methods simulate-grad,simulate-jacfwd[,simulate-jacfwd-unguarded] --repeats
+5``: by CPU time (``--clock process``) PID reverse 5.15x, jacfwd 4.95x, unguarded 4.91x, through
+the branch's ``sensitivity="forward"`` 5.21x; NPID 4.06x, 5.93x, 4.87x, 6.27x. By the wall clock
+PID 6.11x against jacfwd 6.67x, NPID 5.76x against 9.48x, SMC 9.36x against 9.17x; a second wall
+run (05:55-06:05, load 9-15): PID 5.99x, 5.59x, 4.98x, 5.96x; NPID 5.19x, 8.13x, 6.40x, 8.72x.
+Forward mode does not win: equal for 3 gains within the noise, dearer for 10; reverse mode stays
+the only one.
+
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api] [--clock process]``
 """
@@ -90,7 +106,10 @@ import time
 
 METHODS = ("reverse-ckpt", "reverse-unguarded", "reverse-naive", "forward-ckpt", "forward")
 PUBLIC_METHODS = ("simulate-grad", "simulate-grad-unguarded", "tracking_rmse-grad")
-PUBLIC_EXTRA = ("simulate-grad-unroll2", "simulate-grad-unroll4")
+PUBLIC_EXTRA = (
+    "simulate-grad-unroll2", "simulate-grad-unroll4", "simulate-jacfwd",
+    "simulate-jacfwd-unguarded",
+)  # fmt: skip
 """``--public-api`` methods run only when named: the scan unrolled 2 or 4 samples per step."""
 
 
@@ -198,11 +217,34 @@ def measure_public(args) -> dict:
             "simulate-grad-unroll4": jax.jit(
                 jax.value_and_grad(lambda th, f=loss_sim: f(th, "reverse", 4))
             ),
+            "simulate-jacfwd": jax.jit(lambda th, f=loss_sim: _jacfwd_rows(f, th)),
+            "simulate-jacfwd-unguarded": jax.jit(
+                lambda th, f=loss_sim: _jacfwd_rows(f, th, "none")
+            ),
         }
         chosen = ["forward-only", "forward-tracking_rmse"]
         chosen += [m for m in args.methods.split(",") if m in fns and m not in chosen]
         _interleaved(fns, chosen, theta0, args, table, name, theta0.shape[1], FORWARDS)
     return table
+
+
+def _jacfwd_rows(loss_sim, theta, guard="forward"):
+    """``(value, grad)`` of ``loss_sim`` by forward mode: one ``jax.jacfwd`` per trajectory row
+    of ``theta`` (P tangents carried through that row's ``simulate``; the rows are independent,
+    so the other rows' gains stay constant), ``grad_guard="forward"``."""
+    import jax
+    import jax.numpy as jnp
+
+    def row(th_j, j):  # row j's term of the loss, rmse_j / n_rows
+        r = loss_sim(theta.at[j].set(th_j), guard, 1, rows=(j,))
+        return r, r
+
+    grads, terms = [], []
+    for j in range(theta.shape[0]):
+        g, v = jax.jacfwd(row, has_aux=True)(theta[j], j)
+        grads.append(g)
+        terms.append(v)
+    return jnp.sum(jnp.stack(terms)), jnp.stack(grads)
 
 
 def public_losses(name: str, trajectories, duration: float):
@@ -230,13 +272,16 @@ def public_losses(name: str, trajectories, duration: float):
             leaves[i] = jnp.exp(theta[j, k])
         return type(base[j])(*leaves)
 
-    def loss_sim(theta, guard="reverse", unroll=1):
+    def loss_sim(theta, guard="reverse", unroll=1, rows=None):
+        rows = range(len(trajectories)) if rows is None else rows
         r = [
-            simulate(name, gains_of(theta, j), t, params, duration=duration, grad_guard=guard,
-                     unroll=unroll).rmse
-            for j, t in enumerate(trajectories)
+            simulate(name, gains_of(theta, j), trajectories[j], params, duration=duration,
+                     grad_guard=guard, unroll=unroll).rmse
+            for j in rows
         ]  # fmt: skip
-        return jnp.mean(jnp.stack(r))
+        if len(r) == len(trajectories):
+            return jnp.mean(jnp.stack(r))
+        return jnp.sum(jnp.stack(r)) / len(trajectories)  # those rows' terms of the mean
 
     def loss_trm(theta):
         r = [

@@ -102,6 +102,28 @@ def test_log_learning_rate_scales_the_log_leaves_steps_only():
         TuneConfig(log_learning_rate=-1.0).validate()
 
 
+def test_start_step_scales_multiply_each_members_capped_step_by_its_starts_factor():
+    # 4 members, starts 0, 1, 0, 1 (two trajectories' members, as a Layout orders them), scales
+    # (1, 3): rows 1 and 3 step 3x the capped Adam step of the same gradients, rows 0 and 2 as it.
+    m, p, lr, cap = 4, 50, 0.2, 0.3
+    grads, params = _grads(3, m, p, seed=5), jnp.zeros((m, p))
+    base = _run(build_injected(Method(lr, step_cap=cap)), grads, params)
+    cfg = TuneConfig(learning_rate=lr, step_cap=cap, start_step_scales=(1.0, 3.0))
+    meth = method_of(cfg, None, np.array([0, 1, 0, 1]))
+    assert meth.row_scale == (1.0, 3.0, 1.0, 3.0)
+    got = _run(build_injected(meth), grads, params)
+    for b, g in zip(base, got, strict=True):
+        np.testing.assert_array_equal(g[[0, 2]], b[[0, 2]])
+        np.testing.assert_allclose(g[[1, 3]], 3.0 * b[[1, 3]], rtol=1e-12)
+        assert np.all(np.linalg.norm(g[[1, 3]], axis=1) > cap)  # the cap scales with its start
+    assert (
+        method_of(dataclasses.replace(cfg, start_step_scales=(1.0,)), None, [0, 1]).row_scale
+        is None
+    )
+    with pytest.raises(ValueError, match="start_step_scales"):
+        TuneConfig(start_step_scales=(1.0, 0.0)).validate()
+
+
 def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():
     lr, warm, decay, final = 0.5, 3, 10, 0.1
     grads, params = _grads(14, 2, 5, seed=2), jnp.zeros((2, 5))

@@ -184,6 +184,10 @@ class TuneConfig:
         log_learning_rate: Adam's step size for the log-scale leaves (a base controller's
             gains), ``learning_rate`` then being the linear leaves' (a feedforward); None
             (default): ``learning_rate`` for all.
+        start_step_scales: A factor on each start's whole gradient step (its learning rate and
+            ``step_cap`` together), cycled over the starts: ``(1, 3)`` steps start 0 at the
+            method's size, start 1 at 3x, start 2 at 1x, ...; None (default): 1 for all
+            (:mod:`tuning.optim`).
     """
 
     steps: int = 60
@@ -226,6 +230,7 @@ class TuneConfig:
     lr_final_fraction: float = 0.1
     step_cap_groups: str = "leaf"
     log_learning_rate: float | None = None
+    start_step_scales: tuple[float, ...] | None = None
 
     def validate(self) -> None:
         def bad(name, value, why):

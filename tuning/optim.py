@@ -25,6 +25,12 @@ inner transformation, and builds it here, from optax pieces only:
 * **Per-leaf learning rates**: ``TuneConfig.log_learning_rate`` for the log-scale leaves (the
   base controller's gains), ``learning_rate`` for the linear ones (a feedforward's terms and
   spline coefficients), as a factor per entry of ``θ`` after Adam's scaling.
+* **Per-start step scales** (``TuneConfig.start_step_scales``): a factor on each member's whole
+  step after the cap (its learning rate and its cap together), by the member's start, cycled
+  over the starts: a portfolio of step sizes from one program. Why: at n >= 64 the problems
+  disagree on the step that pays (``experiments/dimension_scaling.py``: an NPID feedforward on
+  the nominal plant keeps improving at 3-4x the preset's step, a PID + spline on the test bed
+  is worse there), and the members after the first cost little (2 -> 4 members: +15 % a step).
 
 ``Method()`` (no cap, constant) is ``optax.adam(learning_rate)`` exactly: the same updates bit
 for bit (``tests/test_optim.py``). A :class:`Method` is a hashable NamedTuple of numbers, so it
@@ -62,6 +68,8 @@ class Method(NamedTuple):
             whole row is one group.
         column_scale: A factor on the learning rate per entry of ``θ`` (``P`` floats), or None
             (1 everywhere): per-leaf learning rates (``TuneConfig.log_learning_rate``).
+        row_scale: A factor on each member's whole step after the cap (``M`` floats), or None
+            (1 everywhere): per-start step sizes (``TuneConfig.start_step_scales``).
     """
 
     learning_rate: float
@@ -72,6 +80,7 @@ class Method(NamedTuple):
     final_fraction: float = 0.1
     groups: tuple[tuple[int, int], ...] | None = None
     column_scale: tuple[float, ...] | None = None
+    row_scale: tuple[float, ...] | None = None
 
 
 def check_method(m: Method) -> None:
@@ -90,6 +99,8 @@ def check_method(m: Method) -> None:
         bad("groups", m.groups, "contiguous column ranges from 0")
     if m.column_scale is not None and not all(math.isfinite(x) and x > 0 for x in m.column_scale):
         bad("log_learning_rate", m.column_scale, "finite and > 0 (as a factor per entry)")
+    if m.row_scale is not None and not all(math.isfinite(x) and x > 0 for x in m.row_scale):
+        bad("start_step_scales", m.row_scale, "finite and > 0 (as a factor per member)")
     if m.schedule not in SCHEDULES:
         bad("lr_schedule", m.schedule, f"one of {list(SCHEDULES)}")
     if (
@@ -110,7 +121,7 @@ def leaf_groups(space) -> tuple[tuple[int, int], ...]:
     return tuple((int(b - n), int(b)) for b, n in zip(stops, space.sizes, strict=True))
 
 
-def method_of(config, space=None) -> Method:
+def method_of(config, space=None, member_start=None) -> Method:
     """The :class:`Method` of a :class:`tuning.autotune.TuneConfig`: its ``learning_rate``,
     ``step_cap``, ``lr_schedule``, ``lr_warmup_steps`` and ``lr_final_fraction``; the cosine
     decays over the config's ``steps`` (the smoothing schedule's length); with
@@ -125,6 +136,12 @@ def method_of(config, space=None) -> Method:
         per = [factor if scale == "log" else 1.0 for scale in space.scales]
         if any(f != 1.0 for f in per):
             column_scale = tuple(float(x) for x in np.repeat(per, space.sizes))
+    row_scale = None
+    scales = getattr(config, "start_step_scales", None)
+    if scales:
+        starts = np.arange(len(scales)) if member_start is None else np.asarray(member_start)
+        row = [float(scales[int(k) % len(scales)]) for k in starts]
+        row_scale = None if all(f == 1.0 for f in row) else tuple(row)
     return Method(
         learning_rate=float(config.learning_rate),
         step_cap=None if config.step_cap is None else float(config.step_cap),
@@ -134,6 +151,7 @@ def method_of(config, space=None) -> Method:
         final_fraction=float(config.lr_final_fraction),
         groups=leaf_groups(space) if per_leaf else None,
         column_scale=column_scale,
+        row_scale=row_scale,
     )
 
 
@@ -170,7 +188,8 @@ def static_part(method: Method | float) -> Method:
 def _transform(m: Method, lr) -> optax.GradientTransformation:
     """The chain of ``m``'s settings at learning rate ``lr`` (a float, or a traced scalar
     inside ``optax.inject_hyperparams``)."""
-    if m.step_cap is None and m.schedule == "constant" and m.column_scale is None:
+    plain = m.column_scale is None and m.row_scale is None
+    if m.step_cap is None and m.schedule == "constant" and plain:
         return optax.adam(lr)
     # The cosine is built at a peak of 1 and scaled by lr: optax's schedule branches in Python
     # on its peak value, which is a tracer when lr is injected (inside the jitted steps).
@@ -190,6 +209,9 @@ def _transform(m: Method, lr) -> optax.GradientTransformation:
         parts.append(optax.stateless(lambda u, params=None: u * factor))
     if m.step_cap is not None:
         parts.append(cap_member_norm(m.step_cap, m.groups))
+    if m.row_scale is not None:  # after the cap: a member's rate and cap scale together
+        rows = np.asarray(m.row_scale)[:, None]
+        parts.append(optax.stateless(lambda u, params=None: u * rows))
     return optax.chain(*parts)
 
 

@@ -486,7 +486,7 @@ class Gradient:
     def __init__(self, problem: Problem, config):
         self.problem, self.config, self.count = problem, config, int(config.steps)
         self.box = (problem.space.log_lo, problem.space.log_hi)
-        self.method = method_of(config, problem.space)
+        self.method = method_of(config, problem.space, problem.layout.member_start)
         self.tx = make_optimizer(self.method)
         self.reseed_step = int(round(config.reseed_at * config.steps)) if config.reseed_at else -1
 

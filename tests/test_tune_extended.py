@@ -17,6 +17,7 @@ from pneujax.controllers import FeedforwardGains, thesis_gains
 from tuning import TuneConfig, autotune, make_space, preset
 from tuning.autotune import build_phases, search_plan
 from tuning.objective import Problem, _gains_at, make_layout
+from tuning.phases import initial_theta
 
 TRAJ = ("yd1",)
 EXT = "pid@y3+pva+spline6"  # every kind of leaf: log knot tables, linear scalars and a vector
@@ -116,7 +117,8 @@ def test_presets_of_gpi_and_extended_names():
     base = preset("npid")
     assert ext.tune_duration is None and ext.explore_samples == 0
     # tuning.presets._extended: the capped gradient method of a learned feedforward
-    learned = dict(learning_rate=0.05, step_cap=0.3, smoothing=0.0, log_learning_rate=0.2)
+    learned = dict(learning_rate=0.05, step_cap=0.3, smoothing=0.0, log_learning_rate=0.2,
+                   n_starts=4, start_step_scales=(1.0, 4.0, 0.4))  # fmt: skip
     assert all(getattr(ext, k) == v for k, v in learned.items())
     same = {k: getattr(base, k) for k in ("tune_duration", *learned)}
     assert dataclasses.replace(ext, **same) == base
@@ -125,6 +127,21 @@ def test_presets_of_gpi_and_extended_names():
         preset("nope+pva")
     with pytest.raises(ValueError, match="no tuning preset"):
         preset("nope")
+
+
+def test_random_starts_vary_the_log_gains_and_keep_every_linear_leaf_at_its_start():
+    # tuning.phases.initial_theta: start 0 is the thesis' gains; starts 1-3 move each log-scale
+    # gain by a factor in [1/spread, spread] and leave the feedforward (linear leaves) as start 0.
+    space = make_space(EXT, TRAJ, band=100.0)
+    p = Problem(space, TRAJ, make_layout(1, 4, 0), duration=0.3)
+    theta = initial_theta(p, seed=3, spread=3.0)
+    log = np.repeat([s == "log" for s in space.scales], space.sizes)
+    assert 0 < log.sum() < space.size  # both kinds present
+    start = np.clip(p.thesis_theta()[0], space.log_lo, space.log_hi)
+    np.testing.assert_array_equal(theta[0], start)
+    np.testing.assert_array_equal(theta[1:, ~log], np.broadcast_to(start[~log], (3, (~log).sum())))
+    moved = np.abs(theta[1:, log] - start[log])
+    assert np.all(moved <= np.log(3.0) + 1e-12) and np.all(moved.max(axis=1) > 0.1)
 
 
 def test_cli_names():

@@ -443,19 +443,27 @@ def _steps_fn(spec: Spec, fixed, max_steps: int):
 
 def initial_theta(problem: Problem, seed: int, spread: float = 3.0) -> np.ndarray:
     """Start 0 of each member at the thesis' gains (shared: their geometric mean), the others
-    at those gains times ``spread**U(-1, 1)`` per gain (``numpy.random.default_rng(seed)``,
-    drawn in member order), clipped to the box."""
+    at those gains times ``spread**U(-1, 1)`` per log-scale gain (``numpy.random.
+    default_rng(seed)``, drawn in member order over every entry), clipped to the box. A
+    linear leaf (a learned feedforward's terms and spline coefficients, :mod:`tuning.space`)
+    keeps its start value in every start: a random feedforward is a worse start than none
+    (start 0 won on the feedforward rows of ``experiments/dimension_scaling.py``), and with
+    the base gains fixed the starts then differ only in their step scales
+    (``TuneConfig.start_step_scales``)."""
     rng = np.random.default_rng(seed)
     lo, hi = problem.space.log_lo, problem.space.log_hi
     thesis = problem.thesis_theta()
     lay = problem.layout
+    log = np.repeat([s == "log" for s in problem.space.scales], problem.space.sizes)
     width = np.log(spread)
     rows = []
     for m in range(lay.n_members):
         j = lay.member_traj[m]
         center = thesis[j] if j >= 0 else thesis.mean(axis=0)
         start = lay.member_start[m]
-        rows.append(center if start == 0 else center + rng.uniform(-width, width, center.shape))
+        rows.append(
+            center if start == 0 else center + rng.uniform(-width, width, center.shape) * log
+        )
     return np.clip(np.array(rows), lo, hi)
 
 

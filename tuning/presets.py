@@ -138,13 +138,25 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
 #   the PID rows (log gains at 0.2, a second run) n = 128 0.181 -> 0.206 with half the steps
 #   (load), n = 64 test bed 0.741 -> 0.643. Not measured below n = 64 (a hybrid's gradient
 #   phase there runs the same settings).
+# * 4 starts with step scales 1, 4, 0.4, 1 (TuneConfig.start_step_scales: each start's whole
+#   step, rate and cap, times its factor), the random starts varying the base's gains only
+#   (tuning.phases.initial_theta: a feedforward starts at zero in every start). Why: the
+#   problems disagree on the step that pays, and members are cheap (2 -> 4: +15 % CPU a step).
+#   Measured at equal step counts (seed 0; the problems of experiments/dimension_scaling.py;
+#   loss relative to the start, 2 starts at scale 1 -> this): NPID feedforward n = 80 nominal
+#   y_d2 0.422 -> 0.393 at 100 steps; n = 112 test bed y_d4 0.881 -> 0.847 (both flat from
+#   step 40 to 80); n = 160 nominal y_d3 0.642 -> 0.601 at 80; PID + spline n = 64 test bed
+#   y_d6 0.684 at 80 -> 0.557 at 70 and 0.473 at 100; n = 128 nominal y_d2 the same 0.458 at
+#   step 20 (the first step below full CMA-ES's 20 s loss in both). Chosen on these problems
+#   (1 seed): not held out.
 
 
 def _extended(base: TuneConfig, ext) -> TuneConfig:
     changes = {"explore_samples": 0}
     if ext.spline:
         changes.update(tune_duration=None, learning_rate=0.05, step_cap=0.3, smoothing=0.0,
-                       log_learning_rate=0.2)  # fmt: skip
+                       log_learning_rate=0.2, n_starts=4,
+                       start_step_scales=(1.0, 4.0, 0.4))  # fmt: skip
     return dataclasses.replace(base, **changes)
 
 

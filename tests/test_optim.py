@@ -16,7 +16,7 @@ import pytest
 
 from pneujax import thesis_gains
 from tuning import TuneConfig, autotune, make_space
-from tuning.optim import Method, build_injected, method_of
+from tuning.optim import Method, build_injected, method_of, static_part
 from tuning.phases import inner_optimizer
 from tuning.rollback import reset_members, rollback_nonfinite
 
@@ -122,6 +122,18 @@ def test_start_step_scales_multiply_each_members_capped_step_by_its_starts_facto
     )
     with pytest.raises(ValueError, match="start_step_scales"):
         TuneConfig(start_step_scales=(1.0, 0.0)).validate()
+
+
+def test_a_constant_rate_keys_its_programs_by_nothing_the_step_count_sets():
+    # The compiled steps are keyed by static_part(method): a constant-rate method must give one
+    # key for every steps count (an effort, a short warm-up call), a cosine one per count.
+    space = make_space("pid+spline60", ("yd1",), band=100.0)
+    cfg = TuneConfig(learning_rate=0.05, step_cap=0.3, start_step_scales=(1.0, 4.0))
+    keys = {static_part(method_of(dataclasses.replace(cfg, steps=k), space)) for k in (2, 30)}
+    assert len(keys) == 1
+    cos = dataclasses.replace(cfg, lr_schedule="cosine", lr_warmup_steps=1)
+    keys = {static_part(method_of(dataclasses.replace(cos, steps=k), space)) for k in (2, 30)}
+    assert len(keys) == 2
 
 
 def test_cosine_schedule_follows_warmup_then_cosine_to_the_final_fraction():

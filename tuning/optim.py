@@ -124,7 +124,8 @@ def leaf_groups(space) -> tuple[tuple[int, int], ...]:
 def method_of(config, space=None, member_start=None) -> Method:
     """The :class:`Method` of a :class:`tuning.autotune.TuneConfig`: its ``learning_rate``,
     ``step_cap``, ``lr_schedule``, ``lr_warmup_steps`` and ``lr_final_fraction``; the cosine
-    decays over the config's ``steps`` (the smoothing schedule's length); with
+    decays over the config's ``steps`` (the smoothing schedule's length; 1 for a constant
+    rate, so that its compiled programs do not depend on the count); with
     ``step_cap_groups`` ``"leaf"`` and a ``space``, the cap holds per tuned leaf
     (:func:`leaf_groups`); with ``log_learning_rate`` and a ``space``, the log-scale leaves
     step at that rate (``column_scale``; None where it changes nothing). Nothing is checked
@@ -147,7 +148,9 @@ def method_of(config, space=None, member_start=None) -> Method:
         step_cap=None if config.step_cap is None else float(config.step_cap),
         schedule=config.lr_schedule,
         warmup_steps=config.lr_warmup_steps,
-        decay_steps=config.steps,
+        # Only the cosine reads the steps: a constant rate's program must not depend on the
+        # count (an effort or a warm-up call with other steps would build another one).
+        decay_steps=config.steps if config.lr_schedule == "cosine" else 1,
         final_fraction=float(config.lr_final_fraction),
         groups=leaf_groups(space) if per_leaf else None,
         column_scale=column_scale,

@@ -30,8 +30,10 @@ zero feedforward), on the tuning run itself (10 s, 1 substep); for the gradient 
 CMA-ES the best told loss. Chatter weight 0 for all (the RMSE alone).
 
 Gradient configurations (``--gradient``, comma list of ``GRADIENT_CONFIGS`` keys; each on top of
-the base's preset with ``method="gradient"``, 2 starts, ``steps`` 30 as the schedule's length,
-``time_budget`` = the budget so the steps are open-ended): ``adam`` (the presets' gradient phase
+the base's preset with ``method="gradient"``, ``steps`` 30 as the schedule's length,
+``time_budget`` = the budget so the steps are open-ended): ``preset`` (the default: the preset
+as shipped, nothing overridden; now 4 starts at step scales 1, 4, 0.4, 1,
+:mod:`tuning.presets`), ``adam`` (the presets' gradient phase
 before :mod:`tuning.optim`: Adam at lr 0.2, the smoothing annealed from 0.3, no cap),
 ``capped`` (lr 0.05, each tuned leaf's step capped at 0.3 in θ, exact controllers) and
 ``capped-log`` (the same with the log-scale leaves at lr 0.2: what the presets of a learned
@@ -115,6 +117,40 @@ smoothing 0.952 (CMA-ES 0.977–1.0); npid spline76: lr 0.2 + cap exact 0.480 (s
 pid+spline125: lr 0.2 + cap with smoothing 0.626, exact 0.507, lr 0.05 + cap exact 0.375 (sep
 0.557); npid spline156: lr 0.05 + cap exact 0.960, the others 1.000; pid+spline61 test bed: lr
 0.05 + cap exact 0.902 (per leaf 0.898), lr 0.2 + cap per leaf 0.846 (sep 0.593–0.596).
+
+**Start step scales (the preset now, ``preset``).** Chosen at equal step counts (seed 0, a
+count-bounded run of the tuner itself, the same open-ended path as here stopped after N
+records; 05:20–06:00 UTC, load average 12–19; CPU time per step from ``time.process_time``):
+four starts whose whole steps are 1, 4, 0.4 and 1 times the capped method's
+(``TuneConfig.start_step_scales``), the random starts varying the base's gains only. Best loss
+relative to the start after N steps, the old preset (2 starts at scale 1, random feedforward in
+start 1) -> the new one:
+
+========================  ===  ======================  ======================
+problem                   n    old                     new
+========================  ===  ======================  ======================
+npid spline76 yd2         80   0.422 (100)             0.393 (100), 0.391 (130-200)
+npid spline156 yd3        160  0.642 (80)              0.601 (80)
+npid spline108 yd4 tb     112  0.881 (40-80, flat)     0.847 (40-100, flat)
+pid+spline125 yd2         128  0.458 (20), 0.187 (80)  0.458 (20), 0.187 (80)
+pid+spline61 yd6 tb       64   0.684 (80)              0.557 (70), 0.473 (100)
+========================  ===  ======================  ======================
+
+On the test-bed PID, with the random starts as now, 2 starts at scale 1 against the new preset
+at 100 steps: seed 0 0.624 against 0.473, seed 1 0.656 against 0.631 (CPU 103-104 against
+107-125 ms a step). Variants tried on the way (same counts): on npid spline76 lr 0.1 0.417, lr
+0.2 0.413, lr 0.1 cap 1 0.412, lr 0.2 cap 1 0.393, lr 0.3 cap 3 and lr 0.5 cap 1 stuck at 0.52
+and 0.66 (every member worse after step 10), cosine from lr 0.2 0.428, 1 start 0.423 (86
+against 111 ms CPU a step for 2), 4 and 8 random starts 0.421, scales (1, 4, 0.4, 8) 0.417 at
+200; on npid spline108 tb lr 0.02 0.843, lr 0.1 cap 1 0.961, 4 random starts 0.881; on
+pid+spline61 tb lr 0.1 cap 1 0.761 and lr 0.02 0.692 (80 steps), 4 random starts 0.473, 8
+0.473, 4 at lr 0.2 cap 1 0.460. So the problems disagree on the step (the nominal NPID gains
+from 4x, the test-bed NPID from 0.4x, the test-bed PID from more starts), and the portfolio
+comes within 0.005 of each one's best variant on the first two and 0.013 on the third. Not
+held out: chosen on these five problems, 1 seed.
+Against the target, at counts: npid spline76's 0.391 is separable CMA-ES's 20 s 0.393 (the
+target is 0.354) and npid spline108 tb's 0.847 is 0.93x separable's 0.907 (target 0.9x and
+0.8 against full's 1.0): those two rows still miss.
 """
 
 from __future__ import annotations
@@ -149,6 +185,9 @@ PROBLEMS = (
 )
 PLANTS = {"nominal": PlantParams, "test_bed": PlantParams.test_bed}
 GRADIENT_CONFIGS = {
+    # What tuning.preset ships for the problem's controller, unchanged (the default: the
+    # method a user calls; on these problems tuning.presets._extended's settings).
+    "preset": {},
     # The gradient phase of the presets before tuning.optim (and of the base controllers'
     # presets now): Adam at lr 0.2, the smoothing annealed from 0.3, no cap.
     "adam": {"learning_rate": 0.2, "smoothing": 0.3, "step_cap": None},
@@ -179,6 +218,11 @@ GRADIENT_CONFIGS = {
     },
     "lr.2-leafcap": {"learning_rate": 0.2, "step_cap": 0.3, "smoothing": 0.0},
 }
+# Every configuration but "preset" as it was measured: 2 starts at one step size (the preset's
+# before the start step scales; the random starts now vary the base's gains only).
+for _name, _cfg in GRADIENT_CONFIGS.items():
+    if _name != "preset":
+        GRADIENT_CONFIGS[_name] = {"n_starts": 2, "start_step_scales": None, **_cfg}
 CMA = ("cma_sep", "cma_full")
 WARMUP_SEED = 10000
 
@@ -259,7 +303,10 @@ def run_problem(prob, args):
     grads = {f"gradient:{g}": GRADIENT_CONFIGS[g] for g in args.gradient}
     pop = cma_problem(prob, args)
     t = time.perf_counter()
-    for g, variant in grads.items():  # compile every program of the call (a short warm call)
+    for g, variant in grads.items():  # compile every program of the call: a count-bounded
+        # call first (it waits for its programs however loaded the machine), then a short
+        # budgeted one (the budget's own path)
+        run_gradient(prob, {**variant, "steps": 2}, args, WARMUP_SEED, None)
         run_gradient(prob, variant, args, WARMUP_SEED, args.warmup)
     run_cma(pop, 0.1, WARMUP_SEED, False)
     print(f"  warm-up {time.perf_counter() - t:.1f} s", flush=True)
@@ -329,9 +376,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", default=",".join(map(str, range(len(PROBLEMS)))),
                     help="indices into PROBLEMS (default all)")  # fmt: skip
-    ap.add_argument(
-        "--gradient", default="adam,capped", help=f"comma list of {list(GRADIENT_CONFIGS)}"
-    )
+    ap.add_argument("--gradient", default="preset", help=f"comma list of {list(GRADIENT_CONFIGS)}")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--budget", type=float, default=20.0, help="warm seconds per run (20)")
     ap.add_argument("--warmup", type=float, default=3.0, help="the warm-up call's budget, s")

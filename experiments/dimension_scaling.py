@@ -151,6 +151,27 @@ held out: chosen on these five problems, 1 seed.
 Against the target, at counts: npid spline76's 0.391 is separable CMA-ES's 20 s 0.393 (the
 target is 0.354) and npid spline108 tb's 0.847 is 0.93x separable's 0.907 (target 0.9x and
 0.8 against full's 1.0): those two rows still miss.
+
+At equal wall time (``--problems 3``, then ``4,0``, then ``1,2``, ``--seeds 3 --budget 20``,
+the default ``preset``; one command at a time under ``nice``, 06:01–06:30 UTC, other
+engineers' jobs on the 2-core CPU, load average 5–16; median over the seeds (median records or
+generations)):
+
+=====================  ===  ===========  ============  ===========  =====  ======
+problem                n    preset       sep CMA-ES    full CMA-ES  / sep  / full
+=====================  ===  ===========  ============  ===========  =====  ======
+pid+spline125 yd2      128  0.189 (73)   0.381 (617)   0.462 (81)   0.50   0.41
+pid+spline61 yd6 tb    64   0.497 (89)   0.522 (370)   0.477 (159)  0.95   1.04
+npid spline76 yd2      80   0.391 (155)  0.390 (1206)  0.565 (289)  1.00   0.69
+=====================  ===  ===========  ============  ===========  =====  ======
+
+Spread [min–max], same rows: preset 0.183–0.208, 0.457–0.631, 0.391–0.393; sep 0.185–0.403,
+0.516–0.523, 0.390–0.390; full 0.445–0.491, 0.475–0.572, 0.464–0.634.
+
+Time to full CMA-ES's 20 s median loss at n = 128: 4.7 s (seeds 4.7, 8.7, 1.7; the target is
+4 s). Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID
+1.58 / 1.36 -> 0.95 / 1.04, n = 80 1.07 / 0.65 -> 1.00 / 0.69; CMA-ES's own numbers moved
+with the load (full CMA-ES on the test-bed PID 0.611 -> 0.477 with twice the generations).
 """
 
 from __future__ import annotations

@@ -163,10 +163,17 @@ problem                n    preset       sep CMA-ES    full CMA-ES  / sep  / ful
 pid+spline125 yd2      128  0.189 (73)   0.381 (617)   0.462 (81)   0.50   0.41
 pid+spline61 yd6 tb    64   0.497 (89)   0.522 (370)   0.477 (159)  0.95   1.04
 npid spline76 yd2      80   0.391 (155)  0.390 (1206)  0.565 (289)  1.00   0.69
+npid spline156 yd3     160  0.455 (120)  1.000 (823)   1.000 (162)  0.46   0.46
+npid spline108 yd4 tb  112  0.847 (110)  0.779 (723)   0.949 (123)  1.09   0.89
 =====================  ===  ===========  ============  ===========  =====  ======
 
-Spread [min–max], same rows: preset 0.183–0.208, 0.457–0.631, 0.391–0.393; sep 0.185–0.403,
-0.516–0.523, 0.390–0.390; full 0.445–0.491, 0.475–0.572, 0.464–0.634.
+Spread [min–max], same rows: preset 0.183–0.208, 0.457–0.631, 0.391–0.393, 0 (every seed the
+same: with the base gains fixed the NPID rows' starts no longer differ by seed), 0; sep
+0.185–0.403, 0.516–0.523, 0.390–0.390, 0, 0.772–0.780; full 0.445–0.491, 0.475–0.572,
+0.464–0.634, 0, 0.949–0.994. Both target ratios are met on 2 of 5 (n = 128 and 160), as
+before; the test-bed NPID's separable CMA-ES got 0.779 here against 0.907 in the last table
+(its generations 290 -> 723 at the lower load), so its ratio went 0.97 -> 1.09 while the
+gradient's loss went 0.881 -> 0.847.
 
 Time to full CMA-ES's 20 s median loss at n = 128: 4.7 s (seeds 4.7, 8.7, 1.7; the target is
 4 s). Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID

@@ -17,7 +17,7 @@ from pneujax.controllers import FeedforwardGains, thesis_gains
 from tuning import TuneConfig, autotune, make_space, preset
 from tuning.autotune import build_phases, search_plan
 from tuning.objective import Problem, _gains_at, make_layout
-from tuning.phases import initial_theta
+from tuning.phases import Gradient, initial_theta
 
 TRAJ = ("yd1",)
 EXT = "pid@y3+pva+spline6"  # every kind of leaf: log knot tables, linear scalars and a vector
@@ -142,6 +142,25 @@ def test_random_starts_vary_the_log_gains_and_keep_every_linear_leaf_at_its_star
     np.testing.assert_array_equal(theta[1:, ~log], np.broadcast_to(start[~log], (3, (~log).sum())))
     moved = np.abs(theta[1:, log] - start[log])
     assert np.all(moved <= np.log(3.0) + 1e-12) and np.all(moved.max(axis=1) > 0.1)
+
+
+def test_start_step_scales_reach_the_gradient_phase_per_member():
+    # Only linear leaves tuned (the NPID's feedforward): all three starts begin at the same
+    # point, so their first steps (same gradient, same Adam step) differ by the starts' factors
+    # alone, cycled over the starts: 1, 3, 1.
+    fields = ("ff.k_v", "ff.k_a")
+    space = make_space("npid+pva", TRAJ, band=100.0, fields=fields)
+    p = Problem(space, TRAJ, make_layout(1, 3, 0), duration=0.3, substeps=1)
+    cfg = TuneConfig(steps=2, n_starts=3, smoothing=0.0, learning_rate=0.05,
+                     start_step_scales=(1.0, 3.0))  # fmt: skip
+    ph = Gradient(p, cfg)
+    s0 = ph.init(None)
+    s1, _ = ph.advance(s0, 1)
+    step = np.asarray(s1.carry.theta) - np.asarray(s0.carry.theta)
+    np.testing.assert_array_equal(s0.carry.theta[0], s0.carry.theta[1])
+    assert np.all(np.abs(step[0]) > 1e-3)
+    np.testing.assert_allclose(step[1], 3.0 * step[0], rtol=1e-9)
+    np.testing.assert_allclose(step[2], step[0], rtol=1e-9)
 
 
 def test_cli_names():

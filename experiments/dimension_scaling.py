@@ -176,7 +176,9 @@ before; the test-bed NPID's separable CMA-ES got 0.779 here against 0.907 in the
 gradient's loss went 0.881 -> 0.847.
 
 Time to full CMA-ES's 20 s median loss at n = 128: 4.7 s (seeds 4.7, 8.7, 1.7; the target is
-4 s). Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID
+4 s); at a lower load (two 8 s calls of the same warm problem, seeds 0 and 1, load average
+5.4, 06:23 UTC) 3.9 s and 3.2 s to its 0.462, first record at 0.3-0.5 s, 148-167 ms a step.
+Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID
 1.58 / 1.36 -> 0.95 / 1.04, n = 80 1.07 / 0.65 -> 1.00 / 0.69; CMA-ES's own numbers moved
 with the load (full CMA-ES on the test-bed PID 0.611 -> 0.477 with twice the generations).
 """

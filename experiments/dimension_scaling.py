@@ -30,8 +30,10 @@ zero feedforward), on the tuning run itself (10 s, 1 substep); for the gradient 
 CMA-ES the best told loss. Chatter weight 0 for all (the RMSE alone).
 
 Gradient configurations (``--gradient``, comma list of ``GRADIENT_CONFIGS`` keys; each on top of
-the base's preset with ``method="gradient"``, 2 starts, ``steps`` 30 as the schedule's length,
-``time_budget`` = the budget so the steps are open-ended): ``adam`` (the presets' gradient phase
+the base's preset with ``method="gradient"``, ``steps`` 30 as the schedule's length,
+``time_budget`` = the budget so the steps are open-ended): ``preset`` (the default: the preset
+as shipped, nothing overridden; now 4 starts at step scales 1, 4, 0.4, 1,
+:mod:`tuning.presets`), ``adam`` (the presets' gradient phase
 before :mod:`tuning.optim`: Adam at lr 0.2, the smoothing annealed from 0.3, no cap),
 ``capped`` (lr 0.05, each tuned leaf's step capped at 0.3 in θ, exact controllers) and
 ``capped-log`` (the same with the log-scale leaves at lr 0.2: what the presets of a learned
@@ -115,6 +117,70 @@ smoothing 0.952 (CMA-ES 0.977–1.0); npid spline76: lr 0.2 + cap exact 0.480 (s
 pid+spline125: lr 0.2 + cap with smoothing 0.626, exact 0.507, lr 0.05 + cap exact 0.375 (sep
 0.557); npid spline156: lr 0.05 + cap exact 0.960, the others 1.000; pid+spline61 test bed: lr
 0.05 + cap exact 0.902 (per leaf 0.898), lr 0.2 + cap per leaf 0.846 (sep 0.593–0.596).
+
+**Start step scales (the preset now, ``preset``).** Chosen at equal step counts (seed 0, a
+count-bounded run of the tuner itself, the same open-ended path as here stopped after N
+records; 05:20–06:00 UTC, load average 12–19; CPU time per step from ``time.process_time``):
+four starts whose whole steps are 1, 4, 0.4 and 1 times the capped method's
+(``TuneConfig.start_step_scales``), the random starts varying the base's gains only. Best loss
+relative to the start after N steps, the old preset (2 starts at scale 1, random feedforward in
+start 1) -> the new one:
+
+========================  ===  ======================  ======================
+problem                   n    old                     new
+========================  ===  ======================  ======================
+npid spline76 yd2         80   0.422 (100)             0.393 (100), 0.391 (130-200)
+npid spline156 yd3        160  0.642 (80)              0.601 (80)
+npid spline108 yd4 tb     112  0.881 (40-80, flat)     0.847 (40-100, flat)
+pid+spline125 yd2         128  0.458 (20), 0.187 (80)  0.458 (20), 0.187 (80)
+pid+spline61 yd6 tb       64   0.684 (80)              0.557 (70), 0.473 (100)
+========================  ===  ======================  ======================
+
+On the test-bed PID, with the random starts as now, 2 starts at scale 1 against the new preset
+at 100 steps: seed 0 0.624 against 0.473, seed 1 0.656 against 0.631 (CPU 103-104 against
+107-125 ms a step). Variants tried on the way (same counts): on npid spline76 lr 0.1 0.417, lr
+0.2 0.413, lr 0.1 cap 1 0.412, lr 0.2 cap 1 0.393, lr 0.3 cap 3 and lr 0.5 cap 1 stuck at 0.52
+and 0.66 (every member worse after step 10), cosine from lr 0.2 0.428, 1 start 0.423 (86
+against 111 ms CPU a step for 2), 4 and 8 random starts 0.421, scales (1, 4, 0.4, 8) 0.417 at
+200; on npid spline108 tb lr 0.02 0.843, lr 0.1 cap 1 0.961, 4 random starts 0.881; on
+pid+spline61 tb lr 0.1 cap 1 0.761 and lr 0.02 0.692 (80 steps), 4 random starts 0.473, 8
+0.473, 4 at lr 0.2 cap 1 0.460. So the problems disagree on the step (the nominal NPID gains
+from 4x, the test-bed NPID from 0.4x, the test-bed PID from more starts), and the portfolio
+comes within 0.005 of each one's best variant on the first two and 0.013 on the third. Not
+held out: chosen on these five problems, 1 seed.
+Against the target, at counts: npid spline76's 0.391 is separable CMA-ES's 20 s 0.393 (the
+target is 0.354) and npid spline108 tb's 0.847 is 0.93x separable's 0.907 (target 0.9x and
+0.8 against full's 1.0): those two rows still miss.
+
+At equal wall time (``--problems 3``, then ``4,0``, then ``1,2``, ``--seeds 3 --budget 20``,
+the default ``preset``; one command at a time under ``nice``, 06:01–06:30 UTC, other
+engineers' jobs on the 2-core CPU, load average 5–16; median over the seeds (median records or
+generations)):
+
+=====================  ===  ===========  ============  ===========  =====  ======
+problem                n    preset       sep CMA-ES    full CMA-ES  / sep  / full
+=====================  ===  ===========  ============  ===========  =====  ======
+pid+spline125 yd2      128  0.189 (73)   0.381 (617)   0.462 (81)   0.50   0.41
+pid+spline61 yd6 tb    64   0.497 (89)   0.522 (370)   0.477 (159)  0.95   1.04
+npid spline76 yd2      80   0.391 (155)  0.390 (1206)  0.565 (289)  1.00   0.69
+npid spline156 yd3     160  0.455 (120)  1.000 (823)   1.000 (162)  0.46   0.46
+npid spline108 yd4 tb  112  0.847 (110)  0.779 (723)   0.949 (123)  1.09   0.89
+=====================  ===  ===========  ============  ===========  =====  ======
+
+Spread [min–max], same rows: preset 0.183–0.208, 0.457–0.631, 0.391–0.393, 0 (every seed the
+same: with the base gains fixed the NPID rows' starts no longer differ by seed), 0; sep
+0.185–0.403, 0.516–0.523, 0.390–0.390, 0, 0.772–0.780; full 0.445–0.491, 0.475–0.572,
+0.464–0.634, 0, 0.949–0.994. Both target ratios are met on 2 of 5 (n = 128 and 160), as
+before; the test-bed NPID's separable CMA-ES got 0.779 here against 0.907 in the last table
+(its generations 290 -> 723 at the lower load), so its ratio went 0.97 -> 1.09 while the
+gradient's loss went 0.881 -> 0.847.
+
+Time to full CMA-ES's 20 s median loss at n = 128: 4.7 s (seeds 4.7, 8.7, 1.7; the target is
+4 s); at a lower load (two 8 s calls of the same warm problem, seeds 0 and 1, load average
+5.4, 06:23 UTC) 3.9 s and 3.2 s to its 0.462, first record at 0.3-0.5 s, 148-167 ms a step.
+Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID
+1.58 / 1.36 -> 0.95 / 1.04, n = 80 1.07 / 0.65 -> 1.00 / 0.69; CMA-ES's own numbers moved
+with the load (full CMA-ES on the test-bed PID 0.611 -> 0.477 with twice the generations).
 """
 
 from __future__ import annotations
@@ -149,6 +215,9 @@ PROBLEMS = (
 )
 PLANTS = {"nominal": PlantParams, "test_bed": PlantParams.test_bed}
 GRADIENT_CONFIGS = {
+    # What tuning.preset ships for the problem's controller, unchanged (the default: the
+    # method a user calls; on these problems tuning.presets._extended's settings).
+    "preset": {},
     # The gradient phase of the presets before tuning.optim (and of the base controllers'
     # presets now): Adam at lr 0.2, the smoothing annealed from 0.3, no cap.
     "adam": {"learning_rate": 0.2, "smoothing": 0.3, "step_cap": None},
@@ -179,6 +248,11 @@ GRADIENT_CONFIGS = {
     },
     "lr.2-leafcap": {"learning_rate": 0.2, "step_cap": 0.3, "smoothing": 0.0},
 }
+# Every configuration but "preset" as it was measured: 2 starts at one step size (the preset's
+# before the start step scales; the random starts now vary the base's gains only).
+for _name, _cfg in GRADIENT_CONFIGS.items():
+    if _name != "preset":
+        GRADIENT_CONFIGS[_name] = {"n_starts": 2, "start_step_scales": None, **_cfg}
 CMA = ("cma_sep", "cma_full")
 WARMUP_SEED = 10000
 
@@ -259,7 +333,10 @@ def run_problem(prob, args):
     grads = {f"gradient:{g}": GRADIENT_CONFIGS[g] for g in args.gradient}
     pop = cma_problem(prob, args)
     t = time.perf_counter()
-    for g, variant in grads.items():  # compile every program of the call (a short warm call)
+    for g, variant in grads.items():  # compile every program of the call: a count-bounded
+        # call first (it waits for its programs however loaded the machine), then a short
+        # budgeted one (the budget's own path)
+        run_gradient(prob, {**variant, "steps": 2}, args, WARMUP_SEED, None)
         run_gradient(prob, variant, args, WARMUP_SEED, args.warmup)
     run_cma(pop, 0.1, WARMUP_SEED, False)
     print(f"  warm-up {time.perf_counter() - t:.1f} s", flush=True)
@@ -329,9 +406,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", default=",".join(map(str, range(len(PROBLEMS)))),
                     help="indices into PROBLEMS (default all)")  # fmt: skip
-    ap.add_argument(
-        "--gradient", default="adam,capped", help=f"comma list of {list(GRADIENT_CONFIGS)}"
-    )
+    ap.add_argument("--gradient", default="preset", help=f"comma list of {list(GRADIENT_CONFIGS)}")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--budget", type=float, default=20.0, help="warm seconds per run (20)")
     ap.add_argument("--warmup", type=float, default=3.0, help="the warm-up call's budget, s")

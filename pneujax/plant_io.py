@@ -94,16 +94,27 @@ def save_plant(path, params: PlantParams, stderr: dict | None = None, meta: dict
 
 
 def load_plant(path) -> PlantParams:
-    """Read a ``pneujax-plant/1`` file into :class:`PlantParams`.
+    """Read a ``pneujax-plant/1`` file into :class:`PlantParams` (:func:`read_plant` without
+    the standard errors)."""
+    return read_plant(path)[0]
+
+
+def read_plant(path) -> tuple[PlantParams, dict | None]:
+    """Read a ``pneujax-plant/1`` file: its :class:`PlantParams` and its ``stderr`` section.
 
     Fields missing from the file take their :class:`PlantParams` defaults (an extended-plant
-    effect that a file does not mention is off). ``stderr`` and ``meta`` are not needed to build
-    the parameters; ``stderr`` is checked for unknown fields only.
+    effect that a file does not mention is off). ``meta`` is not read.
+
+    Returns:
+        ``(params, stderr)``: ``stderr`` is ``{field: standard error in the field's unit, or
+        None where not identifiable}`` for the fitted fields, or None when the file has no
+        ``stderr`` section (a plant written by hand, not fitted).
 
     Raises:
         ValueError: one line naming the file and the problem: unreadable file or bad JSON, wrong
-            ``format`` tag, unknown field (named), a value that is not a finite number, or a value
-            that :class:`PlantParams` rejects (e.g. ``M <= 0``).
+            ``format`` tag, unknown field (named), a value that is not a finite number, a
+            standard error that is neither null nor a finite number >= 0, or a value that
+            :class:`PlantParams` rejects (e.g. ``M <= 0``).
     """
     where = f"plant file {os.fspath(path)!r}"
     try:
@@ -130,7 +141,16 @@ def load_plant(path) -> PlantParams:
     for name, value in values.items():
         if not _number(value):
             raise ValueError(f"{where}: params.{name} must be a finite number, got {value!r}")
+    stderr = doc.get("stderr")
+    for name, value in (stderr or {}).items():
+        if value is not None and not (_number(value) and float(value) >= 0):
+            raise ValueError(
+                f"{where}: stderr.{name} must be null or a finite number >= 0, got {value!r}"
+            )
     try:
-        return PlantParams(**{k: float(v) for k, v in values.items()})
+        params = PlantParams(**{k: float(v) for k, v in values.items()})
     except ValueError as err:
         raise ValueError(f"{where}: {err}") from None
+    if stderr is None:
+        return params, None
+    return params, {k: (None if v is None else float(v)) for k, v in stderr.items()}

@@ -16,7 +16,7 @@ from pneujax.cli.inputs import (
     load_trajectory_file_arg,
 )
 from pneujax.logs import Log, estimate_noise, load_log, quantum, save_log
-from pneujax.plant_io import FORMAT, load_plant, plant_document, save_plant
+from pneujax.plant_io import FORMAT, load_plant, plant_document, read_plant, save_plant
 
 # ----------------------------------------------------------------------------- plant files
 
@@ -31,6 +31,8 @@ def test_save_load_round_trip_every_field(tmp_path):
     back = load_plant(path)
     for f in pj.PlantParams._field_names:
         assert float(getattr(back, f)) == float(getattr(params, f))
+    assert read_plant(path)[1] == {"M": 0.01, "Fv": None}
+    assert read_plant(save_plant(tmp_path / "q.json", params))[1] is None  # not fitted
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
 
 
@@ -60,6 +62,8 @@ def test_save_rejects_batched_or_nonfinite(tmp_path):
         (json.dumps({"format": FORMAT, "params": {"M": True}}), "params.M must be a finite"),
         (json.dumps({"format": FORMAT, "params": {"M": -1.0}}), "PlantParams.M must be > 0"),
         (json.dumps({"format": FORMAT, "params": {}, "stderr": {"X": 1}}), r"\['X'\] in 'stderr'"),
+        (json.dumps({"format": FORMAT, "params": {}, "stderr": {"M": -1}}), "stderr.M must be"),
+        (json.dumps({"format": FORMAT, "params": {}, "stderr": {"M": "a"}}), "stderr.M must be"),
     ],
 )
 def test_load_plant_errors_name_file_and_value(tmp_path, content, match):

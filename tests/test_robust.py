@@ -14,6 +14,7 @@ from tuning.objective import Problem, make_layout
 from tuning.robust import (
     DEFAULT_RANGES,
     draw_ensemble,
+    fit_ranges,
     latin_hypercube,
     load_ranges,
     nominal_plant,
@@ -93,6 +94,63 @@ def test_toml_file_overrides_and_removes_defaults(tmp_path):
     f.write_text("M = [0.9, 1.1]\nps = []\n")
     r = load_ranges(f)
     assert r["M"] == (0.9, 1.1) and "ps" not in r and r["Fv"] == DEFAULT_RANGES["Fv"]
+
+
+def _same_ranges(got: dict, want: dict) -> bool:
+    return sorted(got) == sorted(want) and all(got[f] == pytest.approx(want[f]) for f in want)
+
+
+def test_fit_ranges_box_the_standard_errors_and_hold_unfitted_fields():
+    plant = nominal_plant().replace(M=6.0, Fv=200.0)
+    # M: 3 x 0.1 / 6 = 5 %; Fv: 3 x 2 / 200 = 3 %, under a 4 % floor; Fc: not identifiable
+    r = fit_ranges(plant, {"M": 0.1, "Fv": 2.0, "Fc": None}, sigmas=3.0, floor=0.04)
+    assert _same_ranges(r, {"M": (1 / 1.05, 1.05), "Fv": (1 / 1.04, 1.04), "Fc": (0.5, 1.5)})
+    assert DEFAULT_RANGES["Fc"] == (0.5, 1.5)
+    e = draw_ensemble(16, seed=3, ranges=r, nominal=plant)
+    assert set(e.factors) == {"M", "Fv", "Fc", "Fs"}  # V10, ps, ...: held at the file's values
+    m = np.asarray(e.params.M)
+    assert np.all((m >= 6.0 / 1.05) & (m <= 6.0 * 1.05)) and m.max() - m.min() > 0.4
+    assert float(e.params.V10) == float(plant.V10)
+    for bad, match in (({"sigmas": 0.0}, "sigmas"), ({"floor": -0.1}, "floor")):
+        with pytest.raises(ValueError, match=match):
+            fit_ranges(plant, {"M": 0.1}, **bad)
+    with pytest.raises(ValueError, match="'Mass'"):
+        fit_ranges(plant, {"Mass": 0.1})
+
+
+def test_cli_draws_a_fitted_plant_from_its_standard_errors(tmp_path, capsys):
+    from pneujax.cli import build_parser
+    from pneujax.cli.autotune_args import robust_changes
+    from pneujax.plant_io import save_plant
+
+    plant = nominal_plant().replace(M=6.0)
+    fitted = save_plant(tmp_path / "fit.json", plant, stderr={"M": 0.06, "Fv": None})
+    hand = save_plant(tmp_path / "hand.json", plant)
+    (tmp_path / "u.json").write_text('{"V10": [0.9, 1.1]}')
+
+    def changes(*argv):
+        return robust_changes(build_parser().parse_args(["autotune", *argv]))
+
+    assert "uncertainty" not in changes()  # the default command: the generic set
+    assert "uncertainty" not in changes("--plant", str(hand))
+    assert "uncertainty" not in changes("--plant", str(fitted), "--plant-uncertainty", "generic")
+    # M: 3 x 0.06 / 6 = 3 %; Fv was not identifiable: its generic range
+    got = changes("--plant", str(fitted))["uncertainty"]
+    assert _same_ranges(got, {"M": (1 / 1.03, 1.03), "Fv": (1 / 3, 1.5)})
+    got = changes("--plant", str(fitted), "--fit-sigmas", "1", "--fit-floor", "0.02")
+    assert got["uncertainty"]["M"] == pytest.approx((1 / 1.02, 1.02))
+    got = changes("--plant", str(fitted), "--uncertainty", str(tmp_path / "u.json"))
+    assert sorted(got["uncertainty"]) == ["Fv", "M", "V10"]  # merged over the fit's set
+    out = tmp_path / "out"
+    for argv, needle in (
+        (["--plant", str(hand), "--plant-uncertainty", "fit"], "needs a --plant file with"),
+        (["--fit-sigmas", "2"], "--fit-sigmas needs"),
+        (["--plant", str(fitted), "--nominal", "--fit-floor", "0"], "--fit-floor"),
+    ):
+        assert main(["autotune", "--controllers", "pid", *argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1
+    assert not out.exists()
 
 
 def test_ensemble_loss_is_the_risk_of_separate_runs():

@@ -6,6 +6,13 @@ times a factor in ``[lo, hi]`` (:data:`DEFAULT_RANGES`, overridable by a TOML/JS
 valve fields of the extended plant arrive with it); a field whose nominal value is 0 (e.g. the
 ideal valve's ``valve_wn = 0``) stays 0.
 
+A fitted plant (a ``pneujax fit`` plant file, whose ``stderr`` says how well the log pinned each
+fitted field) has an uncertainty set of its own, :func:`fit_ranges`: each fitted field within
+``±K`` of its standard errors (a box in log space, with a floor on its half-width), the fields the
+fit did not estimate held at the file's values. The generic set describes a plant one has not
+measured; around a fitted plant it spends the search on plants the log rules out (own-bench
+measurement in :func:`fit_ranges`).
+
 Draws. ``n`` plants by Latin hypercube sampling (numpy, seeded): every factor's range is cut into
 ``n`` equal strata in log space and each stratum is used once, with the strata of different
 fields paired by independent random permutations. The same draws are used throughout a tuning
@@ -122,10 +129,11 @@ def validate_ranges(ranges: dict) -> dict:
     return out
 
 
-def load_ranges(path: str | os.PathLike) -> dict:
+def load_ranges(path: str | os.PathLike, base: dict | None = None) -> dict:
     """Uncertainty ranges from a TOML (``.toml``, tomllib) or JSON file: a table
-    ``{field = [lo, hi]}`` of factors, merged over :data:`DEFAULT_RANGES` (a field set to an
-    empty list is removed). ``ValueError`` for an unreadable file or a bad entry."""
+    ``{field = [lo, hi]}`` of factors, merged over ``base`` (default :data:`DEFAULT_RANGES`;
+    a fitted plant's :func:`fit_ranges`, say). A field set to an empty list is removed.
+    ``ValueError`` for an unreadable file or a bad entry."""
     path = Path(path)
     try:
         text = path.read_bytes()
@@ -141,10 +149,79 @@ def load_ranges(path: str | os.PathLike) -> dict:
         raise ValueError(f"uncertainty file {str(path)!r} must hold a table {{field: [lo, hi]}}")
     removed = {f for f, r in doc.items() if isinstance(r, list) and not r}
     merged = {
-        **DEFAULT_RANGES,
+        **(DEFAULT_RANGES if base is None else base),
         **validate_ranges({f: r for f, r in doc.items() if f not in removed}),
     }
     return {f: r for f, r in merged.items() if f not in removed}
+
+
+DEFAULT_FIT_SIGMAS = 3.0
+"""Half-width of a fitted field's range in :func:`fit_ranges`, in standard errors."""
+DEFAULT_FIT_FLOOR = 0.01
+"""Least relative half-width of a fitted field's range in :func:`fit_ranges` (±1 %)."""
+
+
+def fit_ranges(
+    params: PlantParams,
+    stderr: dict,
+    sigmas: float = DEFAULT_FIT_SIGMAS,
+    floor: float = DEFAULT_FIT_FLOOR,
+    generic: dict | None = None,
+) -> dict:
+    """The uncertainty set of a fitted plant, from the fit's standard errors.
+
+    A fitted field ``f`` with value ``v`` and a finite standard error ``s`` (``pneujax fit``'s
+    Gauss–Newton ``s² (JᵀJ)⁻¹``, :mod:`pneujax.fit`) gets the factor range
+    ``[1/(1 + h), 1 + h]`` with the relative half-width ``h = max(sigmas · s/|v|, floor)``: a box
+    of ``±sigmas`` standard errors in log space (the draws are log-uniform), which holds the
+    marginals of the fit's ``±sigmas`` ellipsoid (its correlations are not used). ``floor``
+    keeps a range open where the log pins a field tighter than the model's structure can be
+    trusted. A fitted field that was not identifiable (``s`` is None) keeps its ``generic``
+    range. A field the fit did not estimate (absent from ``stderr``) is held at its value: the
+    plant file states it, and the fit's residuals were computed with it; merge ranges for such
+    fields over this set with :func:`load_ranges` (``base=``) when they are in doubt.
+
+    Why (own bench, ``experiments/own_bench.py``, seed 7): the fit put the four fields within
+    1e-4 of the unseen plant's, so the start gains' RMSE is 12.37 mm on the fitted plant and on
+    the unseen one alike. The generic set drawn around the fitted plant gave the start gains
+    5.3–193 mm over its 8 plants (CVaR_0.75 112 mm from the two worst), and the w = 1 search
+    that brought that CVaR to 39 mm made the nominal RMSE 24.1 mm.
+
+    Args:
+        params: The fitted plant (the values the widths are relative to).
+        stderr: ``{field: standard error in the field's unit, or None}``, the plant file's
+            ``stderr`` section.
+        sigmas: Half-width in standard errors, > 0 (:data:`DEFAULT_FIT_SIGMAS`).
+        floor: Least relative half-width, >= 0 (:data:`DEFAULT_FIT_FLOOR`).
+        generic: Ranges of the fields that were not identifiable (default
+            :data:`DEFAULT_RANGES`).
+
+    Returns:
+        ``{field: (lo, hi)}`` factor ranges, as :func:`draw_ensemble` takes.
+
+    Raises:
+        ValueError: ``sigmas`` or ``floor`` out of range, an unknown field, a negative
+            standard error, or a fitted value of 0.
+    """
+    if not (math.isfinite(sigmas) and sigmas > 0):
+        raise ValueError(f"fit sigmas must be a finite number > 0, got {sigmas!r}")
+    if not (math.isfinite(floor) and floor >= 0):
+        raise ValueError(f"fit floor must be a finite number >= 0, got {floor!r}")
+    generic = DEFAULT_RANGES if generic is None else generic
+    out = {}
+    for f, s in sorted(stderr.items()):
+        if f not in PlantParams._field_names:
+            raise ValueError(f"stderr names unknown PlantParams field {f!r}")
+        if s is None or not math.isfinite(float(s)):
+            if f in generic:
+                out[f] = tuple(generic[f])
+            continue
+        v = abs(float(getattr(params, f)))
+        if float(s) < 0 or v == 0:
+            raise ValueError(f"field {f!r}: stderr {s!r} of value {v!r} gives no relative range")
+        h = max(sigmas * float(s) / v, floor)
+        out[f] = (1.0 / (1.0 + h), 1.0 + h)
+    return validate_ranges(out)
 
 
 def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:

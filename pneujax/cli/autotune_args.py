@@ -190,8 +190,34 @@ def add_parser(sub, run) -> None:
         "--uncertainty",
         default=None,
         metavar="FILE",
-        help="TOML or JSON table {field = [lo, hi]} of factor ranges over the defaults "
-        "(implies --robust)",
+        help="TOML or JSON table {field = [lo, hi]} of factor ranges over the defaults, or "
+        "over the fit's ranges with --plant-uncertainty fit (implies --robust)",
+    )
+    p.add_argument(
+        "--plant-uncertainty",
+        default=None,
+        choices=["fit", "generic"],
+        help="the uncertainty set the robust ensembles are drawn from: fit, each fitted field "
+        "of a --plant file within --fit-sigmas of its standard error (the file's stderr) and "
+        "the fields not fitted held (tuning.robust.fit_ranges); generic, the default ranges "
+        "(tuning.robust.DEFAULT_RANGES) of a plant not measured. Default: fit for a --plant "
+        "file with standard errors (written by 'pneujax fit'), generic otherwise",
+    )
+    p.add_argument(
+        "--fit-sigmas",
+        type=positive_float,
+        default=None,
+        metavar="K",
+        help="half-width of a fitted field's range in standard errors (--plant-uncertainty "
+        "fit; default 3)",
+    )
+    p.add_argument(
+        "--fit-floor",
+        type=nonnegative_float,
+        default=None,
+        metavar="H",
+        help="least relative half-width of a fitted field's range (--plant-uncertainty fit; "
+        "default 0.01, i.e. +-1 %%)",
     )
     p.add_argument(
         "--heldout",
@@ -295,13 +321,16 @@ def extended_names(controllers, feedforward: str | None, schedule: str | None) -
 
 
 def robust_changes(args) -> dict:
-    """TuneConfig changes of --robust/--ensemble/--risk/--cvar-alpha/--uncertainty."""
+    """TuneConfig changes of --robust/--ensemble/--risk/--cvar-alpha/--uncertainty and the
+    fitted plant's set (--plant-uncertainty/--fit-sigmas/--fit-floor, :func:`plant_ranges`)."""
     from tuning.robust import DEFAULT_ENSEMBLE, load_ranges
 
-    asked = [
+    options = ("robust", "ensemble", "risk", "cvar_alpha", "uncertainty", "nominal_gains",
+               "plant_uncertainty", "fit_sigmas", "fit_floor")  # fmt: skip
+    asked = [  # "is not": a value of 0 (--fit-floor 0) is asked for, though 0 == False
         f"--{a.replace('_', '-')}"
-        for a in ("robust", "ensemble", "risk", "cvar_alpha", "uncertainty", "nominal_gains")
-        if getattr(args, a) not in (None, False)
+        for a in options
+        if getattr(args, a, None) is not None and getattr(args, a) is not False
     ]
     if args.nominal:
         if asked:
@@ -312,12 +341,51 @@ def robust_changes(args) -> dict:
         changes["risk"] = args.risk
     if args.cvar_alpha is not None:
         changes["cvar_alpha"] = args.cvar_alpha
+    base = plant_ranges(args)
+    if base is not None:
+        changes["uncertainty"] = base
     if args.uncertainty is not None:
         try:
-            changes["uncertainty"] = load_ranges(args.uncertainty)
+            changes["uncertainty"] = load_ranges(args.uncertainty, base)
         except ValueError as err:
             raise CLIError(f"--uncertainty: {err}") from None
     return changes
+
+
+def plant_ranges(args) -> dict | None:
+    """The fitted plant's uncertainty set (:func:`tuning.robust.fit_ranges`) when
+    ``--plant-uncertainty`` is fit, or left out with a ``--plant`` file that has standard
+    errors; None for the generic set. CLIError for fit without such a file, or for
+    --fit-sigmas/--fit-floor with the generic set."""
+    from tuning.robust import DEFAULT_FIT_FLOOR, DEFAULT_FIT_SIGMAS, fit_ranges
+
+    from ..plant_io import read_plant
+
+    choice = getattr(args, "plant_uncertainty", None)
+    params, stderr = None, None
+    if getattr(args, "plant", None) is not None and choice != "generic":
+        try:
+            params, stderr = read_plant(args.plant)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    fitted = bool(stderr)
+    if choice == "fit" and not fitted:
+        raise CLIError(
+            "--plant-uncertainty fit needs a --plant file with standard errors (its 'stderr' "
+            "section, written by 'pneujax fit')"
+        )
+    sigmas, floor = getattr(args, "fit_sigmas", None), getattr(args, "fit_floor", None)
+    if not fitted:
+        if sigmas is not None or floor is not None:
+            flag = "--fit-sigmas" if sigmas is not None else "--fit-floor"
+            raise CLIError(f"{flag} needs the fit's uncertainty set (--plant-uncertainty fit)")
+        return None
+    sigmas = DEFAULT_FIT_SIGMAS if sigmas is None else sigmas
+    floor = DEFAULT_FIT_FLOOR if floor is None else floor
+    try:
+        return fit_ranges(params, stderr, sigmas, floor)
+    except ValueError as err:
+        raise CLIError(f"--plant {args.plant}: {err}") from None
 
 
 def front_weights_of(args, robust) -> tuple:

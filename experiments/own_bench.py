@@ -9,7 +9,9 @@ Steps (each through the ``pneujax`` command, as a user would run it):
    noise and quantisation of the test bed), written as ``log.csv``.
 3. ``pneujax fit log.csv --fit M,Fv,c_valve,Fc`` (start: the default preset, test-bed).
 4. The user's trajectory ``mine.csv`` (two sines), and ``pneujax autotune --controllers npid
-   --plant fit/params.json --trajectory-file mine.csv`` (the default method: robust, presets).
+   --plant fit/params.json --trajectory-file mine.csv`` (the default method: robust, presets;
+   the ensembles drawn from the fit's standard errors, ``tuning.robust.fit_ranges``, the default
+   for a plant file that has them).
 5. On the unseen plant: RMSE of the tuned gains and of the start gains (yd1's thesis gains,
    what the tuner starts from on a user trajectory).
 
@@ -138,16 +140,22 @@ def main() -> None:
     ref = pj.Reference.from_csv(out / "mine.csv", dt=pj.TS)
     tuned = load_gains(out / "tune" / "gains.json", "npid", "mine")
     start = reference_gains("npid", "mine")
-    r_tuned = float(pj.simulate("npid", tuned, ref, plant).rmse) * 1e3
-    r_start = float(pj.simulate("npid", start, ref, plant).rmse) * 1e3
+    fit_plant = pj.load_plant(out / "fit" / "params.json")
+
+    def rmse_mm(gains, on):
+        return float(pj.simulate("npid", gains, ref, on).rmse) * 1e3
+
+    r_tuned, r_start = rmse_mm(tuned, plant), rmse_mm(start, plant)
+    f_tuned, f_start = rmse_mm(tuned, fit_plant), rmse_mm(start, fit_plant)
     lines = [
         f"Own bench (seed {a.seed}{', short' if a.short else ''}): NPID on mine.csv "
         f"({traj_s:g} s), judged on the UNSEEN plant (test_bed() x {factors}).",
+        "The fitted plant's column tells the fit's share of a gap from the search's.",
         "",
-        "| gains | RMSE on the unseen plant [mm] |",
-        "| --- | ---: |",
-        f"| start (yd1's thesis gains) | {r_start:.3f} |",
-        f"| tuned on the fitted plant | {r_tuned:.3f} |",
+        "| gains | RMSE on the unseen plant [mm] | on the fitted plant [mm] |",
+        "| --- | ---: | ---: |",
+        f"| start (yd1's thesis gains) | {r_start:.3f} | {f_start:.3f} |",
+        f"| tuned on the fitted plant | {r_tuned:.3f} | {f_tuned:.3f} |",
         "",
         f"ratio tuned / start: {r_tuned / r_start:.3f} (target <= 0.8)",
     ]

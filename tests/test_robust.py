@@ -126,6 +126,7 @@ def test_cli_draws_a_fitted_plant_from_its_standard_errors(tmp_path, capsys):
     plant = nominal_plant().replace(M=6.0)
     fitted = save_plant(tmp_path / "fit.json", plant, stderr={"M": 0.06, "Fv": None})
     hand = save_plant(tmp_path / "hand.json", plant)
+    none = save_plant(tmp_path / "none.json", plant, stderr={"M": None})  # nothing identified
     (tmp_path / "u.json").write_text('{"V10": [0.9, 1.1]}')
 
     def changes(*argv):
@@ -133,6 +134,7 @@ def test_cli_draws_a_fitted_plant_from_its_standard_errors(tmp_path, capsys):
 
     assert "uncertainty" not in changes()  # the default command: the generic set
     assert "uncertainty" not in changes("--plant", str(hand))
+    assert "uncertainty" not in changes("--plant", str(none))
     assert "uncertainty" not in changes("--plant", str(fitted), "--plant-uncertainty", "generic")
     # M: 3 x 0.06 / 6 = 3 %; Fv was not identifiable: its generic range
     got = changes("--plant", str(fitted))["uncertainty"]

@@ -354,9 +354,9 @@ def robust_changes(args) -> dict:
 
 def plant_ranges(args) -> dict | None:
     """The fitted plant's uncertainty set (:func:`tuning.robust.fit_ranges`) when
-    ``--plant-uncertainty`` is fit, or left out with a ``--plant`` file that has standard
-    errors; None for the generic set. CLIError for fit without such a file, or for
-    --fit-sigmas/--fit-floor with the generic set."""
+    ``--plant-uncertainty`` is fit, or left out with a ``--plant`` file that has a standard
+    error (a field the fit identified); None for the generic set. CLIError for fit without
+    such a file, or for --fit-sigmas/--fit-floor with the generic set."""
     from tuning.robust import DEFAULT_FIT_FLOOR, DEFAULT_FIT_SIGMAS, fit_ranges
 
     from ..plant_io import read_plant
@@ -368,7 +368,7 @@ def plant_ranges(args) -> dict | None:
             params, stderr = read_plant(args.plant)
         except ValueError as err:
             raise CLIError(str(err)) from None
-    fitted = bool(stderr)
+    fitted = any(s is not None for s in (stderr or {}).values())  # the log pinned a field
     if choice == "fit" and not fitted:
         raise CLIError(
             "--plant-uncertainty fit needs a --plant file with standard errors (its 'stderr' "

@@ -185,7 +185,10 @@ def fit_ranges(
     1e-4 of the unseen plant's, so the start gains' RMSE is 12.37 mm on the fitted plant and on
     the unseen one alike. The generic set drawn around the fitted plant gave the start gains
     5.3–193 mm over its 8 plants (CVaR_0.75 112 mm from the two worst), and the w = 1 search
-    that brought that CVaR to 39 mm made the nominal RMSE 24.1 mm.
+    that brought that CVaR to 39 mm made the nominal RMSE 24.1 mm. Tuned gains / start gains
+    on the unseen plant, default counts: seed 7, 0.825 with the generic set, 0.873 with the
+    generic ranges kept for the fields not fitted, 0.794 with this set; seed 8, 0.880 with the
+    generic set, 0.712 with this one.
 
     Args:
         params: The fitted plant (the values the widths are relative to).

@@ -22,7 +22,7 @@ from .driver import TuneState
 from .phases import TuneCarry
 from .presets import preset, scale_counts
 from .product import RobustPlan, RobustResult, plan_robust, run_plan, tune_robust
-from .robust import RISKS, draw_ensemble, heldout_table, risk
+from .robust import RISKS, draw_ensemble, fit_ranges, heldout_table, risk
 from .space import GainSpace, make_space
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "TuneState",
     "autotune",
     "draw_ensemble",
+    "fit_ranges",
     "heldout_table",
     "make_space",
     "plan_robust",

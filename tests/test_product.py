@@ -195,6 +195,20 @@ def test_plan_decides_the_jobs_and_checks_inputs():
             tuning.plan_robust(["pid"], ["yd1"], **bad)
 
 
+def test_constrained_jobs_take_their_preset_changes_unless_the_caller_sets_the_field():
+    jobs = {j.name: j.config for j in tuning.plan_robust(["smc", "npid"], ["yd1"]).jobs}
+    changes = tuning.presets.constrained_overrides("npid")
+    assert changes and tuning.presets.constrained_overrides("pid") == {}
+    for name, value in changes.items():
+        assert getattr(jobs["npid_constrained"], name) == value
+    assert jobs["npid"].chatter_weight == preset("npid").chatter_weight > 0  # w = 1: the preset
+    assert jobs["smc_constrained"].chatter_weight == preset("smc").chatter_weight
+    mine = tuning.plan_robust(["npid"], ["yd1"], chatter_weight=0.5).jobs
+    assert [j.config.chatter_weight for j in mine] == [0.5, 0.5]
+    given = tuning.plan_robust(["npid"], ["yd1"], configs={"npid": preset("npid")}).jobs
+    assert given[-1].config.chatter_weight == preset("npid").chatter_weight
+
+
 def test_effort_scales_the_counts_only():
     base = preset("smc")
     assert scale_counts(base, 1.0) is base

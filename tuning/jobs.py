@@ -87,32 +87,44 @@ class Job:
         return c if w == 1.0 else (f"{c} {w}" if w == CONSTRAINED else f"{c} front w={w:g}")
 
 
-def job_config(config: TuneConfig, weight, constraint: tuple) -> TuneConfig:
+def job_config(config: TuneConfig, weight, constraint: tuple,
+               overrides: dict | None = None) -> TuneConfig:  # fmt: skip
     """The config of the job at ``weight`` from the controller's ``config``; ``constraint`` is
     ``(μ, margin)`` of the constrained search. The constrained search tunes the whole run
     (``tune_duration`` None), not the preset's 10 s prefix: its caps are judged by the pick on
     the whole run, and on a prefix a point inside them was measured 7–9 % over them on the
-    whole run (NPID y_d1, y_d2 of a default run), which the pick then rejected."""
+    whole run (NPID y_d1, y_d2 of a default run), which the pick then rejected.
+    ``overrides``: more :class:`TuneConfig` changes of the constrained job
+    (:func:`tuning.presets.constrained_overrides`: the NPID's holds its chatter by the cap
+    alone), applied last; ignored for the other jobs."""
     if weight == CONSTRAINED:
         mu, margin = constraint
         return dataclasses.replace(
-            config, constraint_weight=mu, constraint_margin=margin, tune_duration=None
-        )
+            config, constraint_weight=mu, constraint_margin=margin, tune_duration=None,
+            **(overrides or {}),
+        )  # fmt: skip
     return config if weight == 1.0 else dataclasses.replace(config, front_weight=weight)
 
 
 def plan_jobs(configs: dict, mode: str, front_weights=DEFAULT_FRONT,
-              constraint: tuple = (0.0, TuneConfig.constraint_margin)) -> list[Job]:  # fmt: skip
+              constraint: tuple = (0.0, TuneConfig.constraint_margin),
+              constrained: dict | None = None) -> list[Job]:  # fmt: skip
     """The jobs, in the order they run (module docstring): ``configs`` is ``{controller:
     TuneConfig}`` (in order), ``constraint`` ``(μ, margin)`` (μ = 0, or a nominal run: no
-    constrained search)."""
+    constrained search), ``constrained`` ``{controller: overrides}`` of the constrained jobs
+    (:func:`job_config`; a controller not in it: none)."""
     robust = any(cfg.ensemble for cfg in configs.values())
     weights = [(c, w) for c in configs for w in front_weights if w < 1.0]
     if robust and constraint[0] > 0:
         weights += [(c, CONSTRAINED) for c in configs]
     weights = [(c, 1.0) for c in configs] + weights
     return [
-        Job(c, w, mode if w == 1.0 else "per_trajectory", job_config(configs[c], w, constraint))
+        Job(
+            c,
+            w,
+            mode if w == 1.0 else "per_trajectory",
+            job_config(configs[c], w, constraint, (constrained or {}).get(c)),
+        )
         for c, w in weights
     ]
 

@@ -115,6 +115,34 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
     return dataclasses.replace(config, **changes)
 
 
+# The constrained job (tuning.jobs.CONSTRAINED: the risk with the nominal RMSE and chatter held
+# at the thesis' gains' by caps) of a controller, as changes to its preset:
+# * NPID: no chatter penalty (chatter_weight 0): the cap already holds the nominal chatter, and
+#   the preset's λ = 1 on top made the search trade tracking for chatter below the cap (0.82-
+#   0.86x the thesis' Δu RMS). Measured on the NPID's constrained job alone at effort 5, y_d1
+#   and y_d2 (/work/meas/effort/cjob.py; held-out p90 x the thesis'): 0.084 / 0.104 with λ = 1,
+#   0.067 / 0.077 with λ = 0 (nominal 0.90 / 0.92 -> 0.76 / 0.79, chatter 0.93 / 0.80 of the
+#   thesis'); the plain constrained baseline (experiments/constrained_baseline.py, no chatter
+#   penalty either) 0.041 / 0.076. The SMC keeps its λ = 0.1: its thesis' gains chatter at
+#   about 1.9 V, so its cap would let the search drive the valve bang-bang.
+_CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
+
+
+def constrained_overrides(controller: str) -> dict:
+    """The :class:`TuneConfig` changes of ``controller``'s constrained job over its preset
+    (the comment above; :func:`tuning.jobs.job_config`); ``{}`` for a controller without any.
+    An extended name takes its base's."""
+    out = _CONSTRAINED.get(controller)
+    if out is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
+        from pneujax.controllers import extension_of
+
+        try:
+            out = _CONSTRAINED.get(extension_of(controller).base)
+        except ValueError:
+            out = None
+    return dict(out or {})
+
+
 # Extended controllers (pneujax.controllers.extend: "<base>[@y<K>[s]][+pva][+coulomb]
 # [+spline<N>]"): the base's preset, with
 # * the whole run as the tuning loss when there is a learned feedforward (tune_duration None):

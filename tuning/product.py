@@ -45,7 +45,7 @@ from pneujax.status import RESULTS
 
 from .autotune import MODES, TuneConfig
 from .jobs import DEFAULT_CONSTRAINT_WEIGHT, DEFAULT_FRONT, Job, plan_jobs
-from .presets import DEFAULT_EFFORT, preset
+from .presets import DEFAULT_EFFORT, constrained_overrides, preset
 
 DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
 """The controllers ``pneujax autotune`` tunes by default."""
@@ -220,9 +220,15 @@ def plan_robust(
         raise ValueError("at least one trajectory is needed")
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
+    constrained = {}
     if configs is None:
         configs = {
             c: dataclasses.replace(preset(c, robust=robust, effort=effort), **overrides)
+            for c in controllers
+        }
+        # the constrained jobs' own preset changes, where the caller set none of those fields
+        constrained = {
+            c: {k: v for k, v in constrained_overrides(c).items() if k not in overrides}
             for c in controllers
         }
     else:
@@ -270,7 +276,7 @@ def plan_robust(
         nominal_gains=nominal_gains,
         time_budget=time_budget,
         effort=effort,
-        jobs=tuple(plan_jobs(configs, mode, front, constraint)),
+        jobs=tuple(plan_jobs(configs, mode, front, constraint, constrained)),
     )
 
 
@@ -311,7 +317,10 @@ def tune_robust(
         effort: Scale on the presets' counts (CMA-ES generations, gradient steps, explore
             points; :func:`tuning.presets.scale_counts`); no shape changes, so no new program.
         configs: ``{controller: TuneConfig}`` used as they are, instead of the presets (then
-            neither ``effort`` nor ``overrides``).
+            neither ``effort`` nor ``overrides``, nor the constrained jobs' preset changes).
+            Without it, each constrained job is its preset with
+            :func:`tuning.presets.constrained_overrides` (the fields ``overrides`` leaves
+            unset).
         front_weights: Front weights in ``[0, 1]`` (1 is always added): each ``w < 1`` one
             more tuning per controller (:mod:`tuning.front`).
         constraint_weight: ``μ`` of the constrained search (robust runs; default

@@ -209,6 +209,31 @@ def test_constrained_jobs_take_their_preset_changes_unless_the_caller_sets_the_f
     assert given[-1].config.chatter_weight == preset("npid").chatter_weight
 
 
+def test_effort_above_one_goes_to_the_constrained_job_as_the_split_says():
+    split = tuning.presets.EFFORT_SPLIT["npid"]
+    base = preset("npid")
+    for effort in (0.5, 1.0):  # at or below 1: every job runs the preset at that effort
+        assert tuning.presets.effort_split("npid", effort) == (effort, {})
+        jobs = tuning.plan_robust(["npid"], ["yd1"], effort=effort).jobs
+        assert all(j.config.cma_generations == preset("npid", effort=effort).cma_generations
+                   for j in jobs)  # fmt: skip
+    assert tuning.presets.effort_split("pid", 5.0) == (5.0, {})  # no split: uniform
+    w1, cons = (j.config for j in tuning.plan_robust(["npid"], ["yd1"], effort=5.0).jobs)
+    assert w1.cma_generations == round(base.cma_generations * (1 + 4 * split["w1"]))
+    assert w1.steps == round(base.steps * (1 + 4 * split["w1"]))
+    assert cons.cma_generations == round(base.cma_generations * (1 + 4 * split["cma_generations"]))
+    assert cons.steps == round(base.steps * (1 + 4 * split["steps"]))
+    assert cons.band == w1.band and cons.ensemble == w1.ensemble  # counts only: no new shape
+    # no more work than the uniform effort (a gradient step ~ two generations, the same units
+    # for both jobs: tuning.presets' comment)
+    work = sum(c.cma_generations + 2 * c.steps for c in (w1, cons))
+    assert work <= 2 * 5 * (base.cma_generations + 2 * base.steps)
+    mine = tuning.plan_robust(["npid"], ["yd1"], effort=5.0, cma_generations=7).jobs
+    assert [j.config.cma_generations for j in mine] == [7, 7]  # the caller's field wins
+    with pytest.raises(ValueError, match="effort"):
+        tuning.presets.effort_split("npid", 0.0)
+
+
 def test_effort_scales_the_counts_only():
     base = preset("smc")
     assert scale_counts(base, 1.0) is base

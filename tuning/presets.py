@@ -127,6 +127,45 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
 #   about 1.9 V, so its cap would let the search drive the valve bang-bang.
 _CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
 
+# Where an effort above 1 goes (EFFORT_SPLIT), per controller: the picks on the sines are the
+# constrained job's (16 of 18 cells at effort 5), and the w = 1 job's gains are mostly not
+# admissible (nominal above the thesis'). So the w = 1 job (and any front weight) runs at effort
+# ``1 + (effort - 1) * w1``, and the constrained job's counts are the preset's times ``1 +
+# (effort - 1) * f`` per count field ``f``. NPID: w1 = 0.25, CMA-ES generations 3, gradient
+# steps 0.25 (at effort 5: w = 1 job 12 generations and 8 steps, constrained job 78 and 8,
+# against 30 and 20 each). Measured on the constrained job alone at effort 5 (λ = 0, y_d1 and
+# y_d2, held-out p90 x the thesis'): 30 generations + 20 steps 0.067 / 0.077, 60 + 5 (the same
+# simulations) 0.047 / 0.076; at generation 30 CMA-ES was still gaining (the w = 1 job's best
+# loss fell 27 % from generation 20 to 30) while 20 gradient steps gained 8 %. Work: a
+# constrained generation runs 42 rows x 9 plants x 20 s, a w = 1 generation 84 x 8 x 10 s, and
+# a gradient step about two generations; in those units the split costs 134 against 149 for
+# the uniform effort 5. At effort <= 1 every job runs the preset at ``effort`` (the default
+# command's counts do not move). PID and SMC: not measured, uniform.
+EFFORT_SPLIT = {"npid": {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}}
+"""``{controller: {"w1": share, count field: factor}}``: how an effort above 1 is spread over a
+controller's jobs (the comment above; :func:`effort_split`)."""
+
+
+def effort_split(controller: str, effort: float) -> tuple[float, dict]:
+    """``(effort of the w = 1 and front jobs, {count field: count} of the constrained job)``
+    for a run at ``effort`` (:data:`EFFORT_SPLIT`); ``(effort, {})`` for a controller without a
+    split, or at ``effort <= 1``.
+
+    Raises:
+        ValueError: ``effort`` is not a finite number > 0.
+    """
+    scale_counts(_PRESETS["pid"], effort)  # checks effort
+    split = EFFORT_SPLIT.get(controller)
+    if split is None or effort <= 1:
+        return effort, {}
+    base, extra = preset(controller), effort - 1
+    counts = {
+        f: max(1, int(math.floor(getattr(base, f) * (1 + extra * k) + 0.5)))
+        for f, k in split.items()
+        if f != "w1" and getattr(base, f) > 0
+    }
+    return 1 + extra * split["w1"], counts
+
 
 def constrained_overrides(controller: str) -> dict:
     """The :class:`TuneConfig` changes of ``controller``'s constrained job over its preset

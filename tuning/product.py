@@ -45,7 +45,7 @@ from pneujax.status import RESULTS
 
 from .autotune import MODES, TuneConfig
 from .jobs import DEFAULT_CONSTRAINT_WEIGHT, DEFAULT_FRONT, Job, plan_jobs
-from .presets import DEFAULT_EFFORT, constrained_overrides, preset
+from .presets import DEFAULT_EFFORT, constrained_overrides, effort_split, preset
 
 DEFAULT_CONTROLLERS = ("pid", "smc", "npid")
 """The controllers ``pneujax autotune`` tunes by default."""
@@ -222,13 +222,19 @@ def plan_robust(
         raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
     constrained = {}
     if configs is None:
+        split = {c: effort_split(c, effort) for c in controllers}
         configs = {
-            c: dataclasses.replace(preset(c, robust=robust, effort=effort), **overrides)
+            c: dataclasses.replace(preset(c, robust=robust, effort=split[c][0]), **overrides)
             for c in controllers
         }
-        # the constrained jobs' own preset changes, where the caller set none of those fields
+        # the constrained jobs' own preset changes and counts, where the caller set none of
+        # those fields
         constrained = {
-            c: {k: v for k, v in constrained_overrides(c).items() if k not in overrides}
+            c: {
+                k: v
+                for k, v in {**constrained_overrides(c), **split[c][1]}.items()
+                if k not in overrides
+            }
             for c in controllers
         }
     else:

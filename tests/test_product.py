@@ -207,6 +207,9 @@ def test_constrained_jobs_take_their_preset_changes_unless_the_caller_sets_the_f
     assert [j.config.chatter_weight for j in mine] == [0.5, 0.5]
     given = tuning.plan_robust(["npid"], ["yd1"], configs={"npid": preset("npid")}).jobs
     assert given[-1].config.chatter_weight == preset("npid").chatter_weight
+    job_config, cons = tuning.jobs.job_config, tuning.jobs.CONSTRAINED
+    assert job_config(preset("pid"), cons, (10.0, 0.05)).tune_duration is None  # whole run
+    assert job_config(preset("pid"), cons, (10.0, 0.05), {"tune_duration": 5.0}).tune_duration == 5
 
 
 def test_effort_above_one_goes_to_the_constrained_job_as_the_split_says():

@@ -99,10 +99,8 @@ def job_config(config: TuneConfig, weight, constraint: tuple,
     alone), applied last; ignored for the other jobs."""
     if weight == CONSTRAINED:
         mu, margin = constraint
-        return dataclasses.replace(
-            config, constraint_weight=mu, constraint_margin=margin, tune_duration=None,
-            **(overrides or {}),
-        )  # fmt: skip
+        changes = dict(constraint_weight=mu, constraint_margin=margin, tune_duration=None)
+        return dataclasses.replace(config, **{**changes, **(overrides or {})})
     return config if weight == 1.0 else dataclasses.replace(config, front_weight=weight)
 
 

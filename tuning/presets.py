@@ -120,7 +120,7 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
 # * NPID: no chatter penalty (chatter_weight 0): the cap already holds the nominal chatter, and
 #   the preset's λ = 1 on top made the search trade tracking for chatter below the cap (0.82-
 #   0.86x the thesis' Δu RMS). Measured on the NPID's constrained job alone at effort 5, y_d1
-#   and y_d2 (/work/meas/effort/cjob.py; held-out p90 x the thesis'): 0.084 / 0.104 with λ = 1,
+#   and y_d2 (experiments/constrained_job.py; held-out p90 x the thesis'): 0.084 / 0.104 with λ = 1,
 #   0.067 / 0.077 with λ = 0 (nominal 0.90 / 0.92 -> 0.76 / 0.79, chatter 0.93 / 0.80 of the
 #   thesis'); the plain constrained baseline (experiments/constrained_baseline.py, no chatter
 #   penalty either) 0.041 / 0.076. The SMC keeps its λ = 0.1: its thesis' gains chatter at

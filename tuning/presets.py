@@ -139,7 +139,12 @@ _CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
 # loss fell 27 % from generation 20 to 30) while 20 gradient steps gained 8 %. Work: a
 # constrained generation runs 42 rows x 9 plants x 20 s, a w = 1 generation 84 x 8 x 10 s, and
 # a gradient step about two generations; in those units the split costs 134 against 149 for
-# the uniform effort 5. At effort <= 1 every job runs the preset at ``effort`` (the default
+# the uniform effort 5. The whole NPID at effort 5 (``pneujax autotune --controllers npid
+# --effort 5``, with the λ = 0 above; against experiments/constrained_baseline.py with
+# --generations npid=429, its count alone in 45 s): the picks' held-out p90 0.038 / 0.076 /
+# 0.033 / 0.032 x the thesis' on y_d1-y_d4 against the baseline's 0.041 / 0.075 / 0.035 / 0.034
+# (3 of 4; 0.066 / 0.899 / 0.085 / 0.097 at the uniform effort 5 without λ = 0), nominal
+# 0.30-0.89x on all six. At effort <= 1 every job runs the preset at ``effort`` (the default
 # command's counts do not move). PID and SMC: not measured, uniform.
 EFFORT_SPLIT = {"npid": {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}}
 """``{controller: {"w1": share, count field: factor}}``: how an effort above 1 is spread over a

@@ -220,7 +220,7 @@ def test_effort_above_one_goes_to_the_constrained_job_as_the_split_says():
         jobs = tuning.plan_robust(["npid"], ["yd1"], effort=effort).jobs
         assert all(j.config.cma_generations == preset("npid", effort=effort).cma_generations
                    for j in jobs)  # fmt: skip
-    assert tuning.presets.effort_split("pid", 5.0) == (5.0, {})  # no split: uniform
+    assert tuning.presets.effort_split("gpi", 5.0) == (5.0, {})  # no split: uniform
     w1, cons = (j.config for j in tuning.plan_robust(["npid"], ["yd1"], effort=5.0).jobs)
     assert w1.cma_generations == round(base.cma_generations * (1 + 4 * split["w1"]))
     assert w1.steps == round(base.steps * (1 + 4 * split["w1"]))
@@ -231,6 +231,9 @@ def test_effort_above_one_goes_to_the_constrained_job_as_the_split_says():
     # for both jobs: tuning.presets' comment)
     work = sum(c.cma_generations + 2 * c.steps for c in (w1, cons))
     assert work <= 2 * 5 * (base.cma_generations + 2 * base.steps)
+    for kw in (dict(robust=False), dict(constraint_weight=0.0)):  # no constrained job
+        (alone,) = tuning.plan_robust(["npid"], ["yd1"], effort=5.0, **kw).jobs
+        assert alone.config.cma_generations == preset("npid", effort=5.0).cma_generations
     mine = tuning.plan_robust(["npid"], ["yd1"], effort=5.0, cma_generations=7).jobs
     assert [j.config.cma_generations for j in mine] == [7, 7]  # the caller's field wins
     with pytest.raises(ValueError, match="effort"):

@@ -144,9 +144,14 @@ _CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
 # --generations npid=429, its count alone in 45 s): the picks' held-out p90 0.038 / 0.076 /
 # 0.033 / 0.032 x the thesis' on y_d1-y_d4 against the baseline's 0.041 / 0.075 / 0.035 / 0.034
 # (3 of 4; 0.066 / 0.899 / 0.085 / 0.097 at the uniform effort 5 without λ = 0), nominal
-# 0.30-0.89x on all six. At effort <= 1 every job runs the preset at ``effort`` (the default
-# command's counts do not move). PID and SMC: not measured, uniform.
-EFFORT_SPLIT = {"npid": {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}}
+# 0.30-0.89x on all six. PID and SMC, the same split (``--controllers pid,smc --effort 5``,
+# against the baseline's 604 and 633 generations): PID 0.146 / 0.724 / 0.048 / 0.073 against
+# 0.817 / 0.812 / 0.822 / 0.833 (4 of 4; 3 of 4 uniform: y_d2 0.872), SMC 0.031 / 0.279 /
+# 0.012 / 0.028 against 0.055 / 0.266 / 0.055 / 0.051 (3 of 4, as uniform); held-out p90 and
+# nominal <= the thesis' on all 12 cells. At effort <= 1 every job runs the preset at
+# ``effort`` (the default command's counts do not move). GPI: not measured, uniform.
+_SPLIT = {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}
+EFFORT_SPLIT = {"pid": _SPLIT, "smc": _SPLIT, "npid": _SPLIT}
 """``{controller: {"w1": share, count field: factor}}``: how an effort above 1 is spread over a
 controller's jobs (the comment above; :func:`effort_split`)."""
 

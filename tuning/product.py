@@ -222,7 +222,12 @@ def plan_robust(
         raise ValueError(f"unknown mode {mode!r}; valid: {list(MODES)}")
     constrained = {}
     if configs is None:
-        split = {c: effort_split(c, effort) for c in controllers}
+        # an effort above 1 is split between the w = 1 and the constrained jobs where there is
+        # a constrained job; a run without one gives it all to its w = 1 jobs
+        has_constrained = robust and (constraint_weight is None or constraint_weight > 0)
+        split = {
+            c: effort_split(c, effort) if has_constrained else (effort, {}) for c in controllers
+        }
         configs = {
             c: dataclasses.replace(preset(c, robust=robust, effort=split[c][0]), **overrides)
             for c in controllers

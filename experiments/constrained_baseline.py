@@ -290,6 +290,8 @@ def table_md(rows, args) -> str:
         if args.generations is not None
         else f"{args.seconds:g} s"
     )  # fmt: skip
+    if args.baseline is not None:  # judged again: its own budget, not this call's options
+        budget = f"the generations of the table ({args.baseline})"
     lines = [
         f"Constrained CMA-ES baseline (pycma, log gains, box {args.band:g}x, CVaR_0.75 over "
         f"{args.ensemble} plants around the test bed, nominal RMSE and chatter held at "

@@ -327,6 +327,8 @@ def tune_robust(
             ``"both"``.
         effort: Scale on the presets' counts (CMA-ES generations, gradient steps, explore
             points; :func:`tuning.presets.scale_counts`); no shape changes, so no new program.
+            Above 1, in a run with a constrained search, it is split between the ``w = 1`` and
+            the constrained jobs (:func:`tuning.presets.effort_split`).
         configs: ``{controller: TuneConfig}`` used as they are, instead of the presets (then
             neither ``effort`` nor ``overrides``, nor the constrained jobs' preset changes).
             Without it, each constrained job is its preset with

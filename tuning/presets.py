@@ -148,7 +148,10 @@ _CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
 # against the baseline's 604 and 633 generations): PID 0.146 / 0.724 / 0.048 / 0.073 against
 # 0.817 / 0.812 / 0.822 / 0.833 (4 of 4; 3 of 4 uniform: y_d2 0.872), SMC 0.031 / 0.279 /
 # 0.012 / 0.028 against 0.055 / 0.266 / 0.055 / 0.051 (3 of 4, as uniform); held-out p90 and
-# nominal <= the thesis' on all 12 cells. At effort <= 1 every job runs the preset at
+# nominal <= the thesis' on all 12 cells. The whole ``pneujax autotune --effort 5`` gives those
+# gains bit for bit (10 of 12 sines against the baseline; 18 of 18 cells at or under the thesis'
+# held-out p90 and nominal RMSE), in 441 s on the loaded 2-core CPU (load average 5-10, 12
+# programs compiled, 277 s of it in the background). At effort <= 1 every job runs the preset at
 # ``effort`` (the default command's counts do not move). GPI: not measured, uniform.
 _SPLIT = {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}
 EFFORT_SPLIT = {"pid": _SPLIT, "smc": _SPLIT, "npid": _SPLIT}

@@ -123,8 +123,11 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
 #   and y_d2 (experiments/constrained_job.py; held-out p90 x the thesis'): 0.084 / 0.104 with λ = 1,
 #   0.067 / 0.077 with λ = 0 (nominal 0.90 / 0.92 -> 0.76 / 0.79, chatter 0.93 / 0.80 of the
 #   thesis'); the plain constrained baseline (experiments/constrained_baseline.py, no chatter
-#   penalty either) 0.041 / 0.076. The SMC keeps its λ = 0.1: its thesis' gains chatter at
-#   about 1.9 V, so its cap would let the search drive the valve bang-bang.
+#   penalty either) 0.041 / 0.076. In the default command (effort 1) the NPID's picks then
+#   have held-out p90 0.05-0.91x the thesis' (y_d2 1.009x before), nominal 0.54-0.92x: 18 of
+#   18 cells at or under the thesis' for all three controllers, 9 of 12 sines at or under 0.8x
+#   (the PID's and SMC's gains.json unchanged). The SMC keeps its λ = 0.1: its thesis' gains
+#   chatter at about 1.9 V, so its cap would let the search drive the valve bang-bang.
 _CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
 
 # Where an effort above 1 goes (EFFORT_SPLIT), per controller: the picks on the sines are the

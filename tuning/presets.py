@@ -115,6 +115,89 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
     return dataclasses.replace(config, **changes)
 
 
+# The constrained job (tuning.jobs.CONSTRAINED: the risk with the nominal RMSE and chatter held
+# at the thesis' gains' by caps) of a controller, as changes to its preset:
+# * NPID: no chatter penalty (chatter_weight 0): the cap already holds the nominal chatter, and
+#   the preset's λ = 1 on top made the search trade tracking for chatter below the cap (0.82-
+#   0.86x the thesis' Δu RMS). Measured on the NPID's constrained job alone at effort 5, y_d1
+#   and y_d2 (experiments/constrained_job.py; held-out p90 x the thesis'): 0.084 / 0.104 with λ = 1,
+#   0.067 / 0.077 with λ = 0 (nominal 0.90 / 0.92 -> 0.76 / 0.79, chatter 0.93 / 0.80 of the
+#   thesis'); the plain constrained baseline (experiments/constrained_baseline.py, no chatter
+#   penalty either) 0.041 / 0.076. In the default command (effort 1) the NPID's picks then
+#   have held-out p90 0.05-0.91x the thesis' (y_d2 1.009x before), nominal 0.54-0.92x: 18 of
+#   18 cells at or under the thesis' for all three controllers, 9 of 12 sines at or under 0.8x
+#   (the PID's and SMC's gains.json unchanged). The SMC keeps its λ = 0.1: its thesis' gains
+#   chatter at about 1.9 V, so its cap would let the search drive the valve bang-bang.
+_CONSTRAINED = {"npid": {"chatter_weight": 0.0}}
+
+# Where an effort above 1 goes (EFFORT_SPLIT), per controller: the picks on the sines are the
+# constrained job's (16 of 18 cells at effort 5), and the w = 1 job's gains are mostly not
+# admissible (nominal above the thesis'). So the w = 1 job (and any front weight) runs at effort
+# ``1 + (effort - 1) * w1``, and the constrained job's counts are the preset's times ``1 +
+# (effort - 1) * f`` per count field ``f``. NPID: w1 = 0.25, CMA-ES generations 3, gradient
+# steps 0.25 (at effort 5: w = 1 job 12 generations and 8 steps, constrained job 78 and 8,
+# against 30 and 20 each). Measured on the constrained job alone at effort 5 (λ = 0, y_d1 and
+# y_d2, held-out p90 x the thesis'): 30 generations + 20 steps 0.067 / 0.077, 60 + 5 (the same
+# simulations) 0.047 / 0.076; at generation 30 CMA-ES was still gaining (the w = 1 job's best
+# loss fell 27 % from generation 20 to 30) while 20 gradient steps gained 8 %. Work: a
+# constrained generation runs 42 rows x 9 plants x 20 s, a w = 1 generation 84 x 8 x 10 s, and
+# a gradient step about two generations; in those units the split costs 134 against 149 for
+# the uniform effort 5. The whole NPID at effort 5 (``pneujax autotune --controllers npid
+# --effort 5``, with the λ = 0 above; against experiments/constrained_baseline.py with
+# --generations npid=429, its count alone in 45 s): the picks' held-out p90 0.038 / 0.076 /
+# 0.033 / 0.032 x the thesis' on y_d1-y_d4 against the baseline's 0.041 / 0.075 / 0.035 / 0.034
+# (3 of 4; 0.066 / 0.899 / 0.085 / 0.097 at the uniform effort 5 without λ = 0), nominal
+# 0.30-0.89x on all six. PID and SMC, the same split (``--controllers pid,smc --effort 5``,
+# against the baseline's 604 and 633 generations): PID 0.146 / 0.724 / 0.048 / 0.073 against
+# 0.817 / 0.812 / 0.822 / 0.833 (4 of 4; 3 of 4 uniform: y_d2 0.872), SMC 0.031 / 0.279 /
+# 0.012 / 0.028 against 0.055 / 0.266 / 0.055 / 0.051 (3 of 4, as uniform); held-out p90 and
+# nominal <= the thesis' on all 12 cells. The whole ``pneujax autotune --effort 5`` gives those
+# gains bit for bit (10 of 12 sines against the baseline; 18 of 18 cells at or under the thesis'
+# held-out p90 and nominal RMSE), in 441 s on the loaded 2-core CPU (load average 5-10, 12
+# programs compiled, 277 s of it in the background). At effort <= 1 every job runs the preset at
+# ``effort`` (the default command's counts do not move). GPI: not measured, uniform.
+_SPLIT = {"w1": 0.25, "cma_generations": 3.0, "steps": 0.25}
+EFFORT_SPLIT = {"pid": _SPLIT, "smc": _SPLIT, "npid": _SPLIT}
+"""``{controller: {"w1": share, count field: factor}}``: how an effort above 1 is spread over a
+controller's jobs (the comment above; :func:`effort_split`)."""
+
+
+def effort_split(controller: str, effort: float) -> tuple[float, dict]:
+    """``(effort of the w = 1 and front jobs, {count field: count} of the constrained job)``
+    for a run at ``effort`` (:data:`EFFORT_SPLIT`); ``(effort, {})`` for a controller without a
+    split, or at ``effort <= 1``.
+
+    Raises:
+        ValueError: ``effort`` is not a finite number > 0.
+    """
+    scale_counts(_PRESETS["pid"], effort)  # checks effort
+    split = EFFORT_SPLIT.get(controller)
+    if split is None or effort <= 1:
+        return effort, {}
+    base, extra = preset(controller), effort - 1
+    counts = {
+        f: max(1, int(math.floor(getattr(base, f) * (1 + extra * k) + 0.5)))
+        for f, k in split.items()
+        if f != "w1" and getattr(base, f) > 0
+    }
+    return 1 + extra * split["w1"], counts
+
+
+def constrained_overrides(controller: str) -> dict:
+    """The :class:`TuneConfig` changes of ``controller``'s constrained job over its preset
+    (the comment above; :func:`tuning.jobs.job_config`); ``{}`` for a controller without any.
+    An extended name takes its base's."""
+    out = _CONSTRAINED.get(controller)
+    if out is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
+        from pneujax.controllers import extension_of
+
+        try:
+            out = _CONSTRAINED.get(extension_of(controller).base)
+        except ValueError:
+            out = None
+    return dict(out or {})
+
+
 # Extended controllers (pneujax.controllers.extend: "<base>[@y<K>[s]][+pva][+coulomb]
 # [+spline<N>]"): the base's preset, with
 # * the whole run as the tuning loss when there is a learned feedforward (tune_duration None):

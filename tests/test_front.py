@@ -1,5 +1,6 @@
 """The robust front's pick rule and its validation evaluation (tuning.front)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -47,25 +48,20 @@ def test_check_weights():
 
 
 def test_evaluate_candidates_matches_loop():
-    """The vmapped (candidate x plant) evaluation equals one simulation at a time."""
+    """The vmapped (candidate x plant) evaluation equals one simulation at a time. The shapes
+    of _constrained_pid (PID, 0.4 s, 1 substep, 4 plants): its forward metrics program, and
+    _direct's one run program."""
     nominal = PlantParams()
-    ens = draw_ensemble(3, seed=5, nominal=nominal)
+    ens = draw_ensemble(4, seed=3, nominal=nominal)
     g0 = thesis_gains("pid", "yd3")
     g1 = g0._replace(kp=g0.kp * 2.0)
     got = evaluate_candidates(
-        "pid", [("thesis", None, g0), ("x2", 0.5, g1)], "yd3", ens, nominal, 1, duration=0.6
+        "pid", [("thesis", None, g0), ("x2", 0.5, g1)], "yd3", ens, nominal, 1, duration=0.4
     )
-    ref, y0 = reference_arrays("yd3", duration=0.6)
     for c, g in zip(got, (g0, g1), strict=True):
-        m = pneujax.tracking_metrics("pid", g, ref, y0, nominal, substeps=1)
-        np.testing.assert_allclose(c.nominal, float(m.rmse), rtol=1e-12)
-        np.testing.assert_allclose(c.chatter, float(m.du_rms), rtol=1e-12)
-        r = []
-        for e in range(ens.n):
-            plant = nominal.replace(
-                **{f: float(np.asarray(getattr(ens.params, f))[e]) for f in ens.factors}
-            )
-            r.append(float(pneujax.tracking_rmse("pid", g, ref, y0, plant, substeps=1)))
+        r_nom, du_nom, r = _direct(g, nominal, ens, "yd3", risk=np.array)
+        np.testing.assert_allclose(c.nominal, r_nom, rtol=1e-12)
+        np.testing.assert_allclose(c.chatter, du_nom, rtol=1e-12)
         np.testing.assert_allclose(c.val_p90, np.percentile(r, 90), rtol=1e-12)
         np.testing.assert_allclose(c.val_worst, max(r), rtol=1e-12)
     md, csv = front_tables(
@@ -135,23 +131,25 @@ def _constrained_pid(margin=0.0, mu=10.0):
     return prob, nominal, ens, space
 
 
-def _direct(g, nominal, ens):
-    """(nominal RMSE, nominal Δu RMS, CVaR_0.75 of 4 plants = the worst), one run at a time."""
-    ref, y0 = reference_arrays("yd1", duration=0.4)
-    m = pneujax.tracking_metrics("pid", g, ref, y0, nominal, substeps=1)
+def _direct(g, nominal, ens, trajectory="yd1", risk=max):
+    """(nominal RMSE, nominal Δu RMS, ``risk`` of the plants' RMSEs; ``max``: CVaR_0.75 of 4
+    plants = the worst), one run at a time over ``trajectory``'s first 0.4 s. One program: the
+    RMSEs of the plants are tracking_metrics' too, and the gains are float64 arrays, however
+    they came (a thesis' Python float is weakly typed, so it would key a program of its own)."""
+    ref, y0 = reference_arrays(trajectory, duration=0.4)
+    g = jax.tree.map(np.float64, g)
+
+    def rmse_du(plant):
+        m = pneujax.tracking_metrics("pid", g, ref, y0, plant, substeps=1)
+        return float(m.rmse), float(m.du_rms)
+
     r = [
-        float(
-            pneujax.tracking_rmse(
-                "pid", g, ref, y0,
-                nominal.replace(
-                    **{f: float(np.asarray(getattr(ens.params, f))[e]) for f in ens.factors}
-                ),
-                substeps=1,
-            )
-        )
+        rmse_du(nominal.replace(
+            **{f: float(np.asarray(getattr(ens.params, f))[e]) for f in ens.factors}
+        ))[0]
         for e in range(ens.n)
     ]  # fmt: skip
-    return float(m.rmse), float(m.du_rms), max(r)
+    return (*rmse_du(nominal), risk(r))
 
 
 def _gains(space, th):

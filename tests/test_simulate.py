@@ -138,18 +138,20 @@ def test_vmap_gains_by_references_equals_loop(name):
 
 
 def test_vmap_simulate_over_references_and_plant_params():
-    samples, y0s = stack_references(("yd1", "yd5"), DT, duration=0.3)
+    # One batched program: the references (passed as arrays) and a plant parameter vary
+    # together along one vmapped axis; every member equals its own lone run (by name).
+    trajs = ("yd1", "yd5", "yd5")
+    samples, y0s = stack_references(trajs, DT, duration=0.3)
     g = pj.thesis_gains("npid", "yd1")
-    res = jax.vmap(lambda s, y0: pj.simulate("npid", g, (s, y0)))(samples, y0s)
-    assert res.y.shape == (2, 200) and res.status.shape == (2,)
     ps = jnp.asarray([2.5e5, 3.01325e5, 4e5])
     params = pj.PlantParams(ps=ps)
     axes = jax.tree.map(lambda leaf: 0 if jnp.ndim(leaf) else None, params)
-    out = jax.vmap(lambda p: pj.simulate("npid", g, "yd5", p, duration=0.3), in_axes=(axes,))(
-        params
+    out = jax.vmap(lambda s, y0, p: pj.simulate("npid", g, (s, y0), p), in_axes=(0, 0, axes))(
+        samples, y0s, params
     )
-    for i, v in enumerate(ps):
-        one = pj.simulate("npid", g, "yd5", pj.PlantParams(ps=float(v)), duration=0.3)
+    assert out.y.shape == (3, 200) and out.status.shape == (3,)
+    for i, (tr, v) in enumerate(zip(trajs, ps, strict=True)):
+        one = pj.simulate("npid", g, tr, pj.PlantParams(ps=float(v)), duration=0.3)
         np.testing.assert_allclose(out.y[i], one.y, rtol=1e-10)
         assert float(out.rmse[i]) == pytest.approx(float(one.rmse), rel=1e-10)
 

@@ -288,11 +288,12 @@ def test_smc_behaviour_against_thesis_description():
 
 
 def test_tracking_metrics_equal_the_rollout_traces_and_flag_a_bounded_controller():
-    s, y0 = pj.reference_arrays("yd1", duration=1.0)
-    P = pj.PlantParams.test_bed()
+    # 0.3 s on the file's plant P: the SMC rollout is the program of the lone runs of
+    # test_vmap_gains_by_references_equals_loop[smc].
+    s, y0 = pj.reference_arrays("yd1", duration=0.3)
     g = pj.thesis_gains("smc", "yd1")
     m = pj.tracking_metrics("smc", g, s, y0, P)
-    r = pj.rollout("smc", g, s, y0, P)
+    r = pj.simulate("smc", g, (s, y0), P)  # simulate passes dt and smoothing: its program
     du = np.diff(np.asarray(r.u))
     assert float(m.rmse) == pytest.approx(float(r.rmse), rel=1e-12)
     assert float(m.du_rms) == pytest.approx(float(np.sqrt(np.mean(du * du))), rel=1e-10)

@@ -138,18 +138,20 @@ def test_vmap_gains_by_references_equals_loop(name):
 
 
 def test_vmap_simulate_over_references_and_plant_params():
-    samples, y0s = stack_references(("yd1", "yd5"), DT, duration=0.3)
+    # One batched program: the references (passed as arrays) and a plant parameter vary
+    # together along one vmapped axis; every member equals its own lone run (by name).
+    trajs = ("yd1", "yd5", "yd5")
+    samples, y0s = stack_references(trajs, DT, duration=0.3)
     g = pj.thesis_gains("npid", "yd1")
-    res = jax.vmap(lambda s, y0: pj.simulate("npid", g, (s, y0)))(samples, y0s)
-    assert res.y.shape == (2, 200) and res.status.shape == (2,)
     ps = jnp.asarray([2.5e5, 3.01325e5, 4e5])
     params = pj.PlantParams(ps=ps)
     axes = jax.tree.map(lambda leaf: 0 if jnp.ndim(leaf) else None, params)
-    out = jax.vmap(lambda p: pj.simulate("npid", g, "yd5", p, duration=0.3), in_axes=(axes,))(
-        params
+    out = jax.vmap(lambda s, y0, p: pj.simulate("npid", g, (s, y0), p), in_axes=(0, 0, axes))(
+        samples, y0s, params
     )
-    for i, v in enumerate(ps):
-        one = pj.simulate("npid", g, "yd5", pj.PlantParams(ps=float(v)), duration=0.3)
+    assert out.y.shape == (3, 200) and out.status.shape == (3,)
+    for i, (tr, v) in enumerate(zip(trajs, ps, strict=True)):
+        one = pj.simulate("npid", g, tr, pj.PlantParams(ps=float(v)), duration=0.3)
         np.testing.assert_allclose(out.y[i], one.y, rtol=1e-10)
         assert float(out.rmse[i]) == pytest.approx(float(one.rmse), rel=1e-10)
 
@@ -286,11 +288,12 @@ def test_smc_behaviour_against_thesis_description():
 
 
 def test_tracking_metrics_equal_the_rollout_traces_and_flag_a_bounded_controller():
-    s, y0 = pj.reference_arrays("yd1", duration=1.0)
-    P = pj.PlantParams.test_bed()
+    # 0.3 s on the file's plant P: the SMC rollout is the program of the lone runs of
+    # test_vmap_gains_by_references_equals_loop[smc].
+    s, y0 = pj.reference_arrays("yd1", duration=0.3)
     g = pj.thesis_gains("smc", "yd1")
     m = pj.tracking_metrics("smc", g, s, y0, P)
-    r = pj.rollout("smc", g, s, y0, P)
+    r = pj.simulate("smc", g, (s, y0), P)  # simulate passes dt and smoothing: its program
     du = np.diff(np.asarray(r.u))
     assert float(m.rmse) == pytest.approx(float(r.rmse), rel=1e-12)
     assert float(m.du_rms) == pytest.approx(float(np.sqrt(np.mean(du * du))), rel=1e-10)

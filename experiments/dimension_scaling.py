@@ -181,6 +181,27 @@ Time to full CMA-ES's 20 s median loss at n = 128: 4.7 s (seeds 4.7, 8.7, 1.7; t
 Against the last table: n = 128 0.48 / 0.39 -> 0.50 / 0.41 (the same), test-bed PID
 1.58 / 1.36 -> 0.95 / 1.04, n = 80 1.07 / 0.65 -> 1.00 / 0.69; CMA-ES's own numbers moved
 with the load (full CMA-ES on the test-bed PID 0.611 -> 0.477 with twice the generations).
+
+Alone (the whole table in one command, ``--seeds 3 --budget 20``, 06:50–07:07 UTC at 190bc9b,
+nothing else on the 2-core CPU; median over the seeds (median records or generations)):
+
+=====================  ===  ===========  ============  ============  =====  ======
+problem                n    preset       sep CMA-ES    full CMA-ES   / sep  / full
+=====================  ===  ===========  ============  ============  =====  ======
+npid spline76 yd2      80   0.391 (240)  0.390 (1115)  0.416 (1017)  1.00   0.94
+npid spline156 yd3     160  0.455 (193)  1.000 (1036)  1.000 (983)   0.46   0.46
+npid spline108 yd4 tb  112  0.847 (218)  0.758 (1100)  0.747 (1019)  1.12   1.13
+pid+spline125 yd2      128  0.182 (196)  0.373 (1192)  0.385 (1057)  0.49   0.47
+pid+spline61 yd6 tb    64   0.457 (263)  0.516 (1150)  0.465 (921)   0.89   0.98
+=====================  ===  ===========  ============  ============  =====  ======
+
+Spread [min–max]: preset 0.391, 0.455, 0.847, 0.181–0.184, 0.445–0.570; sep 0.390, 1.000,
+0.745–0.779, 0.181–0.375, 0.510–0.516; full 0.403–0.423, 1.000, 0.740–0.818, 0.370–0.398,
+0.449–0.520.
+Alone, full CMA-ES makes about 1000 generations in 20 s on every row (81–289 under the load
+above), and the full ratio gets harder: both targets are met on 2 of 5 (n = 160 and 128); the
+test-bed PID meets the separable one (0.89) and misses the full one (0.98). Time to full
+CMA-ES's 20 s loss: n = 128 2.2 s (seeds 2.2, 2.2, 0.8), n = 160 0.3 s: within 4 s at n ≥ 128.
 """
 
 from __future__ import annotations

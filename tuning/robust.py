@@ -188,7 +188,9 @@ def fit_ranges(
     that brought that CVaR to 39 mm made the nominal RMSE 24.1 mm. Tuned gains / start gains
     on the unseen plant, default counts: seed 7, 0.825 with the generic set, 0.873 with the
     generic ranges kept for the fields not fitted, 0.794 with this set; seed 8, 0.880 with the
-    generic set, 0.712 with this one.
+    generic set, 0.712 with this one. With the NPID's constrained search at λ = 0 as well
+    (:func:`tuning.presets.constrained_overrides`), seed 7, cold and alone: 0.741 with the
+    default counts, 0.647 with ``--time-budget 60`` (0.939 before both changes).
 
     Args:
         params: The fitted plant (the values the widths are relative to).

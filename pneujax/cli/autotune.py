@@ -80,7 +80,7 @@ from .distributed import (
     init_distributed,
     supervise_if_needed,
 )
-from .inputs import load_plant_arg, load_trajectory_file_arg, plant_label
+from .inputs import load_trajectory_file_arg, plant_label, read_plant_arg
 
 __all__ = ["NO_CACHE_ENV", "add_parser", "compile_cache_dir", "enable_compile_cache",
            "extended_names", "run"]  # fmt: skip
@@ -139,14 +139,15 @@ def _parse_inputs(args):
     controllers = extended_names(
         parse_controllers(args.controllers), args.feedforward, args.schedule
     )
-    params = load_plant_arg(args)
+    plant = read_plant_arg(args)  # the plant file read once: its params and standard errors
+    params = plant[0]
     files = load_trajectory_file_arg(args, params)
     text = args.trajectories if args.trajectories is not None else (None if files else "all")
     trajectories = parse_trajectories(text, thesis_only=True) if text is not None else []
     for ref in files:  # a user trajectory starts from yd1's thesis gains (reference_gains)
         register_reference(ref, overwrite=True)
         trajectories.append(ref.name)
-    robust = _robust_changes(args)
+    robust = _robust_changes(args, plant)
     overrides = {"seed": args.seed, **robust}
     overrides.update({f: getattr(args, a) for a, f in _OPTIONS if getattr(args, a) is not None})
     front, (mu, margin) = front_weights_of(args, robust), constraint_of(args, robust)

@@ -320,9 +320,11 @@ def extended_names(controllers, feedforward: str | None, schedule: str | None) -
     return parse_controllers(",".join(out))
 
 
-def robust_changes(args) -> dict:
+def robust_changes(args, plant=None) -> dict:
     """TuneConfig changes of --robust/--ensemble/--risk/--cvar-alpha/--uncertainty and the
-    fitted plant's set (--plant-uncertainty/--fit-sigmas/--fit-floor, :func:`plant_ranges`)."""
+    fitted plant's set (--plant-uncertainty/--fit-sigmas/--fit-floor, :func:`plant_ranges`);
+    ``plant``: ``(params, stderr)`` of ``--plant`` already read (``read_plant_arg``), or None
+    to read it here."""
     from tuning.robust import DEFAULT_ENSEMBLE, load_ranges
 
     options = ("robust", "ensemble", "risk", "cvar_alpha", "uncertainty", "nominal_gains",
@@ -341,7 +343,7 @@ def robust_changes(args) -> dict:
         changes["risk"] = args.risk
     if args.cvar_alpha is not None:
         changes["cvar_alpha"] = args.cvar_alpha
-    base = plant_ranges(args)
+    base = plant_ranges(args, plant)
     if base is not None:
         changes["uncertainty"] = base
     if args.uncertainty is not None:
@@ -352,22 +354,20 @@ def robust_changes(args) -> dict:
     return changes
 
 
-def plant_ranges(args) -> dict | None:
+def plant_ranges(args, plant=None) -> dict | None:
     """The fitted plant's uncertainty set (:func:`tuning.robust.fit_ranges`) when
     ``--plant-uncertainty`` is fit, or left out with a ``--plant`` file that has a standard
     error (a field the fit identified); None for the generic set. CLIError for fit without
-    such a file, or for --fit-sigmas/--fit-floor with the generic set."""
+    such a file, or for --fit-sigmas/--fit-floor with the generic set. ``plant``: as
+    :func:`robust_changes` takes it."""
     from tuning.robust import DEFAULT_FIT_FLOOR, DEFAULT_FIT_SIGMAS, fit_ranges
 
-    from ..plant_io import read_plant
+    from .inputs import read_plant_arg
 
     choice = getattr(args, "plant_uncertainty", None)
     params, stderr = None, None
     if getattr(args, "plant", None) is not None and choice != "generic":
-        try:
-            params, stderr = read_plant(args.plant)
-        except ValueError as err:
-            raise CLIError(str(err)) from None
+        params, stderr = read_plant_arg(args) if plant is None else plant
     fitted = any(s is not None for s in (stderr or {}).values())  # the log pinned a field
     if choice == "fit" and not fitted:
         raise CLIError(

@@ -60,13 +60,19 @@ def preset_plant(name: str):
 
 def load_plant_arg(args):
     """The :class:`PlantParams` of ``--plant`` if given, else of ``--preset`` (never None)."""
-    from ..plant_io import load_plant
+    return read_plant_arg(args)[0]
+
+
+def read_plant_arg(args):
+    """``(params, stderr)``: :func:`load_plant_arg`'s plant and the ``--plant`` file's standard
+    errors (:func:`pneujax.plant_io.read_plant`; None for a preset or a file without them)."""
+    from ..plant_io import read_plant
 
     path = getattr(args, "plant", None)
     if path is None:
-        return preset_plant(getattr(args, "preset", DEFAULT_PRESET))
+        return preset_plant(getattr(args, "preset", DEFAULT_PRESET)), None
     try:
-        return load_plant(path)
+        return read_plant(path)
     except ValueError as err:
         raise CLIError(str(err)) from None
 

@@ -188,14 +188,23 @@ def constrained_overrides(controller: str) -> dict:
     (the comment above; :func:`tuning.jobs.job_config`); ``{}`` for a controller without any.
     An extended name takes its base's."""
     out = _CONSTRAINED.get(controller)
-    if out is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
-        from pneujax.controllers import extension_of
-
+    if out is None:
         try:
-            out = _CONSTRAINED.get(extension_of(controller).base)
+            ext = _extension(controller)
         except ValueError:
-            out = None
+            ext = None
+        out = None if ext is None else _CONSTRAINED.get(ext.base)
     return dict(out or {})
+
+
+def _extension(controller):
+    """The :func:`pneujax.controllers.extension_of` of an extended name (one with ``+`` or
+    ``@``); None for any other. ValueError for a malformed extended name."""
+    if not (isinstance(controller, str) and ("+" in controller or "@" in controller)):
+        return None
+    from pneujax.controllers import extension_of
+
+    return extension_of(controller)
 
 
 # Extended controllers (pneujax.controllers.extend: "<base>[@y<K>[s]][+pva][+coulomb]
@@ -263,14 +272,12 @@ def preset(controller: str, robust: bool = True, effort: float = DEFAULT_EFFORT)
             ``effort`` that is not a finite number > 0.
     """
     cfg = _PRESETS.get(controller)
-    if cfg is None and isinstance(controller, str) and ("+" in controller or "@" in controller):
-        from pneujax.controllers import extension_of
-
+    if cfg is None:
         try:
-            ext = extension_of(controller)
+            ext = _extension(controller)
         except ValueError as err:
             raise ValueError(f"no tuning preset for {controller!r}: {err}") from None
-        if ext.base in _PRESETS:
+        if ext is not None and ext.base in _PRESETS:
             cfg = _extended(_PRESETS[ext.base], ext)
     if cfg is None:
         raise ValueError(

@@ -182,7 +182,7 @@ def fit_ranges(
     fields over this set with :func:`load_ranges` (``base=``) when they are in doubt.
 
     Why (own bench, ``experiments/own_bench.py``, seed 7): the fit put the four fields within
-    1e-4 of the unseen plant's, so the start gains' RMSE is 12.37 mm on the fitted plant and on
+    1e-4 of the unseen plant's, so the start gains' RMSE is 12.39 mm on the fitted plant and on
     the unseen one alike. The generic set drawn around the fitted plant gave the start gains
     5.3–193 mm over its 8 plants (CVaR_0.75 112 mm from the two worst), and the w = 1 search
     that brought that CVaR to 39 mm made the nominal RMSE 24.1 mm. Tuned gains / start gains

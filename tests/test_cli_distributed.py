@@ -244,3 +244,27 @@ def test_autotune_ensemble_must_split_over_the_devices_of_a_multiprocess_run(
         assert len(err.splitlines()) == 1 and f"{flag} {n}:" in err and near in err, err
         assert "4 devices of 2 processes" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_command_leaves_the_cluster_before_it_exits_past_background_builds(monkeypatch):
+    # pneujax.cli.main ends the process with os._exit while builds a budget gave up on still
+    # run; in a jax.distributed run it must first leave the cluster, or the other processes'
+    # shutdown barrier waits for this one's heartbeat until it times out (exit 250).
+    import jax
+
+    import pneujax.cli as cli
+    from pneujax import programs
+
+    calls = []
+
+    def fake_exit(code):
+        calls.append(("exit", code))
+        raise SystemExit(code)
+
+    monkeypatch.setattr(cli, "_main", lambda argv, age: 0)
+    monkeypatch.setattr(programs, "background_alive", lambda: True)
+    monkeypatch.setattr(jax.distributed, "shutdown", lambda: calls.append("shutdown"))
+    monkeypatch.setattr(os, "_exit", fake_exit)
+    with pytest.raises(SystemExit):
+        cli.main()
+    assert calls == ["shutdown", ("exit", 0)]

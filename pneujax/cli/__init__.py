@@ -57,7 +57,10 @@ def main(argv=None) -> int:
     (``argv`` None: the process's own arguments) it ends the process once its work is done and
     written when builds that a ``--time-budget`` gave up on are still running on background
     threads (:func:`pneujax.programs.background_alive`): it flushes its output and exits
-    without waiting for them (their programs would serve no later call)."""
+    without waiting for them (their programs would serve no later call). In a
+    ``jax.distributed`` run it first leaves the cluster (``jax.distributed.shutdown``, a
+    barrier of every process, which ``os._exit`` would skip: the other processes' own shutdown
+    then waited for this one's heartbeat until it timed out, and exited 250)."""
     code = _main(argv, process_age() if argv is None else 0.0)
     if argv is None:
         from .. import programs
@@ -65,8 +68,11 @@ def main(argv=None) -> int:
         if programs.background_alive():
             import os
 
+            import jax
+
             sys.stdout.flush()
             sys.stderr.flush()
+            jax.distributed.shutdown()  # nothing when no cluster was joined
             os._exit(code)
     return code
 

@@ -188,13 +188,6 @@ class TuneConfig:
             ``step_cap`` together), cycled over the starts: ``(1, 3)`` steps start 0 at the
             method's size, start 1 at 3x, start 2 at 1x, ...; None (default): 1 for all
             (:mod:`tuning.optim`).
-        reject_tol: Reject an exact gradient step whose loss is above the member's best times
-            ``1 + reject_tol`` (back to the last accepted point, half the step size); None
-            (default): never (:class:`tuning.optim.Method`).
-        step_grow: With ``reject_tol``, the factor on a member's step size per accepted step,
-            up to 1 (default 1: none).
-        noise_keys: Sensor-noise keys the gradient averages over (the reported and best loss
-            stay key 0's; :class:`tuning.objective.Spec`); 1 (default): key 0 alone.
     """
 
     steps: int = 60
@@ -238,9 +231,6 @@ class TuneConfig:
     step_cap_groups: str = "leaf"
     log_learning_rate: float | None = None
     start_step_scales: tuple[float, ...] | None = None
-    reject_tol: float | None = None
-    step_grow: float = 1.0
-    noise_keys: int = 1
 
     def validate(self) -> None:
         def bad(name, value, why):

@@ -24,14 +24,13 @@ def loss_terms(
     smoothing=0.0,
     grad_guard: str = "reverse",
     n_valid=None,
-    key=None,
 ):
     """``(RMSE m, Δu_RMS V)`` of one closed-loop run (arguments as
     :func:`pneujax.tracking_rmse`), both NaN if the run became non-finite.
 
     The two terms of a member's loss; :func:`pneujax.tracking_metrics` (which this calls) returns
     them with the run's status in a result object. ``n_valid``: the first samples only
-    (:func:`pneujax.tracking_rmse`); ``key``: the sensor-noise key (None: key 0).
+    (:func:`pneujax.tracking_rmse`).
     """
     m = pneujax.tracking_metrics(
         controller,
@@ -44,6 +43,5 @@ def loss_terms(
         smoothing,
         grad_guard=grad_guard,
         n_valid=n_valid,
-        key=key,
     )
     return m.rmse, m.du_rms

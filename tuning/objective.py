@@ -215,12 +215,6 @@ class Spec:
             that one program serves both; ``()``: the count of each call alone. Not part of
             the spec's equality (the gradient programs do not depend on it): it keys the
             forward metrics program beside the spec (:func:`_rows_fn`).
-        noise_keys: Sensor-noise keys ``K`` the gradient averages over (reverse mode): the
-            search's gradient is that of the mean loss over keys ``0 … K − 1``
-            (``jax.random.PRNGKey(k)``; key 0 is every run's own,
-            :func:`pneujax.plant.default_key`), while the loss it reports (and the best-so-far
-            takes) is key 0's alone, the problem's own. 1: key 0 alone (every program as
-            before). Only the gradient programs read it (:func:`core_spec` drops it).
     """
 
     controller: str
@@ -239,7 +233,6 @@ class Spec:
     shapes: tuple | None = None
     factors: tuple | None = None
     metric_substeps: tuple = dataclasses.field(default=(), compare=False)
-    noise_keys: int = 1
 
     @property
     def layout(self) -> Layout:
@@ -356,23 +349,22 @@ def _n_valid(data):
 
 
 def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_guard="reverse",
-         traj=0, n_valid=None, full=False, key=None):  # fmt: skip
+         traj=0, n_valid=None, full=False):  # fmt: skip
     """``(RMSE m, Δu_RMS V)`` of one simulation (Δu 0 unless ``chatter``); on an ensemble, the
     risk of the RMSEs over its plants and their mean chatter; on a front, the RMSE-equivalent
     of :func:`constrained_rmse` (``traj``: the simulation's trajectory index, for its limits).
     ``grad_guard``: the loop's derivative guard (:mod:`pneujax._guard`), ``"forward"`` under
-    ``jax.jacfwd``. ``full``: the six fields of :class:`RowOutputs` instead (one row's).
-    ``key``: the sensor-noise key (None: key 0, :func:`pneujax.plant.default_key`)."""
+    ``jax.jacfwd``. ``full``: the six fields of :class:`RowOutputs` instead (one row's)."""
 
     def run(params, chatter=chatter):
         if chatter:
             return loss_terms(
                 spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing, grad_guard,
-                n_valid, key,
+                n_valid,
             )  # fmt: skip
         r = tracking_rmse(
             spec.controller, gains, ref, y0, params, spec.dt, substeps, smoothing,
-            grad_guard=grad_guard, n_valid=n_valid, key=key,
+            grad_guard=grad_guard, n_valid=n_valid,
         )  # fmt: skip
         return r, jnp.zeros_like(r)
 
@@ -398,25 +390,24 @@ def _one(spec: Spec, plants, gains, ref, y0, smoothing, substeps, chatter, grad_
     return r_risk, du_mean
 
 
-def _runs(spec: Spec, data, gains, traj, smoothing, key=None):
+def _runs(spec: Spec, data, gains, traj, smoothing):
     """``(RMSE (B,), Δu_RMS (B,))`` of a batch of gains, each on trajectory ``traj[i]``, at the
-    tuning's substeps (chatter computed only when it is penalised), with sensor-noise key
-    ``key`` (None: key 0)."""
+    tuning's substeps (chatter computed only when it is penalised)."""
     refs, y0, plants = data[:3]
 
     n_valid = _n_valid(data)
 
     def one(g, ref, y, t):
         return _one(spec, plants, g, ref, y, smoothing, spec.substeps, spec.chatter_weight > 0,
-                    traj=t, n_valid=n_valid, key=key)  # fmt: skip
+                    traj=t, n_valid=n_valid)  # fmt: skip
 
     return jax.vmap(one)(gains, refs[traj], y0[traj], jnp.asarray(traj))
 
 
-def _sim_metrics(spec: Spec, theta, smoothing, data, key=None):
+def _sim_metrics(spec: Spec, theta, smoothing, data):
     lay = spec.layout
     gains = _gains_at(spec, data[3], theta[lay.sim_member], lay.sim_traj)
-    return _runs(spec, data, gains, lay.sim_traj, smoothing, key)
+    return _runs(spec, data, gains, lay.sim_traj, smoothing)
 
 
 def _member_loss(spec: Spec, data, sim_rmse, sim_du):
@@ -431,18 +422,6 @@ def _loss_and_grad(spec: Spec, theta, smoothing, data):
     refs, y0, plants, base, rmse_thesis, du_thesis = data[:6]
     n_valid = _n_valid(data)
     lay = spec.layout
-    if spec.grad_method == "reverse" and spec.noise_keys > 1:
-        # The mean loss over K sensor-noise keys (one vmapped batch; key 0 first), its key-0
-        # runs as the reported loss.
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(spec.noise_keys))
-
-        def total(th):
-            r, du = jax.vmap(lambda k: _sim_metrics(spec, th, smoothing, data, k))(keys)
-            loss = jax.vmap(lambda a, b: _member_loss(spec, data, a, b))(r, du)
-            return jnp.sum(jnp.mean(loss, axis=0)), (r[0], du[0])
-
-        (_, (r, du)), g = jax.value_and_grad(total, has_aux=True)(theta)
-        return _member_loss(spec, data, r, du), g, r
     if spec.grad_method == "reverse":
 
         def total(th):
@@ -517,9 +496,8 @@ def core_spec(spec: Spec) -> Spec:
     """``spec`` without what only the layout-bound programs need (layout sizes, chatter weight,
     the search's own substeps and gradient method): the key of the forward metrics program."""
     return dataclasses.replace(
-        spec, n_per=0, n_shared=0, chatter_weight=0.0, substeps=0, grad_method="reverse",
-        noise_keys=1,
-    )  # fmt: skip
+        spec, n_per=0, n_shared=0, chatter_weight=0.0, substeps=0, grad_method="reverse"
+    )
 
 
 @lru_cache(maxsize=64)
@@ -809,10 +787,7 @@ class Problem:
         constraint_weight: float = 0.0,
         constraint_margin: float = 0.0,
         report_substeps: int | None = None,
-        noise_keys: int = 1,
     ):
-        if isinstance(noise_keys, bool) or not (isinstance(noise_keys, int) and noise_keys >= 1):
-            raise ValueError(f"noise_keys must be an integer >= 1, got {noise_keys!r}")
         if not (np.isfinite(front_weight) and 0.0 <= front_weight <= 1.0):
             raise ValueError(f"front_weight must be in [0, 1], got {front_weight!r}")
         if not (np.isfinite(constraint_weight) and constraint_weight >= 0):
@@ -863,7 +838,6 @@ class Problem:
             None if space.plain else tuple(space.shapes),
             None if space.plain else space.factors,
             _counts(substeps, report_substeps),
-            int(noise_keys),
         )
         self.replicated = self.spec.replicated
         self.front_weight = float(front_weight)
@@ -975,7 +949,6 @@ class Problem:
             constraint_weight=config.constraint_weight if ensemble is not None else 0.0,
             constraint_margin=config.constraint_margin,
             report_substeps=config.report_substeps,
-            noise_keys=config.noise_keys,
         )
 
     def _place(self, tree):

@@ -70,13 +70,6 @@ class Method(NamedTuple):
             (1 everywhere): per-leaf learning rates (``TuneConfig.log_learning_rate``).
         row_scale: A factor on each member's whole step after the cap (``M`` floats), or None
             (1 everywhere): per-start step sizes (``TuneConfig.start_step_scales``).
-        reject_tol: Reject an exact step whose loss is above the member's best-so-far times
-            ``1 + reject_tol``: the member goes back to its last accepted point, with its step
-            size halved (the NaN rollback's own move, :mod:`tuning.rollback`); None: never
-            (``TuneConfig.reject_tol``). Read by the gradient phase's update
-            (:func:`tuning.phases.update_fn`), not by the transformation built here.
-        grow: Factor on a member's step size per accepted exact step, up to 1 (the method's
-            own step), when ``reject_tol`` is set (``TuneConfig.step_grow``; 1: no growth).
     """
 
     learning_rate: float
@@ -88,8 +81,6 @@ class Method(NamedTuple):
     groups: tuple[tuple[int, int], ...] | None = None
     column_scale: tuple[float, ...] | None = None
     row_scale: tuple[float, ...] | None = None
-    reject_tol: float | None = None
-    grow: float = 1.0
 
 
 def check_method(m: Method) -> None:
@@ -110,10 +101,6 @@ def check_method(m: Method) -> None:
         bad("log_learning_rate", m.column_scale, "finite and > 0 (as a factor per entry)")
     if m.row_scale is not None and not all(math.isfinite(x) and x > 0 for x in m.row_scale):
         bad("start_step_scales", m.row_scale, "finite and > 0 (as a factor per member)")
-    if m.reject_tol is not None and not (math.isfinite(m.reject_tol) and m.reject_tol >= 0):
-        bad("reject_tol", m.reject_tol, "a finite number >= 0 or None")
-    if not (math.isfinite(m.grow) and m.grow >= 1):
-        bad("step_grow", m.grow, "a finite number >= 1")
     if m.schedule not in SCHEDULES:
         bad("lr_schedule", m.schedule, f"one of {list(SCHEDULES)}")
     if (
@@ -168,8 +155,6 @@ def method_of(config, space=None, member_start=None) -> Method:
         groups=leaf_groups(space) if per_leaf else None,
         column_scale=column_scale,
         row_scale=row_scale,
-        reject_tol=None if config.reject_tol is None else float(config.reject_tol),
-        grow=float(config.step_grow),
     )
 
 

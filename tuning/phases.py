@@ -348,29 +348,15 @@ def init_carry(tx, theta0, loss0=None) -> TuneCarry:
     return TuneCarry(theta0, programs.host_eval(tx.init, theta0), theta0, loss0, count)
 
 
-def _update_step(spec: Spec, tx, method=None):
+def _update_step(spec: Spec, tx):
     """The traceable ``(carry, smoothing, data, box) -> (carry, (loss, ok))`` of one Adam step
-    of every member (:func:`update_fn`). With ``method.reject_tol`` set, an exact step whose
-    loss is above the member's best times ``1 + reject_tol`` is handed to the rollback as a
-    non-finite one (back to the last accepted point, half the step size), and an accepted
-    exact step multiplies the step size by ``method.grow``, up to 1."""
+    of every member (:func:`update_fn`)."""
     vg = value_and_grad_fn(spec)
-    tol = None if method is None else method.reject_tol
-    grow = 1.0 if method is None else method.grow
 
     def update(carry: TuneCarry, smoothing, data, box):
         loss, grad, _ = vg(carry.theta, smoothing, data)
         ok = member_finite(grad, loss)
-        value = loss
-        if tol is not None:
-            worse = (smoothing == 0) & ok & (loss > carry.best_loss * (1.0 + tol))
-            value = jnp.where(worse, jnp.nan, loss)
-        updates, opt_state = tx.update(grad, carry.opt_state, carry.theta, value=value)
-        if tol is not None and grow != 1.0:
-            taken = (smoothing == 0) & ok & ~worse
-            scale = opt_state.scale
-            scale = jnp.where(taken, jnp.minimum(scale * grow, 1.0), scale).astype(scale.dtype)
-            opt_state = opt_state._replace(scale=scale)
+        updates, opt_state = tx.update(grad, carry.opt_state, carry.theta, value=loss)
         theta = jnp.clip(optax.apply_updates(carry.theta, updates), box[0], box[1])
         exact = jnp.where((smoothing == 0) & ok, loss, jnp.inf)
         best_theta, best_loss = _improve(carry.best_theta, carry.best_loss, carry.theta, exact)
@@ -393,7 +379,7 @@ def update_fn(spec: Spec, method=1.0):
 
 @lru_cache(maxsize=64)
 def _update_fn(spec: Spec, fixed):
-    step = _update_step(spec, make_optimizer(fixed), fixed)
+    step = _update_step(spec, make_optimizer(fixed))
 
     def update(carry, smoothing, data, box):
         carry, (loss, ok) = step(carry, smoothing, data, box)
@@ -424,7 +410,7 @@ def steps_fn(spec: Spec, method=1.0, max_steps: int = MAX_STEPS):
 def _steps_fn(spec: Spec, fixed, max_steps: int):
     tx = make_optimizer(fixed)
     inner = inner_optimizer(fixed)
-    step = _update_step(spec, tx, fixed)
+    step = _update_step(spec, tx)
     m = spec.layout.n_members
 
     def run(carry: TuneCarry, n, smoothing, exact, restart, data, box):

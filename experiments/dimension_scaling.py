@@ -22,7 +22,13 @@ npid+pva+coulomb+spline156 160 yd3   nominal
 npid+pva+coulomb+spline108 112 yd4   test_bed
 pid+spline125              128 yd2   nominal
 pid+spline61               64  yd6   test_bed
+pid+spline125              128 yd5   test_bed
+npid+pva+coulomb+spline156 160 yd1   test_bed
 ========================  ===  ====  ==========
+
+The last two were added after the 190bc9b table below (held out: chosen before any run on
+them, on trajectories no other row uses), to see whether the gradient's lead at n >= 128 on
+the nominal plant holds on the test bed; the first five are as they were.
 
 The loss: the exact RMSE of the best gains found, relative to the start's (the thesis' gains,
 zero feedforward), on the tuning run itself (10 s, 1 substep); for the gradient it is
@@ -49,7 +55,8 @@ full, ...), so a slow spell of the machine hits all of them. Writes ``dimension_
 and ``.csv`` into ``--out``.
 
 Run from the repository root: ``PYTHONPATH=. python experiments/dimension_scaling.py`` (the
-issue's run: 3 seeds, 20 s, five problems, about 30 min on a 2-core CPU). A short check:
+issue's run: 3 seeds, 20 s, seven problems; the five took 17 min alone at 190bc9b, so about
+24 min alone, each problem about 3.5 min: 9 runs of 20 s and its warm-up). A short check:
 ``--problems 0 --seeds 1 --budget 3``.
 
 **Measured** (``--seeds 3 --budget 20``, then named ``--gradient preset,capped``, where
@@ -202,6 +209,67 @@ Alone, full CMA-ES makes about 1000 generations in 20 s on every row (81–289 u
 above), and the full ratio gets harder: both targets are met on 2 of 5 (n = 160 and 128); the
 test-bed PID meets the separable one (0.89) and misses the full one (0.98). Time to full
 CMA-ES's 20 s loss: n = 128 2.2 s (seeds 2.2, 2.2, 0.8), n = 160 0.3 s: within 4 s at n ≥ 128.
+
+**Round 5 (dimscale helper, 08:00–09:30 UTC, a 2-core CPU shared with three other helpers,
+load average 5–7).** Nothing adopted: the preset is the one measured above.
+
+*The two new test-bed rows* (``--problems 5,6 --seeds 3 --budget 20``, 08:19–08:27 UTC, load
+average 5–7, so the counts are about half of an idle run's):
+
+=====================  ===  =================  =================  =================  =====  ======
+problem                n    preset             sep CMA-ES         full CMA-ES        / sep  / full
+=====================  ===  =================  =================  =================  =====  ======
+pid+spline125 yd5 tb   128  0.649 (90)         0.648 (580)        0.654 (133)        1.00   0.99
+npid spline156 yd1 tb  160  0.782 (73)         0.794 (507)        1.000 (118)        0.98   0.78
+=====================  ===  =================  =================  =================  =====  ======
+
+Spread [min–max], same rows: preset 0.648–0.897, 0.782 (every seed the same); sep
+0.647–0.648, 0.778–0.822; full 0.652–0.839, 0.951–1.000.
+Time to full CMA-ES's 20 s median: 9.8 s (seeds 9.6, 10.1, never) and 0.7 s. So at n >= 128
+on the test bed the gradient ties separable CMA-ES (both rows) and beats full CMA-ES on the
+NPID only: its lead on the nominal rows (0.46-0.49x) does not carry over. On pid+spline125
+yd5 all three methods end within 1 % of each other (0.648-0.654) on 7 of 9 runs: a level
+they share.
+
+*The n = 80 row's plateau is a level CMA-ES converges to too.* Separable CMA-ES from the
+same start for 3000 generations (seed 0, counts: the same bits at any load; best loss at
+generation 250, 500, 1000, 1250-3000): 0.4071, 0.3905, 0.3899, 0.3898. The gradient's best at
+140-160 steps is 0.3913. Its targets (<= 0.9x separable's 0.390, <= 0.8x full's 0.416: 0.351
+and 0.333) are below what separable CMA-ES reaches in 3000 generations (about 60 s alone), so
+no method tested meets them there: the row measures a tie at a shared optimum, not a gap.
+
+*Variants of the gradient step, at equal step counts* (seed 0, the preset's settings plus
+the variant, the tuner's own Gradient phase stepped N times, ``steps`` 30 as in the
+budgeted runs; best loss relative to the start; code in commit 6a98f44, reverted after):
+
+* **A step rejected when the exact loss rises** (``reject_tol``: an exact step above the
+  member's best times ``1 + tol`` goes to the NaN rollback, back to the last accepted point
+  at half the step; ``step_grow`` x1.5 per accepted step, up to 1). Test-bed NPID (n = 112,
+  100 steps; preset 0.8473): tol 0 0.9425 (the forward and the reverse program's losses of
+  the same point differ in their last bits, so tol 0 rejects a repeat of the best), tol 0 +
+  grow 0.9257, tol 1e-6 + grow 0.9257, tol 0.15 0.8473. NPID n = 80 (160 steps; preset
+  0.3913): tol 1e-6 + grow 0.4271, with a member held at 0.572 from step 20 to 100 (no step
+  down to 1/2^20 of its size lowered the loss: a kink). The preset's members do go uphill
+  (test-bed NPID: the scale-1 member from 0.887 at step 5 to 1.1-1.2 by step 50, the 0.4x one
+  from 0.847 at step 40 to 1.03 at 50), but a descent kept monotone ends higher: the
+  non-monotone path is what reaches the lower points.
+* **A gradient averaged over sensor-noise keys** (``noise_keys`` 4: the gradient of the mean
+  loss over keys 0-3 in one vmapped batch, the reported and best loss key 0's, the problem's
+  own). Test-bed NPID at 100 steps: 0.8449 against 0.8473, at 1.5x the CPU a step (0.49
+  against 0.32 s, under load): no gain at equal time. On the test-bed PID rows the key does
+  not enter the loss (the PID reads no pressure sensor, and the encoder has no noise): the same
+  bits as the preset.
+* **Another step scale in the duplicate member.** With the base gains fixed (the NPID rows)
+  every start is the same point, so start 3 (scale 1) repeats start 0; scales (1, 4, 0.4,
+  0.15) on the test-bed NPID: 0.8473 (start 3 0.8475), the same.
+* **A cosine decay of the rate** (``lr_schedule="cosine"``, over ``steps`` 30 to 0.1x, then
+  constant): test-bed NPID 0.8624 at 100 steps, worse.
+
+What is still short: 2 of 5 (of the first five) meet both ratios, and 3 of 7 with the two
+new rows counted (n = 160 and 128 nominal; the new NPID row meets the full ratio alone). On 3
+of the 4 rows that miss, the gradient ties the better CMA-ES at a level both reach (n = 80,
+the two new test-bed rows); on the test-bed NPID y_d4 CMA-ES alone gets lower (0.747 against
+0.847).
 """
 
 from __future__ import annotations
@@ -233,6 +301,10 @@ PROBLEMS = (
     ("npid+pva+coulomb+spline108", NPID_FF, "yd4", "test_bed"),
     ("pid+spline125", None, "yd2", "nominal"),
     ("pid+spline61", None, "yd6", "test_bed"),
+    # Added at 190bc9b+ (held out: chosen before any run on them, on trajectories no row
+    # used, to see whether the gradient's lead at n >= 128 holds on the test bed too):
+    ("pid+spline125", None, "yd5", "test_bed"),
+    ("npid+pva+coulomb+spline156", NPID_FF, "yd1", "test_bed"),
 )
 PLANTS = {"nominal": PlantParams, "test_bed": PlantParams.test_bed}
 GRADIENT_CONFIGS = {

@@ -47,6 +47,13 @@ feedforward now run, :mod:`tuning.presets`; on the NPID rows, whose tuned leaves
 linear, it is ``capped``, the same program), plus the variants the choice was made from (8 s,
 1 seed, under load; see the end).
 
+On the test-bed rows (``--heldout-keys K``, 8; 0: off) also the best gains' loss on sensor-noise
+keys 1 … K, each relative to the start's on the same key, their mean (median over seeds), and
+its ratios gradient / separable and / full, computed after each timed run: key 0 is the
+one every method tunes and is judged on, and a gain that holds on other keys is one that does
+not come from fitting key 0's noise (the round-5 note below). The PID reads no pressure sensor
+and the encoder has no noise, so on the PID rows these equal the key-0 numbers.
+
 Per problem and method: the median over seeds of the final loss [min–max], the ratios of the
 medians gradient / separable and gradient / full, and the time the gradient (median over
 seeds of the first record at or below the target) needs to reach full CMA-ES's median loss at
@@ -363,7 +370,8 @@ def gradient_config(controller: str, plant_name: str, variant: dict, args, seed:
 
 
 def run_gradient(prob, variant, args, seed, budget):
-    """``(curve [(s, best loss)], final loss, records)`` of one ``tuning.autotune`` call."""
+    """``(curve [(s, best loss)], final loss, records, wall s, best gains)`` of one
+    ``tuning.autotune`` call."""
     controller, fields, traj, plant_name = prob
     cfg = gradient_config(controller, plant_name, variant, args, seed, budget)
     curve, t0 = [], time.perf_counter()
@@ -377,7 +385,7 @@ def run_gradient(prob, variant, args, seed, budget):
     )  # fmt: skip
     final = res.rmse_per_trajectory[traj] / res.rmse_thesis[traj]
     curve.append((res.wall_s, final))
-    return curve, final, len(res.history), res.wall_s
+    return curve, final, len(res.history), res.wall_s, res.per_trajectory[traj]
 
 
 def cma_problem(prob, args):
@@ -388,7 +396,8 @@ def cma_problem(prob, args):
 
 
 def run_cma(p: Problem, budget, seed, diagonal):
-    """``(curve, final loss, generations, wall s)`` of pycma for ``budget`` s."""
+    """``(curve, final loss, generations, wall s, best gains)`` of pycma for ``budget`` s (the
+    start's gains where no candidate beat them)."""
     import cma
 
     lo, hi = p.space.log_lo, p.space.log_hi
@@ -399,14 +408,37 @@ def run_cma(p: Problem, budget, seed, diagonal):
     t0 = time.perf_counter()
     es = cma.CMAEvolutionStrategy(np.clip(p.thesis_theta()[0], lo, hi), 0.5, opts)
     best, curve, gens = np.inf, [], 0
+    best_x = p.thesis_theta()[0]
     while time.perf_counter() - t0 < budget:
         x = np.asarray(es.ask())
         loss = np.asarray(p.exact_loss(x))
         told = np.where(np.isfinite(loss), loss, BAD)
         es.tell(list(x), list(told))
-        best, gens = min(best, float(told.min())), gens + 1
+        i = int(np.argmin(told))
+        if told[i] < min(best, 1.0):
+            best_x = x[i]
+        best, gens = min(best, float(told[i])), gens + 1
         curve.append((time.perf_counter() - t0, best))
-    return curve, min(best, 1.0), gens, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    return curve, min(best, 1.0), gens, wall, p.space.gains_with(p.base_gains[0], best_x)
+
+
+def heldout_fn(p: Problem, keys: int):
+    """``gains -> RMSE (keys,)``: the run of ``gains`` on the problem's trajectory and plant
+    (10 s, 1 substep, as tuned) with sensor-noise keys ``1 … keys`` (``jax.random.PRNGKey``;
+    key 0 is the problem's own, :func:`pneujax.plant.default_key`), one vmapped program."""
+    refs, y0, params = p.data[0][0], p.data[1][0], p.params
+    ks = np.arange(1, keys + 1)
+
+    def rmse(gains):
+        def one(k):
+            return pneujax.tracking_rmse(
+                p.ctrl.name, gains, refs, y0, params, p.dt, 1, key=jax.random.PRNGKey(k)
+            )
+
+        return jax.vmap(one)(ks)
+
+    return jax.jit(rmse)
 
 
 def time_to(curve, target):
@@ -433,6 +465,10 @@ def run_problem(prob, args):
         run_gradient(prob, variant, args, WARMUP_SEED, args.warmup)
     run_cma(pop, 0.1, WARMUP_SEED, False)
     print(f"  warm-up {time.perf_counter() - t:.1f} s", flush=True)
+    heldout, start = None, None
+    if args.heldout_keys and prob[3] != "nominal":  # the plants with sensor noise
+        heldout = heldout_fn(pop, args.heldout_keys)
+        start = np.asarray(heldout(pop.space.gains_with(pop.base_gains[0], pop.thesis_theta()[0])))
     runs = {m: [] for m in [*grads, *CMA]}
     for s in range(args.seeds):
         for m in runs:
@@ -440,8 +476,15 @@ def run_problem(prob, args):
                 out = run_gradient(prob, grads[m], args, s, args.budget)
             else:
                 out = run_cma(pop, args.budget, s, m == "cma_sep")
+            # outside the timed run: the best gains on the held-out noise keys, relative to
+            # the start's on the same keys (mean over keys)
+            keys = (
+                np.nan if heldout is None else float(np.mean(np.asarray(heldout(out[4])) / start))
+            )
+            out = (*out[:4], keys)
             runs[m].append(out)
-            print(f"  {m} seed {s}: {out[1]:.4f} ({out[2]} records, {out[3]:.1f} s)", flush=True)
+            print(f"  {m} seed {s}: {out[1]:.4f} ({out[2]} records, {out[3]:.1f} s), "
+                  f"held-out keys {keys:.4f}", flush=True)  # fmt: skip
     return runs
 
 
@@ -452,11 +495,13 @@ def summarise(prob, n, runs, args):
     for m, f in finals.items():
         row[m], row[f"{m}_min"], row[f"{m}_max"] = np.median(f), f.min(), f.max()
         row[f"{m}_count"] = int(np.median([r[2] for r in runs[m]]))
+        row[f"{m}_keys"] = float(np.median([r[4] for r in runs[m]]))
     for m in runs:
         if not m.startswith("gradient"):
             continue
         for c in CMA:
             row[f"{m}/{c}"] = row[m] / row[c]
+            row[f"{m}/{c}_keys"] = row[f"{m}_keys"] / row[f"{c}_keys"]
         times = [time_to(r[0], row["cma_full"]) for r in runs[m]]
         row[f"{m}_t_full"] = np.nanmedian(times) if np.any(np.isfinite(times)) else np.nan
         row[f"{m}_t_full_all"] = ";".join(f"{x:.1f}" for x in times)
@@ -472,6 +517,8 @@ def table(rows, args) -> str:
     head = ["problem", "n"] + [f"{m} (count)" for m in methods]
     for g in args.gradient:
         head += [f"{g} / sep", f"{g} / full", f"{g}: s to full's {args.budget:g} s loss"]
+    head += [f"{m} keys 1–{args.heldout_keys}" for m in methods]
+    head += [f"{g} / sep, / full, keys 1–{args.heldout_keys}" for g in args.gradient]
     lines = [
         f"Final exact loss relative to the start (RMSE / RMSE of the thesis' gains, "
         f"{args.duration:g} s runs, 1 substep), median over {args.seeds} seed(s) [min–max], "
@@ -491,6 +538,12 @@ def table(rows, args) -> str:
             m = f"gradient:{g}"
             cells += [fmt(r[f"{m}/cma_sep"], ".2f"), fmt(r[f"{m}/cma_full"], ".2f"),
                       f"{fmt(r[f'{m}_t_full'], '.1f')} ({r[f'{m}_t_full_all']})"]  # fmt: skip
+        cells += [fmt(r[f"{m}_keys"]) for m in methods]
+        for g in args.gradient:
+            m = f"gradient:{g}"
+            cells.append(
+                f"{fmt(r[f'{m}/cma_sep_keys'], '.2f')}, {fmt(r[f'{m}/cma_full_keys'], '.2f')}"
+            )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -505,12 +558,15 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=float, default=3.0, help="the warm-up call's budget, s")
     ap.add_argument("--duration", type=float, default=10.0, help="run length, s (10)")
     ap.add_argument("--steps", type=int, default=30, help="gradient: TuneConfig.steps (30)")
+    ap.add_argument("--heldout-keys", type=int, default=8,
+                    help="test-bed rows: also the best gains' loss on sensor-noise keys 1..K "
+                         "(8; 0: off), outside the timed runs")  # fmt: skip
     ap.add_argument("--out", default="results/dimension_scaling")
     args = ap.parse_args(argv)
     args.gradient = [g.strip() for g in args.gradient.split(",")]
     bad = [g for g in args.gradient if g not in GRADIENT_CONFIGS]
-    if bad or args.seeds < 1 or args.budget <= 0:
-        raise SystemExit(f"bad --gradient {bad} / --seeds / --budget")
+    if bad or args.seeds < 1 or args.budget <= 0 or args.heldout_keys < 0:
+        raise SystemExit(f"bad --gradient {bad} / --seeds / --budget / --heldout-keys")
     rows = []
     for i in (int(x) for x in args.problems.split(",")):
         prob = PROBLEMS[i]

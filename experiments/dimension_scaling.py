@@ -272,11 +272,42 @@ budgeted runs; best loss relative to the start; code in commit 6a98f44, reverted
 * **A cosine decay of the rate** (``lr_schedule="cosine"``, over ``steps`` 30 to 0.1x, then
   constant): test-bed NPID 0.8624 at 100 steps, worse.
 
-What is still short: 2 of 5 (of the first five) meet both ratios, and 3 of 7 with the two
-new rows counted (n = 160 and 128 nominal; the new NPID row meets the full ratio alone). On 3
-of the 4 rows that miss, the gradient ties the better CMA-ES at a level both reach (n = 80,
-the two new test-bed rows); on the test-bed NPID y_d4 CMA-ES alone gets lower (0.747 against
-0.847).
+*Where CMA-ES's lead on the test bed comes from: key 0's noise.* Every method tunes on the
+sensor noise of key 0 and is judged on it. The best gains on keys 1-7 (relative to the start's
+on each key; ``/tmp``-scale check, counts, seed 0): the start 1.000; the gradient's best at
+60 steps 0.847 on key 0, 0.850 (0.849-0.851) on keys 1-7; a full CMA-ES run of 1000
+generations (about its 20 s alone) 0.747 on key 0, 0.943 (0.766-1.071) on keys 1-7. The
+gradient from that CMA-ES endpoint (80 steps) stays at 0.747: a point of key 0's landscape
+that its gradient does not leave either. So CMA-ES's extra 0.1 on the test-bed NPID y_d4 is a
+fit to one noise realisation (a 108-coefficient feedforward can replay it), which a run on
+the plant, whose noise never repeats, would not see; the gradient's gain holds on every key.
+
+The table's test-bed NPID rows with the held-out keys (``--problems 2,6 --seeds 3 --budget
+20``, the default ``--heldout-keys 8``, 08:34-08:41 UTC, load average 4-7: CMA-ES got
+422-843 generations against about 1100 alone; key 0, then keys 1-8, median over the seeds):
+
+=====================  ===  ===============  ===============  ===============  ==========
+problem                n    preset           sep CMA-ES       full CMA-ES      / sep, full
+=====================  ===  ===============  ===============  ===============  ==========
+npid spline108 yd4 tb  112  0.847 / 0.850    0.844 / 0.982    0.994 / 1.114    1.00, 0.85
+                                                                               0.87, 0.76
+npid spline156 yd1 tb  160  0.782 / 0.785    0.788 / 0.831    1.000 / 1.000    0.99, 0.78
+                                                                               0.94, 0.78
+=====================  ===  ===============  ===============  ===============  ==========
+
+(ratios: key 0 on the first line, keys 1-8 on the second). Spread over seeds on keys 1-8:
+preset 0.850 and 0.785 (every seed), sep 0.974-1.063 and 0.831-0.884, full 1.000-1.163 and
+1.000. Under this load, on keys 1-8 the y_d4 row meets both ratios (0.87, 0.76) where on key
+0 it meets neither; alone, full CMA-ES's 1000 generations give 0.943 there, which would make
+the full ratio 0.90. On y_d1 separable CMA-ES's gain holds on the other keys better (0.831),
+and the ratio is 0.94.
+
+What is still short: on key 0 (the issue's loss), 2 of 5 of the first five rows meet both
+ratios (n = 160 and 128 nominal), 2 of 7 with the new rows (y_d1 tb meets the full one
+alone). On 3 of the 5 rows that miss, the gradient ties the better CMA-ES at a level both
+reach (n = 80; the two new test-bed rows); on the test-bed NPID y_d4 CMA-ES gets lower on key
+0 by fitting its noise (above). The full table alone, with the held-out columns, is the
+lead's run.
 """
 
 from __future__ import annotations

@@ -81,6 +81,13 @@ the tuner: ``experiments/dimension_scaling.py`` (``TuneConfig.step_cap``, :mod:`
 Where the tracking error is as small as the sensor's effects (y_d4 above), one key's gradient
 is partly noise: averaging keys in the loss would be the remedy there (not done: the tuner's
 loss has one fixed key).
+
+Checked in the tuner (round 5, ``experiments/dimension_scaling.py``'s docstring): a gradient
+averaged over 4 keys (key 0's loss kept as the judged one) ends where the one-key gradient
+does (0.845 against 0.847 at 100 steps, 1.5x the CPU a step), and the one-key gradient's
+gain is not a fit to key 0: its best gains are 0.850 (0.849-0.851) of the start on keys 1-7
+against 0.847 on key 0. It is CMA-ES's that is: a full CMA-ES run of 1000 generations ends
+at 0.747 on key 0 and 0.943 (0.766-1.071) on keys 1-7.
 """
 
 from __future__ import annotations

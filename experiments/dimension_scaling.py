@@ -238,12 +238,13 @@ NPID only: its lead on the nominal rows (0.46-0.49x) does not carry over. On pid
 yd5 all three methods end within 1 % of each other (0.648-0.654) on 7 of 9 runs: a level
 they share.
 
-*The n = 80 row's plateau is a level CMA-ES converges to too.* Separable CMA-ES from the
-same start for 3000 generations (seed 0, counts: the same bits at any load; best loss at
-generation 250, 500, 1000, 1250-3000): 0.4071, 0.3905, 0.3899, 0.3898. The gradient's best at
-140-160 steps is 0.3913. Its targets (<= 0.9x separable's 0.390, <= 0.8x full's 0.416: 0.351
-and 0.333) are below what separable CMA-ES reaches in 3000 generations (about 60 s alone), so
-no method tested meets them there: the row measures a tie at a shared optimum, not a gap.
+*The n = 80 row's plateau is a level CMA-ES converges to too.* Separable CMA-ES from the same
+start for 3000 generations (seed 0, counts: the same bits at any load; best loss at generation
+250, 500, 1000, 1250-3000): 0.4071, 0.3905, 0.3899, 0.3898. The gradient's best at 140-160
+steps is 0.3913 (a one-off check, pycma as in :func:`run_cma`, by counts). Its targets (<= 0.9x
+separable's 0.390, <= 0.8x full's 0.416: 0.351 and 0.333) are below what separable CMA-ES
+reaches in 3000 generations (about 60 s alone), so no method tested meets them there: the row
+measures a tie at a shared optimum, not a gap.
 
 *Variants of the gradient step, at equal step counts* (seed 0, the preset's settings plus
 the variant, the tuner's own Gradient phase stepped N times, ``steps`` 30 as in the
@@ -274,13 +275,13 @@ budgeted runs; best loss relative to the start; code in commit 6a98f44, reverted
 
 *Where CMA-ES's lead on the test bed comes from: key 0's noise.* Every method tunes on the
 sensor noise of key 0 and is judged on it. The best gains on keys 1-7 (relative to the start's
-on each key; ``/tmp``-scale check, counts, seed 0): the start 1.000; the gradient's best at
-60 steps 0.847 on key 0, 0.850 (0.849-0.851) on keys 1-7; a full CMA-ES run of 1000
-generations (about its 20 s alone) 0.747 on key 0, 0.943 (0.766-1.071) on keys 1-7. The
-gradient from that CMA-ES endpoint (80 steps) stays at 0.747: a point of key 0's landscape
-that its gradient does not leave either. So CMA-ES's extra 0.1 on the test-bed NPID y_d4 is a
-fit to one noise realisation (a 108-coefficient feedforward can replay it), which a run on
-the plant, whose noise never repeats, would not see; the gradient's gain holds on every key.
+on each key; a one-off check outside this script, counts, seed 0): the start 1.000; the
+gradient's best at 60 steps 0.847 on key 0, 0.850 (0.849-0.851) on keys 1-7; a full CMA-ES run
+of 1000 generations (about its 20 s alone) 0.747 on key 0, 0.943 (0.766-1.071) on keys 1-7. The
+gradient from that CMA-ES endpoint (80 steps) stays at 0.747: a point of key 0's landscape that
+its gradient does not leave either. So CMA-ES's extra 0.1 on the test-bed NPID y_d4 is a fit to
+one noise realisation (a 108-coefficient feedforward can replay it), which a run on the plant,
+whose noise never repeats, would not see; the gradient's gain holds on every key.
 
 The table's test-bed NPID rows with the held-out keys (``--problems 2,6 --seeds 3 --budget
 20``, the default ``--heldout-keys 8``, 08:34-08:41 UTC, load average 4-7: CMA-ES got

@@ -246,6 +246,14 @@ separable's 0.390, <= 0.8x full's 0.416: 0.351 and 0.333) are below what separab
 reaches in 3000 generations (about 60 s alone), so no method tested meets them there: the row
 measures a tie at a shared optimum, not a gap.
 
+*The test-bed PID row (n = 64, y_d6) is a matter of basins.* The same check there (seed 0,
+pycma seed 1 as the table's seed 0): separable CMA-ES 0.5282, 0.5157, 0.5153 at generations
+250, 1000, 1500-3000; full CMA-ES 0.5650, 0.5187, 0.5131 at 250, 1000, 2250-2500; the
+gradient's seed 0 0.4566 at 120 steps. So the gradient already ends below where both
+CMA-ES's converge from that seed, and the 20 s table's spread over seeds (gradient
+0.445-0.570, full 0.449-0.520) is which basin a seed falls into: a median ratio of 0.8 there
+needs a method that finds the better basins more often, not a faster descent.
+
 *Variants of the gradient step, at equal step counts* (seed 0, the preset's settings plus
 the variant, the tuner's own Gradient phase stepped N times, ``steps`` 30 as in the
 budgeted runs; best loss relative to the start; code in commit 6a98f44, reverted after):

@@ -340,7 +340,7 @@ def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searche
     monkeypatch.setattr(product, "_post_reserve", lambda plan: release.wait(30))
     monkeypatch.setattr(product, "WRITE_RESERVE", 4.9)  # the post waited for 0.1 s at most
 
-    def jobs(plan, ckpt, resume, progress, budget, ahead):
+    def jobs(plan, ckpt, resume, progress, budget, ahead, **_):
         budgets.append(budget)
         gains = {"yd3": {"kp": 1.0}}
         ran = types.SimpleNamespace(per_trajectory=gains, shared=None, note="")
@@ -358,7 +358,8 @@ def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searche
     assert res.status == RESULTS.time_budget and budgets[0] < 0.1
     # in time: its seconds are kept for it
     monkeypatch.setattr(product, "_post_reserve", lambda plan: 1.5)
-    assert product._budgeted_post_reserve(plan, time.perf_counter() + 30.0) == 1.5
+    reserve = product._PostReserve(plan, time.perf_counter() + 30.0)
+    assert reserve.measured(time.perf_counter() + 30.0) == 1.5
 
 
 def test_a_background_thread_starts_no_program_once_the_process_ends(monkeypatch):

@@ -6,8 +6,8 @@
 1. **the jobs** (:mod:`tuning.jobs`), each one :func:`tuning.autotune` (the single search):
    every controller's risk-only search (``w = 1``), its other front weights, and its
    constrained search; checkpointed per job (``checkpoint_dir``) and resumable (``resume``),
-   ``time_budget`` (optional, on the whole call) shared equally by the jobs still to run,
-   less what the pick and the held-out report are measured to need;
+   ``time_budget`` (optional, on the whole call) shared by the jobs still to run (the budget
+   plan, :func:`_run_jobs`), less what the pick and the held-out report are measured to need;
 2. **the front and the pick** (robust runs, :mod:`tuning.candidates`, :mod:`tuning.front`):
    the candidates of each trajectory judged on ``n_validation`` validation plants, and the pick
    per trajectory (what ``gains.json`` holds);
@@ -21,8 +21,9 @@ anything; :func:`run_plan` runs a plan (``tune_robust`` is the two in turn).
 
 **Background compilation** (``background_compile``, on by default): while the jobs run, a
 background thread builds the programs of the jobs, the pick and the held-out report in the
-order the run will need them (:func:`pneujax.programs.prefetch` of :func:`tuning.jobs.warm_job`
-and :func:`_warm_post`), so that their XLA compilations use a core the search leaves idle. It
+order the run will need them (:func:`pneujax.programs.prefetch` of :func:`prefetch_items`:
+:func:`tuning.jobs.warm_job` and :func:`_warm_post`; under a budget every ``w = 1`` job's metrics
+program first), so that their XLA compilations use a core the search leaves idle. It
 changes no result (an executable is the same whichever thread builds it, and the walk writes
 nothing a run reads), only when each program is built.
 
@@ -348,12 +349,14 @@ def tune_robust(
             the run stops by its counts). Compilation counts in it: the call returns within
             about ``time_budget`` + 1 s, whatever is built by then. It keeps
             :data:`WRITE_RESERVE` for the writers; a robust run then keeps what its pick and
-            held-out report need (run once on stand-in gains to compile and time them,
-            :func:`_post_reserve`, waited for at most until the writers' share: when they are
-            not built by then, no pick is made and ``gains`` holds the ``w = 1`` searches'
-            gains); the rest is shared equally by the jobs still to run, each of which uses
-            its share (:func:`tuning.autotune`'s open-ended gradient phase) and says in its
-            ``note`` what it could not build in time (:attr:`RobustResult.notes`).
+            held-out report need (run on stand-in gains beside the jobs to compile and time
+            them, :class:`_PostReserve`; when they are not measured by the end of the jobs,
+            or do not fit in what is left, no pick is made and ``gains`` holds the ``w = 1``
+            searches' gains); the rest is shared by the jobs still to run by the budget plan
+            (:func:`_run_jobs`: the ``w = 1`` jobs' programs first, the later jobs dropped
+            first under a tight cold budget), each job uses its share
+            (:func:`tuning.autotune`'s open-ended phases) and says in its ``note`` what it
+            could not build in time, and a job not run says so (:attr:`RobustResult.notes`).
         checkpoint_dir: Folder of the per-job checkpoints (written after every step; None:
             none). In a ``jax.distributed`` run give it in one process only.
         resume: True: continue every job from its checkpoint in ``checkpoint_dir``
@@ -400,32 +403,35 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from .jobs import load_checkpoints
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
-    ahead = None
+    ahead = pace = None
     if background_compile and _one_device():
         from pneujax import programs
 
-        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra), BUILDERS)
-    notes, post = [], True
+        items = prefetch_items(plan)
+        pace = _Pace(time.perf_counter(), items, _post_item(plan))
+        ahead = programs.prefetch(pace.items + list(prefetch_extra), BUILDERS)
+    notes, post, skipped = [], True, []
     try:
-        budget = end = None
+        budget = end = reserve = None
         if plan.time_budget is not None:
             end = t_call + plan.time_budget - WRITE_RESERVE
-            reserve = 0.0
             if plan.robust:
-                reserve = _budgeted_post_reserve(plan, end)
-                post = reserve is not None
-                if not post:
-                    notes.append(POST_NOTE)
-            budget = end - time.perf_counter() - (reserve or 0.0)
-        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead)
+                reserve = _PostReserve(plan, end, ahead, pace, _post_item(plan))
+            budget = end - time.perf_counter()
+        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead,
+                                 reserve=reserve, pace=pace, skipped=skipped)  # fmt: skip
         tune_s = time.perf_counter() - t_call
         results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-        notes += [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
-        if post and end is not None and plan.robust and time.perf_counter() + reserve > end:
-            # the jobs ran late (a cold w = 1 search may compile past its share): the pick and
-            # report, which take about ``reserve`` s, would end past the budget
-            post = False
-            notes.append(POST_NOTE)
+        job_notes = [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
+        if reserve is not None:
+            # the pick and report take about ``kept`` s (None: not measured by the end: their
+            # programs were not built in time); the jobs may have run late (a cold w = 1
+            # search may compile past its share)
+            kept = reserve.measured(end)
+            post = kept is not None and time.perf_counter() + kept <= end
+            if not post:
+                notes.append(POST_NOTE)
+        notes += job_notes + skipped
         if post:
             front, held, picks = _pick_and_report(plan, jobs, results)
         else:  # the w = 1 searches' own gains
@@ -494,26 +500,82 @@ def _one_device() -> bool:
 
 
 def prefetch_items(plan: RobustPlan) -> list:
-    """The background builder's items for ``plan``, in the order the run needs them: each
-    job's search (:func:`tuning.jobs.warm_job`), then the pick and the held-out report
-    (:func:`_warm_post`); a budgeted robust run needs the pick and the report first (it
-    measures them before the jobs, :func:`_post_reserve`). Each is a callable for
-    :func:`pneujax.programs.prefetch`; job ``i``'s is item ``i + _post_first(plan)``."""
+    """The background builder's items for ``plan``, in the order the run needs them, each a
+    callable for :func:`pneujax.programs.prefetch`:
+
+    - without a ``time_budget``: each job's search (:func:`tuning.jobs.warm_job`), then the
+      pick and the held-out report (:func:`_warm_post`; robust runs);
+    - with one (the budget plan, :func:`_run_jobs`): first every ``w = 1`` job's forward
+      metrics program (:func:`tuning.jobs.warm_metrics`), which its search needs first and
+      the pick and the report use too, so that every controller can search (CMA-ES needs
+      nothing else) before any steps program is built; then each ``w = 1`` job's whole walk
+      (its gradient steps program); then the pick and the report; then the later jobs (front
+      weights, the constrained searches), which a tight budget drops first.
+
+    Job ``i``'s whole walk is item :func:`_job_item`; under a budget, ``w = 1`` job ``i``'s
+    metrics program is item ``i``."""
     from functools import partial
 
-    from .jobs import warm_job
+    from .jobs import warm_job, warm_metrics
 
-    items = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
-    if plan.robust:
-        post = partial(_warm_post, plan)
-        items = [post, *items] if _post_first(plan) else [*items, post]
-    return items
+    walks = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
+    post = [partial(_warm_post, plan)] if plan.robust else []
+    if plan.time_budget is None:
+        return walks + post
+    m = _n_first(plan)
+    first = [partial(warm_metrics, job, plan.trajectories, plan.params) for job in plan.jobs[:m]]
+    return first + walks[:m] + post + walks[m:]
 
 
-def _post_first(plan: RobustPlan) -> int:
-    """1 if the background builder walks the pick and the report before the jobs (a budgeted
-    robust run), else 0."""
-    return int(plan.robust and plan.time_budget is not None)
+def _n_first(plan: RobustPlan) -> int:
+    """How many ``w = 1`` jobs ``plan`` has (they come first, :func:`tuning.jobs.plan_jobs`)."""
+    return sum(job.weight == 1.0 for job in plan.jobs)
+
+
+def _job_item(plan: RobustPlan, i: int) -> int:
+    """The index of job ``i``'s whole walk among :func:`prefetch_items`."""
+    if plan.time_budget is None:
+        return i
+    m = _n_first(plan)
+    return m + i if i < m else 2 * m + int(plan.robust) + (i - m)
+
+
+def _post_item(plan: RobustPlan) -> int | None:
+    """The index of the pick's and report's item among :func:`prefetch_items` (None: not a
+    robust run)."""
+    if not plan.robust:
+        return None
+    return len(plan.jobs) if plan.time_budget is None else 2 * _n_first(plan)
+
+
+class _Pace:
+    """The background builder's items (``items``), each stamped when its walk ends, and the
+    builder's pace measured from those stamps: :meth:`eta`. The item at ``free`` (the pick
+    and the report, whose programs are the jobs' metrics programs) is not counted."""
+
+    def __init__(self, t0: float, items, free: int | None = None):
+        from functools import partial
+
+        self.t0, self.free, self.done = t0, free, {}
+        self.items = [partial(self._walk, i, item) for i, item in enumerate(items)]
+
+    def _walk(self, i: int, item) -> None:
+        item()
+        self.done[i] = time.perf_counter()
+
+    def eta(self, index: int, now: float) -> float:
+        """When items ``0 … index`` will have been walked (a ``time.perf_counter()`` value):
+        ``now`` if they were, else ``now`` + the items among them not walked yet × the
+        builder's seconds per item so far (its threads together; inf before any item
+        ended). Each item builds about one program (a job's metrics or steps program)."""
+        counted = [i for i in range(index + 1) if i != self.free]
+        todo = sum(i not in self.done for i in counted)
+        if todo == 0:
+            return now
+        n_done = sum(i != self.free for i in self.done)
+        if n_done == 0:
+            return float("inf")
+        return now + todo * (now - self.t0) / n_done
 
 
 def _stand_ins(plan: RobustPlan):
@@ -538,13 +600,15 @@ def _warm_post(plan: RobustPlan) -> None:
     _pick_and_report(plan, jobs, results)
 
 
-def _post_reserve(plan: RobustPlan) -> float:
-    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
-    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
-    and programs as the run's), which compiles their programs inside the budget, then timed
-    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+def _post_reserve(plan: RobustPlan, built: bool = False) -> float:
+    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run on
+    stand-in results (every job's gains the thesis', so the same candidates and programs as
+    the run's), once to compile their programs inside the budget (unless ``built``: the
+    background builder has built them), then timed on a run; the reserve is twice that, plus
+    0.5 s for the writers."""
     jobs, results = _stand_ins(plan)
-    _pick_and_report(plan, jobs, results)
+    if not built:
+        _pick_and_report(plan, jobs, results)
     t0 = time.perf_counter()
     _pick_and_report(plan, jobs, results)
     return 2.0 * (time.perf_counter() - t0) + 0.5
@@ -559,52 +623,131 @@ POST_NOTE = ("budget spent building: the pick and the held-out report were not b
              "gains.json holds the w = 1 searches' gains")  # fmt: skip
 
 
-def _budgeted_post_reserve(plan: RobustPlan, end: float) -> float | None:
-    """:func:`_post_reserve` on a daemon thread that a budgeted run stops waiting for at
-    ``end`` (a ``time.perf_counter()`` value; in a ``jax.distributed`` run it is always waited
-    for): its seconds, or None when its programs (the forward metrics programs at the report's
-    substeps, which the ``w = 1`` searches' reports use too) were not built by then. Its builds
-    then go on (daemon threads), and the searches find what they have built."""
-    import jax
+POST_GUESS = 0.1
+"""Share of what is left of a budgeted robust run that its jobs keep for the pick and the
+held-out report while :class:`_PostReserve` has not measured them yet. A guess: measured,
+they took 100 s warm for the three default controllers under a load of 6-8 on 2 cores (about
+half that alone), so a 60 s budget never holds them and a 600 s one does."""
 
-    from .autotune import _Warming
 
-    job = _Warming(lambda: _post_reserve(plan))
-    if not job.wait(float("inf") if jax.process_count() > 1 else end):
-        return None
-    return job.result()
+class _PostReserve:
+    """What a budgeted robust run keeps for its pick and held-out report, measured on a daemon
+    thread (a :class:`tuning.autotune._Warming`) that does not hold the jobs up.
+
+    With a background builder (``ahead``, ``pace``: :func:`run_plan`'s) the thread waits until
+    the builder has walked the pick's item (``item``: every ``w = 1`` job's programs and the
+    pick's are built), then times one run of the pick and the report on stand-in results
+    (:func:`_post_reserve`, ``built=True``): it runs on the core the builder leaves idle.
+    Without one it compiles and times them itself (:func:`_post_reserve`). In a
+    ``jax.distributed`` run it is measured before the jobs and always waited for (every
+    process must run the pick's collectives in one order).
+
+    Call it for the seconds the jobs keep now: the measurement once it is done and while it
+    fits in what is left before ``end``, else 0 (the pick will not be made: its time goes to
+    the jobs); 0 too while the builder's pace says the pick's programs will not be built by
+    ``end`` (:meth:`_Pace.eta`); else :data:`POST_GUESS` of what is left."""
+
+    def __init__(self, plan: RobustPlan, end: float, ahead=None, pace=None, item=None):
+        import jax
+
+        from .autotune import _Warming
+
+        self.end, self._pace, self._item = end, pace, item
+
+        def measure():
+            if ahead is None or item is None:
+                return _post_reserve(plan)
+            ahead.wait(item)
+            return _post_reserve(plan, built=True) if ahead.walked(item) else None
+
+        self._job = _Warming(measure)
+        if jax.process_count() > 1:
+            self._job.wait(float("inf"))
+
+    def measured(self, end: float) -> float | None:
+        """The measured seconds, waiting for them until ``end`` (a ``time.perf_counter()``
+        value), or None when they were not measured by then (its builds go on, daemon
+        threads)."""
+        import jax
+
+        if not self._job.wait(float("inf") if jax.process_count() > 1 else end):
+            return None
+        return self._job.result()
+
+    def __call__(self) -> float:
+        now = time.perf_counter()
+        left = max(self.end - now, 0.0)
+        got = self.measured(0.0)
+        if got is not None:
+            return got if got <= left else 0.0
+        if self._pace is not None and self._item is not None:
+            if self._pace.eta(self._item, now) >= self.end:
+                return 0.0
+        return POST_GUESS * left
+
+
+W1_FLOOR = 2.0
+"""Seconds of the budget a ``w = 1`` job that waits for its metrics program leaves to each
+``w = 1`` job after it (:func:`_run_jobs`)."""
 
 
 def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
               budget: float | None = None, ahead=None, clock=time.perf_counter,
-              search=None) -> tuple[dict, RESULTS]:  # fmt: skip
-    """Tune the jobs in turn (``budget`` s, if given, shared equally by the jobs still to run:
-    ``time_budget`` less what was spent and kept before them). A Ctrl-C keeps the jobs done and
-    the best so far of the one in progress, and runs no more. Returns ``({(controller, w):
-    TuneResult}, overall status)``.
+              search=None, reserve=None, pace=None,
+              skipped: list | None = None) -> tuple[dict, RESULTS]:  # fmt: skip
+    """Tune the jobs in turn. A Ctrl-C keeps the jobs done and the best so far of the one in
+    progress, and runs no more. Returns ``({(controller, w): TuneResult}, overall status)``.
 
-    With a budget and a background builder (``ahead``, :func:`pneujax.programs.prefetch` of
-    :func:`prefetch_items`), a job after the ``w = 1`` ones (a front weight, the constrained
-    search) starts only once its programs are built, waiting for them at most its share:
-    compilation counts in the budget, and such a job whose programs are not built within its
-    share is not started (it would compile past the budget), nor are the ones after it (their
-    programs come later); the status is then ``time_budget``. The ``w = 1`` searches always
-    run (they make ``gains.json``; a cold one may compile past its share).
+    The budget plan (``budget`` s, if given: ``time_budget`` less what was spent before the
+    jobs; ``reserve()``, if given, the seconds still kept for the pick and the report,
+    :class:`_PostReserve`). Each job's share is what is left divided equally among the jobs
+    still to run; compilation counts in it. With a background builder (``ahead``,
+    :func:`pneujax.programs.prefetch` of :func:`prefetch_items`; ``pace``, its
+    :class:`_Pace`):
+
+    - a ``w = 1`` job first waits for its forward metrics program (the first program its
+      search needs), while the builder builds the next jobs' (the ``w = 1`` jobs after it
+      could not use that time: their programs are building too), leaving each of them
+      :data:`W1_FLOOR` s; its share is then counted from the end of that wait;
+    - the later jobs (front weights, the constrained searches) count in a ``w = 1`` job's
+      share only when their first one's programs are built, or would be by the time it would
+      start at the builder's pace so far (:meth:`_Pace.eta`); otherwise the ``w = 1`` jobs
+      share what is left among themselves (a tight cold budget drops the later jobs first);
+    - a later job starts only once its programs are built, waiting for them at most its
+      share: such a job whose programs are not built within its share is not started (it
+      would compile past the budget), nor are the ones after it (their programs come
+      later); each says so in ``skipped`` (``"<controller> (w = <weight>): not run: ..."``
+      lines) and the status is ``time_budget``.
+
+    The ``w = 1`` searches always run (they make ``gains.json``; a cold one whose metrics
+    program is not built within its share returns the start's gains and says so in its
+    note). A job that ends early hands what it left on to the jobs after it.
     ``clock`` and ``search`` (:func:`tuning.autotune`) are injectable for tests."""
     if search is None:
         from .autotune import autotune as search
 
     results, status = {}, RESULTS.successful
-    t_all, n = clock(), len(plan.jobs)
+    t_all, n, m = clock(), len(plan.jobs), _n_first(plan)
+    kept = (lambda: 0.0) if reserve is None else reserve
+
+    def left():
+        return budget - (clock() - t_all) - kept()
+
     for i, job in enumerate(plan.jobs):
         cfg = job.config
         if budget is not None:
-            left = budget - (clock() - t_all)
-            if ahead is not None and job.weight != 1.0:  # a w = 1 job always runs
-                if left <= 0 or not ahead.wait(i + _post_first(plan), left / (n - i)):
+            if job.weight == 1.0 and ahead is not None and plan.time_budget is not None:
+                ahead.wait(i, left() - (m - i - 1) * W1_FLOOR)  # its metrics program
+            elif job.weight != 1.0 and ahead is not None:
+                k = n - i
+                if left() <= 0 or not ahead.wait(_job_item(plan, i), left() / k):
+                    if skipped is not None:
+                        why = "its programs were not built within its share of the budget"
+                        skipped += [f"{j.controller} (w = {j.weight}): not run: {why}"
+                                    for j in plan.jobs[i:]]  # fmt: skip
                     return results, RESULTS.time_budget
-                left = budget - (clock() - t_all)
-            cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
+            share = left() / _sharers(plan, i, ahead, pace, left(), clock())
+            cfg = dataclasses.replace(cfg, time_budget=max(share, 1e-3))
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
         try:
@@ -623,6 +766,32 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
         if res.status != RESULTS.successful:
             status = res.status
     return results, status
+
+
+def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> int:
+    """How many jobs share what is left at job ``i`` (:func:`_run_jobs`): all those still to
+    run, but at a ``w = 1`` job with a background builder (``ahead``) and its pace (``pace``,
+    :meth:`_Pace.eta`; None: count by what is built only), a later job only when its
+    programs are built or would be by the time it would start: a later ``w = 1`` job by its
+    metrics program (under a budget, item ``k``; it runs anyway, on what is left when its turn
+    comes), the front and constrained jobs by the first one's whole walk."""
+    n, m = len(plan.jobs), _n_first(plan)
+    if i >= m or ahead is None:
+        return n - i
+    w1 = m - i
+    if pace is not None and plan.time_budget is not None:
+        share = left / (m - i)
+        w1 = 1 + sum(ahead.walked(k) or pace.eta(k, now) <= now + (k - i) * share
+                     for k in range(i + 1, m))  # fmt: skip
+    if m == n:
+        return w1
+    item = _job_item(plan, m)
+    if ahead.walked(item):
+        return n - i
+    start = now + (m - i) * left / (n - i)  # when the first later job would start
+    if pace is not None and pace.eta(item, now) <= start:
+        return n - i
+    return w1
 
 
 def _callbacks(plan: RobustPlan, job: Job, checkpoint_dir, progress, t0: float):

@@ -283,6 +283,9 @@ def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_f
 
     pace, end = Pace(), time.perf_counter() + 50.0
     built = product._PostReserve(_plan(["pid"]), end, Ahead(), pace, item=2)
+    guess = pytest.approx(product.POST_GUESS * 50.0, rel=0.05)
+    assert built() == guess and calls == []  # no pace yet (eta inf): the guess
+    pace.eta_at = end + 1.0
     assert built() == 0.0 and calls == []  # not built by the end at the pace so far
     pace.eta_at = end - 10.0
     assert built() == pytest.approx(product.POST_GUESS * 50.0, rel=0.05)

@@ -645,7 +645,8 @@ class _PostReserve:
     Call it for the seconds the jobs keep now: the measurement once it is done and while it
     fits in what is left before ``end``, else 0 (the pick will not be made: its time goes to
     the jobs); 0 too while the builder's pace says the pick's programs will not be built by
-    ``end`` (:meth:`_Pace.eta`); else :data:`POST_GUESS` of what is left."""
+    ``end`` (:meth:`_Pace.eta`, once it has a pace); else :data:`POST_GUESS` of what is
+    left."""
 
     def __init__(self, plan: RobustPlan, end: float, ahead=None, pace=None, item=None):
         import jax
@@ -681,7 +682,8 @@ class _PostReserve:
         if got is not None:
             return got if got <= left else 0.0
         if self._pace is not None and self._item is not None:
-            if self._pace.eta(self._item, now) >= self.end:
+            eta = self._pace.eta(self._item, now)  # inf: no pace yet (nothing walked)
+            if self.end <= eta < float("inf"):
                 return 0.0
         return POST_GUESS * left
 
@@ -726,7 +728,7 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
     if search is None:
         from .autotune import autotune as search
 
-    results, status = {}, RESULTS.successful
+    results, status, late = {}, RESULTS.successful, False
     t_all, n, m = clock(), len(plan.jobs), _n_first(plan)
     kept = (lambda: 0.0) if reserve is None else reserve
 
@@ -746,8 +748,11 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
                         skipped += [f"{j.controller} (w = {j.weight}): not run: {why}"
                                     for j in plan.jobs[i:]]  # fmt: skip
                     return results, RESULTS.time_budget
-            share = left() / _sharers(plan, i, ahead, pace, left(), clock())
-            cfg = dataclasses.replace(cfg, time_budget=max(share, 1e-3))
+            share = max(left() / _sharers(plan, i, ahead, pace, left(), clock()), 1e-3)
+            cfg = dataclasses.replace(cfg, time_budget=share)
+            late = job.key not in resume and _steps_late(plan, i, cfg, ahead, pace, clock())
+            if late:
+                cfg = dataclasses.replace(cfg, hybrid_fraction=COLD_HYBRID_FRACTION)
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
         try:
@@ -760,12 +765,38 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
         finally:
             if progress is not None:
                 progress(job, None, time.perf_counter() - t0)
+        if budget is not None and late:
+            res.note = "; ".join(filter(None, [res.note, COLD_NOTE]))
         results[job.key] = res
         if res.status == RESULTS.interrupted:
             return results, res.status
         if res.status != RESULTS.successful:
             status = res.status
     return results, status
+
+
+COLD_HYBRID_FRACTION = 0.9
+"""``hybrid_fraction`` of a budgeted ``w = 1`` hybrid job whose gradient steps program the
+builder's pace says will come after its CMA-ES deadline (:func:`_steps_late`): CMA-ES keeps
+the time the gradient phase would have spent waiting, idle, for a program that comes too late
+(the last 10 % stays the gradient's, should it come sooner)."""
+
+COLD_NOTE = "CMA-ES kept the gradient's share (its steps program was not expected in time)"
+
+
+def _steps_late(plan: RobustPlan, i: int, cfg, ahead, pace, now: float) -> bool:
+    """Whether ``w = 1`` job ``i`` (a budgeted hybrid, on ``cfg``'s share) would wait, idle,
+    for its gradient steps program: it is not built, and the builder's pace
+    (:meth:`_Pace.eta` of the job's whole walk) puts it after the job's CMA-ES deadline (its
+    ``hybrid_fraction`` of the share from ``now``)."""
+    if plan.jobs[i].weight != 1.0 or cfg.method != "hybrid" or pace is None or ahead is None:
+        return False
+    if plan.time_budget is None or cfg.hybrid_fraction >= COLD_HYBRID_FRACTION:
+        return False
+    item = _job_item(plan, i)
+    if ahead.walked(item):
+        return False
+    return pace.eta(item, now) > now + cfg.hybrid_fraction * cfg.time_budget
 
 
 def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> int:

@@ -223,21 +223,24 @@ def test_the_kept_reserve_is_taken_from_every_share():
     assert [s for _, s in shares] == pytest.approx([18.0, 18.0])  # (40 - 4) / 2, then 18 left
 
 
-def test_the_pace_counts_the_builders_items_per_second():
+def test_the_pace_plays_the_builders_threads_forward_at_the_mean_item_time():
     import time
 
     t0 = time.perf_counter()
     calls = []
     pace = product._Pace(t0, [functools.partial(calls.append, i) for i in range(5)], free=2)
+    assert pace.workers == product.BUILDERS == 2
     assert pace.eta(4, t0 + 1.0) == float("inf")  # nothing walked yet: no pace
     pace.items[0]()
-    pace.items[2]()  # the free item (the pick): not counted
-    assert calls == [0, 2] and set(pace.done) == {0, 2}
-    pace.done[0] = t0 + 10.0
-    # 1 item in 20 s so far: items 1, 3 and 4 left of 0-4
-    assert pace.eta(4, t0 + 20.0) == pytest.approx(t0 + 20.0 + 3 * 20.0)
-    assert pace.eta(0, t0 + 20.0) == t0 + 20.0
-    assert pace.eta(2, t0 + 20.0) == pytest.approx(t0 + 40.0)
+    assert calls == [0] and set(pace.done) == set(pace.started) == {0}
+    pace.started, pace.done = {0: t0, 1: t0}, {0: t0 + 10.0}  # item 1 in progress since t0
+    assert pace.eta(0, t0 + 12.0) == t0 + 12.0  # walked
+    assert pace.eta(1, t0 + 12.0) == t0 + 12.0  # overdue at 10 s each: now at the earliest
+    assert pace.eta(1, t0 + 4.0) == pytest.approx(t0 + 10.0)
+    # from t0 + 4: item 1 ends at 10, the other thread takes 2 (the pick: free) and 3 at 4,
+    # ending 3 at 14, then 4 on the first thread free (10) ends at 20
+    assert pace.eta(3, t0 + 4.0) == pytest.approx(t0 + 14.0)
+    assert pace.eta(4, t0 + 4.0) == pytest.approx(t0 + 20.0)
 
 
 def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_fit(monkeypatch):

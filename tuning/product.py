@@ -549,33 +549,53 @@ def _post_item(plan: RobustPlan) -> int | None:
 
 
 class _Pace:
-    """The background builder's items (``items``), each stamped when its walk ends, and the
-    builder's pace measured from those stamps: :meth:`eta`. The item at ``free`` (the pick
-    and the report, whose programs are the jobs' metrics programs) is not counted."""
+    """The background builder's items (``items``), each stamped when its walk starts and ends,
+    and the builder's pace measured from those stamps (:meth:`eta`). The item at ``free`` (the
+    pick and the report, whose programs are the jobs' metrics programs) costs nothing in it;
+    ``workers``: the builder's threads (:data:`BUILDERS`)."""
 
-    def __init__(self, t0: float, items, free: int | None = None):
+    def __init__(self, t0: float, items, free: int | None = None, workers: int = BUILDERS):
         from functools import partial
 
-        self.t0, self.free, self.done = t0, free, {}
+        self.t0, self.free, self.workers = t0, free, max(1, int(workers))
+        self.started, self.done = {}, {}
         self.items = [partial(self._walk, i, item) for i, item in enumerate(items)]
 
     def _walk(self, i: int, item) -> None:
+        self.started[i] = time.perf_counter()
         item()
         self.done[i] = time.perf_counter()
 
     def eta(self, index: int, now: float) -> float:
         """When items ``0 … index`` will have been walked (a ``time.perf_counter()`` value):
-        ``now`` if they were, else ``now`` + the items among them not walked yet × the
-        builder's seconds per item so far (its threads together; inf before any item
-        ended). Each item builds about one program (a job's metrics or steps program)."""
-        counted = [i for i in range(index + 1) if i != self.free]
-        todo = sum(i not in self.done for i in counted)
-        if todo == 0:
+        ``now`` if they were; else, with each item taking the mean time of those walked so far
+        (``inf`` before any ended), the items in progress ending that long after they started
+        (``now`` at the earliest) and those not started taken in order by the first thread
+        free, when the last of them ends. Each item builds about one program (a job's metrics
+        or steps program)."""
+        import heapq
+
+        todo = [i for i in range(index + 1) if i not in self.done]
+        if not todo:
             return now
-        n_done = sum(i != self.free for i in self.done)
-        if n_done == 0:
+        took = [self.done[i] - self.started[i] for i in self.done if i != self.free]
+        if not took:
             return float("inf")
-        return now + todo * (now - self.t0) / n_done
+        each = sum(took) / len(took)
+        ends, threads = [now], []
+        for i in todo:
+            cost = 0.0 if i == self.free else each
+            if i in self.started:
+                ends.append(max(self.started[i] + cost, now))
+                threads.append(ends[-1])
+        threads += [now] * max(self.workers - len(threads), 0)
+        heapq.heapify(threads)
+        for i in todo:
+            if i not in self.started:
+                end = heapq.heappop(threads) + (0.0 if i == self.free else each)
+                heapq.heappush(threads, end)
+                ends.append(end)
+        return max(ends)
 
 
 def _stand_ins(plan: RobustPlan):

@@ -54,12 +54,15 @@ class _Oracle:
         return max(self.ahead._at(index), now)
 
 
-def _search(clock, shares, t_built=None):
+def _search(clock, shares, t_built=None, fractions=None):
     """A budgeted search that uses its share (its programs built by then: ``t_built``
-    ``{controller: clock time}``, else its note says it could not build them)."""
+    ``{controller: clock time}``, else its note says it could not build them); ``fractions``
+    gets each call's ``hybrid_fraction``."""
 
     def search(controller, trajectories, config, **_):
         shares.append((controller, config.time_budget))
+        if fractions is not None:
+            fractions.append(config.hybrid_fraction)
         start = clock.t
         clock.t += config.time_budget
         built = t_built is None or t_built.get(controller, 0.0) <= start + config.time_budget
@@ -115,20 +118,33 @@ def test_a_tight_cold_budget_drops_the_later_jobs_and_shares_among_the_w1_jobs()
     plan, clock, shares = _plan(), _Clock(), []
     ready = {0: 120.0, 1: 125.0, 2: 140.0}  # the metrics programs; the rest never in time
     ahead = _Ahead(clock, ready)
-    skipped = []
-    jobs, status = product._run_jobs(plan, None, {}, None, budget=55.0, ahead=ahead, clock=clock,
-                                     search=_search(clock, shares), pace=_Oracle(ahead),
-                                     skipped=skipped)  # fmt: skip
+    skipped, fractions = [], []
+    jobs, status = product._run_jobs(plan, None, {}, None, budget=75.0, ahead=ahead, clock=clock,
+                                     search=_search(clock, shares, fractions=fractions),
+                                     pace=_Oracle(ahead), skipped=skipped)  # fmt: skip
+    # their steps programs come after their CMA-ES deadlines: CMA-ES keeps the gradient's time
+    assert fractions == [product.COLD_HYBRID_FRACTION] * 3
+    assert all(r.note.endswith(product.COLD_NOTE) for r in jobs.values())
     assert status == RESULTS.time_budget
     assert list(jobs) == [("pid", 1.0), ("smc", 1.0), ("npid", 1.0)]
-    # pid waited 20 s (items 0), then 35 s left among 3; smc's was ready; npid's too
-    assert shares[0] == ("pid", pytest.approx(35.0 / 3))
-    assert shares[1] == ("smc", pytest.approx((35.0 - 35.0 / 3) / 2))
-    assert shares[2] == ("npid", pytest.approx(35.0 / 3))
-    assert ahead.asked[0] == (0, 55.0 - 2 * product.W1_FLOOR)  # waited at most that
-    assert clock.t - 100.0 <= 55.0 + 1e-9
+    # pid waited 20 s (item 0), then 55 s left among 3; smc's and npid's were ready in time
+    assert shares == [(c, pytest.approx(55.0 / 3)) for c in ("pid", "smc", "npid")]
+    assert ahead.asked[0] == (0, 75.0 - 2 * product.W1_FLOOR)  # waited at most that
+    assert clock.t - 100.0 <= 75.0 + 1e-9
     assert skipped == [f"{c} (w = constrained): not run: its programs were not built within "
                        "its share of the budget" for c in ("pid", "smc", "npid")]  # fmt: skip
+
+
+def test_a_w1_share_is_not_cut_below_the_least_that_tunes():
+    """35 s left for three w = 1 jobs: two shares of 17.5 s rather than three of 11.7 s
+    (W1_MIN_SHARE); the third runs on what is left and its note says what it could not do."""
+    assert 35.0 / 3 < product.W1_MIN_SHARE <= 17.5
+    plan, clock, shares = _plan(), _Clock(), []
+    ahead = _Ahead(clock, {0: 120.0, 1: 120.0, 2: 120.0})
+    product._run_jobs(plan, None, {}, None, budget=55.0, ahead=ahead, clock=clock,
+                      search=_search(clock, shares), pace=_Oracle(ahead))  # fmt: skip
+    assert shares == [("pid", pytest.approx(17.5)), ("smc", pytest.approx(17.5)),
+                      ("npid", pytest.approx(1e-3))]  # fmt: skip
 
 
 def test_a_w1_job_whose_metrics_program_comes_too_late_takes_no_share_of_the_others():
@@ -147,18 +163,13 @@ def test_a_warm_budget_keeps_the_equal_shares_of_every_job():
     """Warm (every program ready within a second): every job runs on an equal share of what
     is left, as before the budget plan."""
     plan, clock, shares = _plan(), _Clock(), []
-    ahead = _Ahead(clock, {i: 100.0 + 0.1 * i for i in range(10)})
-    jobs, status = product._run_jobs(
-        plan,
-        None,
-        {},
-        None,
-        budget=60.0,
-        ahead=ahead,
-        clock=clock,
-        search=_search(clock, shares),
-        pace=_Oracle(ahead),
-    )
+    ahead, fractions = _Ahead(clock, {i: 100.0 + 0.1 * i for i in range(10)}), []
+    jobs, status = product._run_jobs(plan, None, {}, None, budget=60.0, ahead=ahead, clock=clock,
+                                     search=_search(clock, shares, fractions=fractions),
+                                     pace=_Oracle(ahead))  # fmt: skip
+    want = [plan.jobs[i].config.hybrid_fraction for i in range(6)]
+    assert fractions == want and 0.5 in want and 0.75 in want  # the presets' own
+    assert all(r.note == "" for r in jobs.values())
     assert len(jobs) == 6 and status == RESULTS.time_budget
     assert [s for _, s in shares] == pytest.approx([10.0] * 6)
     # Without a builder (background_compile off) every job runs on its share, as before.
@@ -295,3 +306,42 @@ def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_f
     walked.set()
     release.set()
     assert built.measured(time.perf_counter() + 30.0) == 3.25 and calls == [True]
+
+
+def test_a_budgeted_cmaes_or_explore_phase_has_no_warm_up_generation():
+    """Their one program, the forward metrics program, ran in the budgeted set-up: no
+    throwaway generation before their first; other phases still warm up on a thread."""
+    from tuning.autotune import _Built, _warm_phase, _Warming
+    from tuning.phases import CMAES, Explore
+
+    for kind in (CMAES, Explore):
+        job = _warm_phase(object.__new__(kind), None)
+        assert isinstance(job, _Built) and job.wait(0.0) and job.result() is None
+
+    class Other:
+        def step(self, s):
+            return s + 1, {}
+
+        def finish(self, s):
+            return s * 10
+
+    job = _warm_phase(Other(), 1)
+    assert isinstance(job, _Warming) and job.wait(float("inf")) and job.result() == 20
+
+
+def test_without_a_budget_every_job_runs_on_its_own_config():
+    """The un-budgeted default is untouched by the plan: every job runs, in order, on its
+    planned config (no time cap, the preset's hybrid fraction), whatever the builder has."""
+    plan = tuning.plan_robust(["pid", "smc"], ["yd3"], duration=0.3)
+    clock, seen = _Clock(), []
+
+    def search(controller, trajectories, config, **_):
+        seen.append(config)
+        return types.SimpleNamespace(status=RESULTS.successful, note="")
+
+    never = _Ahead(clock, {})
+    jobs, status = product._run_jobs(plan, None, {}, None, ahead=never, clock=clock,
+                                     search=search, pace=_Oracle(never))  # fmt: skip
+    assert status == RESULTS.successful and len(jobs) == 4 and never.asked == []
+    assert all(a is j.config for a, j in zip(seen, plan.jobs, strict=True))
+    assert {c.time_budget for c in seen} == {None}

@@ -773,10 +773,27 @@ def _unbuilt_result(problem, t_call: float, stages) -> TuneResult:
     )
 
 
+class _Built:
+    """The warm-up of a phase with nothing to build (:func:`_warm_phase`): done at once."""
+
+    @staticmethod
+    def wait(end: float) -> bool:
+        return True
+
+    @staticmethod
+    def result():
+        return None
+
+
 def _warm_phase(ph, s):
     """``ph``'s warm-up from state ``s`` (one step and the finish, on throwaway states) as a
     :class:`_Warming` job; a later call of a problem whose warm-up is still in flight shares
-    it (:data:`_WARMING`)."""
+    it (:data:`_WARMING`). An explore or CMA-ES phase has none (:class:`_Built`): its one
+    program is the forward metrics program (its populations go through it in the chunks of
+    the normalisers' rows), which the budgeted set-up has run; warming it up ran one
+    throwaway generation (about a quarter of a 60 s cold run's share) before its first."""
+    if isinstance(ph, (CMAES, Explore)):
+        return _Built()
     key = getattr(ph, "warm_key", None)
     pending = _WARMING.get(key) if key is not None else None
     if pending is not None:
@@ -790,8 +807,10 @@ def _warm_phase(ph, s):
 def _warm_up(phases, deadlines, stages: list):
     """Start building (and running once, on throwaway states) every program a budgeted run may
     call, so that what is compiled does not depend on where its clock stops: one step and the
-    finish of each phase, each on its own :class:`_Warming` thread, all started at once (a
-    later phase's programs build while an earlier phase searches). For the gradient phase
+    finish of each gradient phase, each on its own :class:`_Warming` thread, all started at
+    once (a later phase's programs build while an earlier phase searches; an explore or
+    CMA-ES phase calls only the forward metrics program, which the set-up ran,
+    :func:`_warm_phase`). For the gradient phase
     that is every program it has: its one :func:`tuning.phases.steps_fn` program serves any
     number of steps per dispatch and holds the reseed's restart, and the reseed's
     ``cross_rmse`` runs the forward metrics program its exact evaluations use. The time this

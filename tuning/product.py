@@ -708,6 +708,14 @@ class _PostReserve:
         return POST_GUESS * left
 
 
+W1_MIN_SHARE = 15.0
+"""Seconds below which a ``w = 1`` job's share is not cut to make room for a later ``w = 1``
+job, when the later jobs (front weights, constrained) are left out of the shares (a cold
+budget, :func:`_sharers`): a share shorter than a job's set-up, one CMA-ES generation and its
+report tunes nothing. A default job (six trajectories, 8 plants) gave its first CMA-ES
+record 29 s after its call here under a load of 6-7 on 2 cores (18 s of CPU, with its steps
+program compiling beside it); alone about half of that. A guess to measure alone."""
+
 W1_FLOOR = 2.0
 """Seconds of the budget a ``w = 1`` job that waits for its metrics program leaves to each
 ``w = 1`` job after it (:func:`_run_jobs`)."""
@@ -825,7 +833,9 @@ def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> 
     :meth:`_Pace.eta`; None: count by what is built only), a later job only when its
     programs are built or would be by the time it would start: a later ``w = 1`` job by its
     metrics program (under a budget, item ``k``; it runs anyway, on what is left when its turn
-    comes), the front and constrained jobs by the first one's whole walk."""
+    comes), the front and constrained jobs by the first one's whole walk. When those are left
+    out, the ``w = 1`` jobs counted are at most one per :data:`W1_MIN_SHARE` s left (at
+    least this one)."""
     n, m = len(plan.jobs), _n_first(plan)
     if i >= m or ahead is None:
         return n - i
@@ -835,14 +845,14 @@ def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> 
         w1 = 1 + sum(ahead.walked(k) or pace.eta(k, now) <= now + (k - i) * share
                      for k in range(i + 1, m))  # fmt: skip
     if m == n:
-        return w1
+        return min(w1, max(1, int(left // W1_MIN_SHARE)))
     item = _job_item(plan, m)
     if ahead.walked(item):
         return n - i
     start = now + (m - i) * left / (n - i)  # when the first later job would start
     if pace is not None and pace.eta(item, now) <= start:
         return n - i
-    return w1
+    return min(w1, max(1, int(left // W1_MIN_SHARE)))
 
 
 def _callbacks(plan: RobustPlan, job: Job, checkpoint_dir, progress, t0: float):

@@ -50,8 +50,13 @@ class _Oracle:
     def __init__(self, ahead):
         self.ahead = ahead
 
-    def eta(self, index, now):
-        return max(self.ahead._at(index), now)
+    def eta(self, index, now, alone=False):
+        at = self.ahead.ready.get(index, float("inf")) if alone else self.ahead._at(index)
+        return max(at, now)
+
+    @property
+    def done(self):
+        return {i for i, t in self.ahead.ready.items() if t <= self.ahead.clock.t}
 
 
 def _search(clock, shares, t_built=None, fractions=None):
@@ -129,10 +134,30 @@ def test_a_tight_cold_budget_drops_the_later_jobs_and_shares_among_the_w1_jobs()
     assert list(jobs) == [("pid", 1.0), ("smc", 1.0), ("npid", 1.0)]
     # pid waited 20 s (item 0), then 55 s left among 3; smc's and npid's were ready in time
     assert shares == [(c, pytest.approx(55.0 / 3)) for c in ("pid", "smc", "npid")]
-    assert ahead.asked[0] == (0, 75.0 - 2 * product.W1_FLOOR)  # waited at most that
+    assert {i for i, _ in ahead.asked} == {0} and max(t for _, t in ahead.asked) <= product.POLL
     assert clock.t - 100.0 <= 75.0 + 1e-9
     assert skipped == [f"{c} (w = constrained): not run: its programs were not built within "
                        "its share of the budget" for c in ("pid", "smc", "npid")]  # fmt: skip
+
+
+def test_the_w1_job_whose_metrics_program_comes_first_runs_first():
+    """smc's program is built before pid's: smc searches while pid's builds; the results keep
+    the plan's order. A w = 1 job waits for a program at most until each w = 1 job after it
+    has W1_FLOOR s left; then the first in turn runs on what is left."""
+    plan, clock, shares = _plan(), _Clock(), []
+    ahead = _Ahead(clock, {0: 140.0, 1: 110.0, 2: 135.0})
+    jobs, _ = product._run_jobs(plan, None, {}, None, budget=95.0, ahead=ahead, clock=clock,
+                                search=_search(clock, shares), pace=_Oracle(ahead))  # fmt: skip
+    assert [c for c, _ in shares] == ["smc", "npid", "pid"]  # npid's came before pid's
+    assert shares[0][1] == pytest.approx(85.0 / 3)  # pid's and npid's come in time for theirs
+    assert list(jobs) == [("pid", 1.0), ("smc", 1.0), ("npid", 1.0)]
+    # nothing built in time: the wait ends with W1_FLOOR s left for each later w = 1 job
+    clock.t, shares[:] = 100.0, []
+    never = _Ahead(clock, {})
+    product._run_jobs(plan, None, {}, None, budget=30.0, ahead=never, clock=clock,
+                      search=_search(clock, shares), pace=_Oracle(never))  # fmt: skip
+    assert shares[0] == ("pid", pytest.approx(2 * product.W1_FLOOR))
+    assert [c for c, _ in shares] == ["pid", "smc", "npid"]
 
 
 def test_a_w1_share_is_not_cut_below_the_least_that_tunes():
@@ -252,6 +277,9 @@ def test_the_pace_plays_the_builders_threads_forward_at_the_mean_item_time():
     # ending 3 at 14, then 4 on the first thread free (10) ends at 20
     assert pace.eta(3, t0 + 4.0) == pytest.approx(t0 + 14.0)
     assert pace.eta(4, t0 + 4.0) == pytest.approx(t0 + 20.0)
+    assert pace.eta(3, t0 + 4.0, alone=True) == pytest.approx(t0 + 14.0)
+    assert pace.eta(2, t0 + 4.0, alone=True) == pytest.approx(t0 + 4.0)  # the pick: free
+    assert pace.eta(0, t0 + 4.0, alone=True) == t0 + 4.0  # walked
 
 
 def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_fit(monkeypatch):

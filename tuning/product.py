@@ -566,36 +566,35 @@ class _Pace:
         item()
         self.done[i] = time.perf_counter()
 
-    def eta(self, index: int, now: float) -> float:
-        """When items ``0 … index`` will have been walked (a ``time.perf_counter()`` value):
-        ``now`` if they were; else, with each item taking the mean time of those walked so far
-        (``inf`` before any ended), the items in progress ending that long after they started
-        (``now`` at the earliest) and those not started taken in order by the first thread
-        free, when the last of them ends. Each item builds about one program (a job's metrics
-        or steps program)."""
+    def eta(self, index: int, now: float, alone: bool = False) -> float:
+        """When items ``0 … index`` (``alone``: item ``index``) will have been walked (a
+        ``time.perf_counter()`` value): ``now`` if they were; else, with each item taking the
+        mean time of those walked so far (``inf`` before any ended), the items in progress
+        ending that long after they started (``now`` at the earliest) and those not started
+        taken in order by the first thread free, when the last of them ends. Each item builds
+        about one program (a job's metrics or steps program)."""
         import heapq
 
         todo = [i for i in range(index + 1) if i not in self.done]
-        if not todo:
+        if not todo or (alone and index in self.done):
             return now
         took = [self.done[i] - self.started[i] for i in self.done if i != self.free]
         if not took:
             return float("inf")
         each = sum(took) / len(took)
-        ends, threads = [now], []
+        ends, threads = {}, []
         for i in todo:
             cost = 0.0 if i == self.free else each
             if i in self.started:
-                ends.append(max(self.started[i] + cost, now))
-                threads.append(ends[-1])
+                ends[i] = max(self.started[i] + cost, now)
+                threads.append(ends[i])
         threads += [now] * max(self.workers - len(threads), 0)
         heapq.heapify(threads)
         for i in todo:
             if i not in self.started:
-                end = heapq.heappop(threads) + (0.0 if i == self.free else each)
-                heapq.heappush(threads, end)
-                ends.append(end)
-        return max(ends)
+                ends[i] = heapq.heappop(threads) + (0.0 if i == self.free else each)
+                heapq.heappush(threads, ends[i])
+        return ends[index] if alone else max(ends.values())
 
 
 def _stand_ins(plan: RobustPlan):
@@ -735,10 +734,12 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
     :func:`pneujax.programs.prefetch` of :func:`prefetch_items`; ``pace``, its
     :class:`_Pace`):
 
-    - a ``w = 1`` job first waits for its forward metrics program (the first program its
-      search needs), while the builder builds the next jobs' (the ``w = 1`` jobs after it
-      could not use that time: their programs are building too), leaving each of them
-      :data:`W1_FLOOR` s; its share is then counted from the end of that wait;
+    - the ``w = 1`` jobs run as their forward metrics programs (the first program a search
+      needs) come: the next to run is the first, in turn, whose program the builder has
+      walked, waiting for one (the ``w = 1`` jobs could not use that time: their programs are
+      building) until each of the others has :data:`W1_FLOOR` s left, then the first in
+      turn; its share is counted from the end of that wait; the results keep the plan's
+      order;
     - the later jobs (front weights, the constrained searches) count in a ``w = 1`` job's
       share only when their first one's programs are built, or would be by the time it would
       start at the builder's pace so far (:meth:`_Pace.eta`); otherwise the ``w = 1`` jobs
@@ -759,25 +760,37 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
     results, status, late = {}, RESULTS.successful, False
     t_all, n, m = clock(), len(plan.jobs), _n_first(plan)
     kept = (lambda: 0.0) if reserve is None else reserve
+    order = list(range(n))  # under a budget the w = 1 jobs run as their programs come
 
     def left():
         return budget - (clock() - t_all) - kept()
 
-    for i, job in enumerate(plan.jobs):
-        cfg = job.config
+    def in_order(st):
+        return {j.key: results[j.key] for j in plan.jobs if j.key in results}, st
+
+    for p in range(n):
+        i = order[p]
+        after = None
         if budget is not None:
-            if job.weight == 1.0 and ahead is not None and plan.time_budget is not None:
-                ahead.wait(i, left() - (m - i - 1) * W1_FLOOR)  # its metrics program
-            elif job.weight != 1.0 and ahead is not None:
-                k = n - i
+            if i < m and ahead is not None and plan.time_budget is not None:
+                rest = order[p:m]  # its metrics program, or the first w = 1 one built
+                until = clock() + left() - (len(rest) - 1) * W1_FLOOR
+                i = _first_ready(rest, ahead, pace, clock, until)
+                order[p:m] = [i] + [k for k in rest if k != i]
+                after = order[p + 1 : m]
+            elif i >= m and ahead is not None:
+                k = n - p
                 if left() <= 0 or not ahead.wait(_job_item(plan, i), left() / k):
                     if skipped is not None:
                         why = "its programs were not built within its share of the budget"
                         skipped += [f"{j.controller} (w = {j.weight}): not run: {why}"
                                     for j in plan.jobs[i:]]  # fmt: skip
-                    return results, RESULTS.time_budget
-            share = max(left() / _sharers(plan, i, ahead, pace, left(), clock()), 1e-3)
-            cfg = dataclasses.replace(cfg, time_budget=share)
+                    return in_order(RESULTS.time_budget)
+        job = plan.jobs[i]
+        cfg = job.config
+        if budget is not None:
+            share = left() / _sharers(plan, i, ahead, pace, left(), clock(), after)
+            cfg = dataclasses.replace(cfg, time_budget=max(share, 1e-3))
             late = job.key not in resume and _steps_late(plan, i, cfg, ahead, pace, clock())
             if late:
                 cfg = dataclasses.replace(cfg, hybrid_fraction=COLD_HYBRID_FRACTION)
@@ -789,7 +802,7 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
                 resume=resume.get(job.key), callback=show, on_state=keep,
             )  # fmt: skip
         except KeyboardInterrupt:  # outside the search (e.g. while compiling): nothing to keep
-            return results, RESULTS.interrupted
+            return in_order(RESULTS.interrupted)
         finally:
             if progress is not None:
                 progress(job, None, time.perf_counter() - t0)
@@ -797,10 +810,30 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
             res.note = "; ".join(filter(None, [res.note, COLD_NOTE]))
         results[job.key] = res
         if res.status == RESULTS.interrupted:
-            return results, res.status
+            return in_order(res.status)
         if res.status != RESULTS.successful:
             status = res.status
-    return results, status
+    return in_order(status)
+
+
+POLL = 0.25
+"""Seconds between looks at which ``w = 1`` job's metrics program the builder has walked
+(:func:`_first_ready`)."""
+
+
+def _first_ready(rest: list, ahead, pace, clock, until: float) -> int:
+    """The first of ``rest`` (``w = 1`` job indices, in turn) whose metrics program (under a
+    budget, item ``k``) the builder has walked (``pace.done``; without a pace, items ``0 …
+    k``), waiting for one until ``until`` (a ``clock()`` value) or until the builder's walk of
+    items ``0 … rest[0]`` ended, else ``rest[0]``: the builders build side by side, and the
+    program that comes first serves its job first."""
+    while True:
+        for k in rest:
+            if (k in pace.done) if pace is not None else ahead.walked(k):
+                return k
+        wait = until - clock()
+        if wait <= 0 or ahead.wait(rest[0], min(wait, POLL)):
+            return rest[0]  # the time is up, or the first's walk ended without it (stopped)
 
 
 COLD_HYBRID_FRACTION = 0.9
@@ -827,7 +860,8 @@ def _steps_late(plan: RobustPlan, i: int, cfg, ahead, pace, now: float) -> bool:
     return pace.eta(item, now) > now + cfg.hybrid_fraction * cfg.time_budget
 
 
-def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> int:
+def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float,
+             after=None) -> int:  # fmt: skip
     """How many jobs share what is left at job ``i`` (:func:`_run_jobs`): all those still to
     run, but at a ``w = 1`` job with a background builder (``ahead``) and its pace (``pace``,
     :meth:`_Pace.eta`; None: count by what is built only), a later job only when its
@@ -839,19 +873,21 @@ def _sharers(plan: RobustPlan, i: int, ahead, pace, left: float, now: float) -> 
     n, m = len(plan.jobs), _n_first(plan)
     if i >= m or ahead is None:
         return n - i
-    w1 = m - i
+    after = list(range(i + 1, m)) if after is None else list(after)
+    w1 = 1 + len(after)
     if pace is not None and plan.time_budget is not None:
-        share = left / (m - i)
-        w1 = 1 + sum(ahead.walked(k) or pace.eta(k, now) <= now + (k - i) * share
-                     for k in range(i + 1, m))  # fmt: skip
+        share = left / w1  # they run as their programs come: in the order of their etas
+        etas = sorted(pace.eta(k, now, alone=True) for k in after)
+        w1 = 1 + sum(eta <= now + (q + 1) * share for q, eta in enumerate(etas))
+    everyone = 1 + len(after) + (n - m)
     if m == n:
         return min(w1, max(1, int(left // W1_MIN_SHARE)))
     item = _job_item(plan, m)
     if ahead.walked(item):
-        return n - i
-    start = now + (m - i) * left / (n - i)  # when the first later job would start
+        return everyone
+    start = now + (1 + len(after)) * left / everyone  # when the first later job would start
     if pace is not None and pace.eta(item, now) <= start:
-        return n - i
+        return everyone
     return min(w1, max(1, int(left // W1_MIN_SHARE)))
 
 

@@ -563,7 +563,8 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
     if config.time_budget is None:
         return [None] * len(phases)
     probe = initial_theta(final, config.seed, config.start_spread)
-    reserve = 2.0 * final.time_report(probe, config.report_substeps) + 0.1
+    # the normalisers ran the one metrics program (both substep counts): no run to compile
+    reserve = 2.0 * final.time_report(probe, config.report_substeps, built=True) + 0.1
     end = t_call + config.time_budget - reserve
     if len(phases) == 1 or config.method != "hybrid":
         return [end] * len(phases)

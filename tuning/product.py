@@ -743,7 +743,12 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
     - the later jobs (front weights, the constrained searches) count in a ``w = 1`` job's
       share only when their first one's programs are built, or would be by the time it would
       start at the builder's pace so far (:meth:`_Pace.eta`); otherwise the ``w = 1`` jobs
-      share what is left among themselves (a tight cold budget drops the later jobs first);
+      share what is left among themselves (a tight cold budget drops the later jobs first),
+      each later ``w = 1`` job counted only when its metrics program would be built by its
+      turn, and at most one per :data:`W1_MIN_SHARE` s (:func:`_sharers`);
+    - a ``w = 1`` hybrid whose steps program the pace puts after its CMA-ES deadline runs
+      with ``hybrid_fraction`` :data:`COLD_HYBRID_FRACTION` (:func:`_steps_late`; its note
+      says so), not resumed ones;
     - a later job starts only once its programs are built, waiting for them at most its
       share: such a job whose programs are not built within its share is not started (it
       would compile past the budget), nor are the ones after it (their programs come

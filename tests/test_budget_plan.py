@@ -373,3 +373,15 @@ def test_without_a_budget_every_job_runs_on_its_own_config():
     assert status == RESULTS.successful and len(jobs) == 4 and never.asked == []
     assert all(a is j.config for a, j in zip(seen, plan.jobs, strict=True))
     assert {c.time_budget for c in seen} == {None}
+
+
+def test_a_budgeted_call_runs_its_final_report_only_if_one_still_fits():
+    """The last deadline keeps two report runs and 0.1 s (a 3 s report: 6.1 s): with less
+    than 3 s left at the end of the set-up the call returns the start's gains unsimulated."""
+    from tuning.autotune import TuneConfig, _report_fits
+
+    cfg = TuneConfig(time_budget=20.0)
+    deadlines = [100.0 + 20.0 - 6.1] * 2  # t_call 100, a 3 s report
+    assert _report_fits(cfg, deadlines, 100.0, 116.9)  # 3.1 s left
+    assert not _report_fits(cfg, deadlines, 100.0, 117.1)  # 2.9 s left
+    assert _report_fits(cfg, [None], 100.0, 500.0)  # no budget

@@ -527,6 +527,11 @@ def autotune(
                 res.build_s = float(sum(r.total_s for r in built.records))
                 return res
             phases, final, deadlines = setup
+            if not _report_fits(config, deadlines, t_call, time.perf_counter()):
+                res = _unbuilt_result(problem, t_call, stages)
+                res.note = REPORT_NOTE
+                res.build_s = float(sum(r.total_s for r in built.records))
+                return res
             ready = _warm_up(phases, deadlines, stages)
         state = initial_state(phases) if resume is None else _checked(resume, phases)
         state, status = run_phases(
@@ -729,6 +734,24 @@ def _set_up(problem, t_call: float, done: dict):
 
 def _one_device() -> bool:
     return jax.process_count() == 1 and jax.device_count() == 1
+
+
+REPORT_NOTE = ("budget spent setting up: no time left for the final report; the start's "
+               "gains, not simulated")  # fmt: skip
+
+
+def _report_fits(config: TuneConfig, deadlines, t_call: float, now: float) -> bool:
+    """Whether a budgeted call set up by ``now`` still has one final report's time (its
+    last deadline keeps two and 0.1 s, :func:`_deadlines`) before its budget ends; else it
+    returns the start's gains unsimulated (:data:`REPORT_NOTE`) rather than end a report's
+    time past its budget (a cold call under load: the set-up's report timing ran beside
+    compilations). Always True in a ``jax.distributed`` run (every process must run the same
+    programs)."""
+    if jax.process_count() > 1 or not deadlines or deadlines[-1] is None:
+        return True
+    end = t_call + config.time_budget
+    report = (end - deadlines[-1] - 0.1) / 2.0
+    return end - now >= report
 
 
 def _build_note(stages) -> str:

@@ -1,6 +1,6 @@
-"""The budget plan of a robust run (tuning.product: prefetch_items, _run_jobs, _Pace,
-_PostReserve). No compilation: plans are data, and the clock, the background builder and the
-search are stand-ins whose programs become ready at given times."""
+"""The budget plan of a robust run (tuning.budget_plan: _Pace, _PostReserve, the shares;
+tuning.product: prefetch_items, _run_jobs). No compilation: plans are data, and the clock, the
+background builder and the search are stand-ins whose programs become ready at given times."""
 
 import functools
 import types
@@ -9,7 +9,7 @@ import pytest
 
 import tuning
 from pneujax.status import RESULTS
-from tuning import product
+from tuning import budget_plan, product
 from tuning.jobs import warm_job, warm_metrics
 
 
@@ -97,22 +97,22 @@ def test_the_builder_walks_every_w1_jobs_metrics_program_first_under_a_budget():
                    ("warm_job", "smc_constrained"), ("warm_job", "npid_constrained")]  # fmt: skip
     items = product.prefetch_items(plan)
     for i, job in enumerate(plan.jobs):
-        it = items[product._job_item(plan, i)]
+        it = items[budget_plan._job_item(plan, i)]
         assert it.func is warm_job and it.args[0] is job
         if job.weight == 1.0:
             assert items[i].func is warm_metrics and items[i].args[0] is job
-    assert items[product._post_item(plan)].func is product._warm_post
+    assert items[budget_plan._post_item(plan)].func is product._warm_post
     # Without a budget the order is the one it was: the jobs in turn, then the pick.
     free = tuning.plan_robust(["pid", "smc"], ["yd3"], duration=0.3)
     got = [_what(it) for it in product.prefetch_items(free)]
     assert got == [("warm_job", "pid"), ("warm_job", "smc"), ("warm_job", "pid_constrained"),
                    ("warm_job", "smc_constrained"), ("_warm_post", None)]  # fmt: skip
-    assert [product._job_item(free, i) for i in range(4)] == [0, 1, 2, 3]
-    assert product._post_item(free) == 4
+    assert [budget_plan._job_item(free, i) for i in range(4)] == [0, 1, 2, 3]
+    assert budget_plan._post_item(free) == 4
     nominal = tuning.plan_robust(["pid"], ["yd3"], robust=False, duration=0.3, time_budget=9.0)
     assert [_what(it) for it in product.prefetch_items(nominal)] == [
         ("warm_metrics", "pid"), ("warm_job", "pid")]  # fmt: skip
-    assert product._post_item(nominal) is None
+    assert budget_plan._post_item(nominal) is None
 
 
 def test_a_tight_cold_budget_drops_the_later_jobs_and_shares_among_the_w1_jobs():
@@ -128,13 +128,13 @@ def test_a_tight_cold_budget_drops_the_later_jobs_and_shares_among_the_w1_jobs()
                                      search=_search(clock, shares, fractions=fractions),
                                      pace=_Oracle(ahead), skipped=skipped)  # fmt: skip
     # their steps programs come after their CMA-ES deadlines: CMA-ES keeps the gradient's time
-    assert fractions == [product.COLD_HYBRID_FRACTION] * 3
-    assert all(r.note.endswith(product.COLD_NOTE) for r in jobs.values())
+    assert fractions == [budget_plan.COLD_HYBRID_FRACTION] * 3
+    assert all(r.note.endswith(budget_plan.COLD_NOTE) for r in jobs.values())
     assert status == RESULTS.time_budget
     assert list(jobs) == [("pid", 1.0), ("smc", 1.0), ("npid", 1.0)]
     # pid waited 20 s (item 0), then 55 s left among 3; smc's and npid's were ready in time
     assert shares == [(c, pytest.approx(55.0 / 3)) for c in ("pid", "smc", "npid")]
-    assert {i for i, _ in ahead.asked} == {0} and max(t for _, t in ahead.asked) <= product.POLL
+    assert {i for i, _ in ahead.asked} == {0} and max(t for _, t in ahead.asked) <= budget_plan.POLL
     assert clock.t - 100.0 <= 75.0 + 1e-9
     assert skipped == [f"{c} (w = constrained): not run: its programs were not built within "
                        "its share of the budget" for c in ("pid", "smc", "npid")]  # fmt: skip
@@ -156,14 +156,14 @@ def test_the_w1_job_whose_metrics_program_comes_first_runs_first():
     never = _Ahead(clock, {})
     product._run_jobs(plan, None, {}, None, budget=30.0, ahead=never, clock=clock,
                       search=_search(clock, shares), pace=_Oracle(never))  # fmt: skip
-    assert shares[0] == ("pid", pytest.approx(2 * product.W1_FLOOR))
+    assert shares[0] == ("pid", pytest.approx(2 * budget_plan.W1_FLOOR))
     assert [c for c, _ in shares] == ["pid", "smc", "npid"]
 
 
 def test_a_w1_share_is_not_cut_below_the_least_that_tunes():
     """35 s left for three w = 1 jobs: two shares of 17.5 s rather than three of 11.7 s
     (W1_MIN_SHARE); the third runs on what is left and its note says what it could not do."""
-    assert 35.0 / 3 < product.W1_MIN_SHARE <= 17.5
+    assert 35.0 / 3 < budget_plan.W1_MIN_SHARE <= 17.5
     plan, clock, shares = _plan(), _Clock(), []
     ahead = _Ahead(clock, {0: 120.0, 1: 120.0, 2: 120.0})
     product._run_jobs(plan, None, {}, None, budget=55.0, ahead=ahead, clock=clock,
@@ -222,8 +222,8 @@ def test_the_later_jobs_count_when_the_builder_would_have_them_by_their_start():
     assert shares[0][1] == pytest.approx(580.0 / 3)  # later jobs left out of the shares
     # A pace that cannot tell yet (no item walked) counts them only when built.
     clock.t = 120.0
-    assert product._sharers(plan, 0, late, None, 580.0, 120.0) == 3
-    assert product._sharers(plan, 3, late, None, 10.0, 120.0) == 3  # a later job: all left
+    assert budget_plan._sharers(plan, 0, late, None, 580.0, 120.0) == 3
+    assert budget_plan._sharers(plan, 3, late, None, 10.0, 120.0) == 3  # a later job: all left
 
 
 def test_a_later_job_not_built_within_its_share_is_not_started_nor_any_after_it():
@@ -264,8 +264,8 @@ def test_the_pace_plays_the_builders_threads_forward_at_the_mean_item_time():
 
     t0 = time.perf_counter()
     calls = []
-    pace = product._Pace(t0, [functools.partial(calls.append, i) for i in range(5)], free=2)
-    assert pace.workers == product.BUILDERS == 2
+    pace = budget_plan._Pace(t0, [functools.partial(calls.append, i) for i in range(5)], free=2)
+    assert pace.workers == budget_plan.BUILDERS == 2
     assert pace.eta(4, t0 + 1.0) == float("inf")  # nothing walked yet: no pace
     pace.items[0]()
     assert calls == [0] and set(pace.done) == set(pace.started) == {0}
@@ -293,16 +293,16 @@ def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_f
         release.wait(30)
         return 3.25
 
-    monkeypatch.setattr(product, "_post_reserve", measure)
+    monkeypatch.setattr(budget_plan, "_post_reserve", measure)
     end = time.perf_counter() + 50.0
-    reserve = product._PostReserve(_plan(["pid"]), end)  # no builder: it compiles them itself
-    assert reserve() == pytest.approx(product.POST_GUESS * 50.0, rel=0.05)
+    reserve = budget_plan._PostReserve(_plan(["pid"]), end)  # no builder: it compiles them itself
+    assert reserve() == pytest.approx(budget_plan.POST_GUESS * 50.0, rel=0.05)
     assert reserve.measured(time.perf_counter() + 0.05) is None
     release.set()
     assert reserve.measured(time.perf_counter() + 30.0) == 3.25 and reserve() == 3.25
     assert calls == [False]
     # Measured longer than what is left: the pick will not be made, the jobs keep nothing.
-    late = product._PostReserve(_plan(["pid"]), time.perf_counter() + 3.0)
+    late = budget_plan._PostReserve(_plan(["pid"]), time.perf_counter() + 3.0)
     assert late.measured(time.perf_counter() + 30.0) == 3.25 and late() == 0.0
     # With a builder: measured (one run, built=True) once the builder walked the pick's item;
     # nothing kept while the builder's pace says its programs will not be built in time.
@@ -324,13 +324,13 @@ def test_the_pick_reserve_is_a_guess_until_measured_and_nothing_once_it_cannot_f
             return self.eta_at
 
     pace, end = Pace(), time.perf_counter() + 50.0
-    built = product._PostReserve(_plan(["pid"]), end, Ahead(), pace, item=2)
-    guess = pytest.approx(product.POST_GUESS * 50.0, rel=0.05)
+    built = budget_plan._PostReserve(_plan(["pid"]), end, Ahead(), pace, item=2)
+    guess = pytest.approx(budget_plan.POST_GUESS * 50.0, rel=0.05)
     assert built() == guess and calls == []  # no pace yet (eta inf): the guess
     pace.eta_at = end + 1.0
     assert built() == 0.0 and calls == []  # not built by the end at the pace so far
     pace.eta_at = end - 10.0
-    assert built() == pytest.approx(product.POST_GUESS * 50.0, rel=0.05)
+    assert built() == pytest.approx(budget_plan.POST_GUESS * 50.0, rel=0.05)
     walked.set()
     release.set()
     assert built.measured(time.perf_counter() + 30.0) == 3.25 and calls == [True]

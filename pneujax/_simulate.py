@@ -20,9 +20,11 @@ for the one-time :class:`pneujax.CompiledLoopsHint` (the program is their ``__wr
 * :func:`tracking_rmse` — only the RMSE, accumulated in the scan carry (no traces stored): the cheap
   objective for tuners and grids.
 
-Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and the
-valve-law partials are stored, the rest is recomputed in the backward pass), and the plant's
-state equations and reservoir limiter have hand-written derivative rules. On CPU (with
+Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and what the
+controller's ``checkpoint_policy`` names are stored, :data:`CHECKPOINT_POLICIES`: the valve-law
+partials, or for the NPID the valve's conductance function; the rest is recomputed in the
+backward pass), and the plant's state equations and reservoir limiter have hand-written
+derivative rules. On CPU (with
 :func:`pneujax.enable_compiled_cpu_loops`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9
 forward runs at 1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and
 costs ~10.
@@ -81,6 +83,7 @@ from .plant import (
 )
 from .references import Reference, get_reference
 from .status import RESULTS
+from .valve import VALVE_RATES
 
 STATUS_OK = int(RESULTS.successful)
 """Status of a run that stayed finite (:data:`pneujax.status.RESULTS.successful`)."""
@@ -184,6 +187,38 @@ class SimResult(NamedTuple):
         return self.status != STATUS_NONFINITE
 
 
+CHECKPOINT_POLICIES = ("valve", "rates", "nothing")
+"""Valid :attr:`pneujax.controllers.Controller.checkpoint_policy` values: what the
+rematerialised scan body stores per sample for the backward pass, beside the carry.
+
+* ``"valve"``: the valve-law partials of every call of the state equations
+  (:data:`pneujax.dynamics.VALVE_PARTIALS`: ``ṁ_i``, ``∂ṁ_i/∂p_i`` and their derivatives in
+  ``p_i`` and ``u``, 10 per call, 40 per sample at 2 substeps);
+* ``"rates"``: only the conductance function and its two derivatives per chamber
+  (:data:`pneujax.valve.VALVE_RATES`: ``φ``, ``∂φ/∂p``, ``∂²φ/∂p²``, 6 per call); the ports,
+  flows and slopes are recomputed from them (a few multiplications);
+* ``"nothing"``: the carry only (``jax.checkpoint_policies.nothing_saveable``).
+
+All three give the same gradient up to rounding (the same arithmetic, fused differently by XLA);
+the forward run does not depend on the policy.
+"""
+
+
+def checkpoint_policy(name: str):
+    """The ``jax.checkpoint`` policy of a :data:`CHECKPOINT_POLICIES` name.
+
+    Raises:
+        ValueError: ``name`` is not one of :data:`CHECKPOINT_POLICIES`.
+    """
+    if name == "valve":
+        return jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
+    if name == "rates":
+        return jax.checkpoint_policies.save_only_these_names(VALVE_RATES)
+    if name == "nothing":
+        return jax.checkpoint_policies.nothing_saveable
+    raise ValueError(f"unknown checkpoint_policy {name!r}; valid: {list(CHECKPOINT_POLICIES)}")
+
+
 def _all_finite(tree) -> jax.Array:
     leaves = jax.tree_util.tree_leaves(tree)
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
@@ -254,9 +289,9 @@ def _loop(
     if options.checkpoint:
         # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
         # it XLA can fuse the recomputation with the backward pass.
-        # The policy keeps the valve-law partials of each sample (10 arrays) instead of
-        # recomputing them: -10 % on the PID gradient.
-        policy = jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
+        # What each sample stores for the backward pass is the controller's choice
+        # (Controller.checkpoint_policy, measured per controller: docs/gradient_cost.md).
+        policy = checkpoint_policy(ctrl.checkpoint_policy)
         body = jax.checkpoint(body, prevent_cse=False, policy=policy)
     if options.grad_guard != "none":
         # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound
@@ -396,6 +431,7 @@ def _prepare(controller, gains, ref_samples, options: LoopOptions):
     ctrl = get_controller(controller)
     check_integrator(options.integrator, options.substeps)
     check_guard(options.grad_guard)
+    checkpoint_policy(ctrl.checkpoint_policy)
     ref_samples = jnp.asarray(ref_samples)
     _check_inputs(ctrl, gains, ref_samples)
     return ctrl, ref_samples

@@ -21,9 +21,14 @@ no branch that ``jnp.where`` discards can produce a NaN).
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from ._select import clip
 from .params import PlantParams
+
+VALVE_RATES = "pneujax.valve_rates"
+"""``checkpoint_name`` of ``(φ, ∂φ/∂p, ∂²φ/∂p²)`` per chamber in :func:`mass_flow_partials` (for
+``jax.checkpoint`` policies; an identity outside them)."""
 
 
 def _laminar_coefficients(b, b_lam):
@@ -221,7 +226,9 @@ def mass_flow_partials(p1, p2, u, params: PlantParams):
     for res, p, cond, dc in ((res1, p1, cond1, dc1), (res2, p2, cond2, dc2)):
         k = cond * params.rho0
         k_u_i = k_u * dc
-        phi, phi_p, phi_pp = _rate_derivatives(res, p, params)
+        phi, phi_p, phi_pp = (
+            checkpoint_name(a, VALVE_RATES) for a in _rate_derivatives(res, p, params)
+        )
         d = res - p
         out.append(
             (

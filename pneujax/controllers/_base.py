@@ -197,6 +197,10 @@ class Controller(NamedTuple):
         at_bound: ``at_bound(gains, state, meas) -> bool``: whether a state returned by ``step``
             (with the same ``meas``) sits at one of its :data:`STATE_BOUNDS`; ``None`` for a
             controller without bounded states.
+        checkpoint_policy: What the simulation's rematerialised scan stores per sample for
+            reverse mode (:data:`pneujax._simulate.CHECKPOINT_POLICIES`: ``"valve"``,
+            ``"rates"`` or ``"nothing"``); speed only, the gradient is the same up to rounding.
+            Chosen per controller by measurement (docs/gradient_cost.md).
     """
 
     name: str
@@ -208,6 +212,7 @@ class Controller(NamedTuple):
     y_hat: Callable | None = None
     equations: str = ""
     at_bound: Callable | None = None
+    checkpoint_policy: str = "valve"
 
     @property
     def gain_names(self) -> tuple[str, ...]:

@@ -91,6 +91,11 @@ run (05:55-06:05, load 9-15): PID 5.99x, 5.59x, 4.98x, 5.96x; NPID 5.19x, 8.13x,
 Forward mode does not win: equal for 3 gains within the noise, dearer for 10; reverse mode stays
 the only one.
 
+Issue 23 item 2, vgratio helper (docs/gradient_cost.md has the tables): the checkpoint policy
+is the controller's (``Controller.checkpoint_policy``), and the NPID now runs ``"rates"``: by CPU
+time under load (6 trajectories, benchmarks/checkpoint_policies.py), NPID 4.18x -> 3.85x; the
+PID keeps ``"valve"`` (``"rates"`` was even with it: 5.18x against 5.21x).
+
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api] [--clock process]``
 """
@@ -247,12 +252,13 @@ def _jacfwd_rows(loss_sim, theta, guard="forward"):
     return jnp.sum(jnp.stack(terms)), jnp.stack(grads)
 
 
-def public_losses(name: str, trajectories, duration: float):
+def public_losses(name: str, trajectories, duration: float, policy: str | None = None):
     """``(theta0 (T, P), loss_sim, loss_trm)`` of ``--public-api``: the mean over
     ``trajectories`` of ``simulate(name, g_j, y_dj).rmse`` (``loss_sim(theta, guard="reverse",
     unroll=1)``, simulate's defaults, nominal plant) and of the same runs through
     ``tracking_rmse`` (``loss_trm(theta)``), the tunable gains ``exp(theta[j])`` around the
-    thesis' gains of each trajectory (``theta0``: those gains). Shared with
+    thesis' gains of each trajectory (``theta0``: those gains). ``policy``: run the controller
+    with this ``checkpoint_policy`` instead of its own. Shared with
     benchmarks/checkpoint_policies.py."""
     import jax.numpy as jnp
 
@@ -262,6 +268,8 @@ def public_losses(name: str, trajectories, duration: float):
     params = PlantParams()
     arrays = [reference_arrays(t, duration=duration) for t in trajectories]
     ctrl = get_controller(name)
+    if policy is not None:
+        ctrl = ctrl._replace(checkpoint_policy=policy)
     base = [thesis_gains(name, t) for t in trajectories]
     idx = [ctrl.gain_names.index(f) for f in ctrl.tunable]
     theta0 = jnp.log(jnp.asarray([[float(b[i]) for i in idx] for b in base]))
@@ -275,7 +283,7 @@ def public_losses(name: str, trajectories, duration: float):
     def loss_sim(theta, guard="reverse", unroll=1, rows=None):
         rows = range(len(trajectories)) if rows is None else rows
         r = [
-            simulate(name, gains_of(theta, j), trajectories[j], params, duration=duration,
+            simulate(ctrl, gains_of(theta, j), trajectories[j], params, duration=duration,
                      grad_guard=guard, unroll=unroll).rmse
             for j in rows
         ]  # fmt: skip
@@ -285,7 +293,7 @@ def public_losses(name: str, trajectories, duration: float):
 
     def loss_trm(theta):
         r = [
-            tracking_rmse(name, gains_of(theta, j), s, y, params) for j, (s, y) in enumerate(arrays)
+            tracking_rmse(ctrl, gains_of(theta, j), s, y, params) for j, (s, y) in enumerate(arrays)
         ]
         return jnp.mean(jnp.stack(r))
 

@@ -59,10 +59,10 @@ def main(argv=None) -> None:
     trajs = THESIS_TRAJECTORIES[: args.trajs]
     now = {"off": False, "split": False, "chunk": 0}
 
-    def checkpoint(f, prevent_cse=True, policy=None):
+    def checkpoint(f, prevent_cse=True, policy=None, **kw):
         if now["off"]:
             return f
-        return jax.checkpoint(f, prevent_cse=prevent_cse, policy=policy)
+        return jax.checkpoint(f, prevent_cse=prevent_cse, policy=policy, **kw)
 
     def scan(f, init, xs, **kw):
         if now["split"]:

@@ -92,9 +92,9 @@ Forward mode does not win: equal for 3 gains within the noise, dearer for 10; re
 the only one.
 
 Issue 23 item 2, vgratio helper (docs/gradient_cost.md has the tables): the checkpoint policy
-is the controller's (``Controller.checkpoint_policy``), and the NPID now runs ``"rates"``: by CPU
-time under load (6 trajectories, benchmarks/checkpoint_policies.py), NPID 4.18x -> 3.85x; the
-PID keeps ``"valve"`` (``"rates"`` was even with it: 5.18x against 5.21x).
+is the controller's (``Controller.checkpoint_policy``): the NPID now runs ``"rates"`` and the PID
+``"plant-rates"``. By CPU time under load (6 trajectories, benchmarks/checkpoint_policies.py):
+NPID 4.18x -> 3.85x, PID 5.25x -> 4.86x.
 
 Run: ``python benchmarks/gradient_cost.py [--substeps 1] [--repeats 10] [--controllers pid,smc]
 [--public-api] [--clock process]``

@@ -187,9 +187,11 @@ class SimResult(NamedTuple):
         return self.status != STATUS_NONFINITE
 
 
-CHECKPOINT_POLICIES = ("valve", "rates", "nothing")
-"""Valid :attr:`pneujax.controllers.Controller.checkpoint_policy` values: what the
-rematerialised scan body stores per sample for the backward pass, beside the carry.
+CHECKPOINT_POLICIES = ("valve", "rates", "nothing", "plant-valve", "plant-rates", "plant-nothing")
+"""Valid :attr:`pneujax.controllers.Controller.checkpoint_policy` values: what the closed-loop
+scan rematerialises in reverse mode, and what it stores per sample for the backward pass.
+
+What is stored besides the carry:
 
 * ``"valve"``: the valve-law partials of every call of the state equations
   (:data:`pneujax.dynamics.VALVE_PARTIALS`: ``ṁ_i``, ``∂ṁ_i/∂p_i`` and their derivatives in
@@ -199,24 +201,33 @@ rematerialised scan body stores per sample for the backward pass, beside the car
   flows and slopes are recomputed from them (a few multiplications);
 * ``"nothing"``: the carry only (``jax.checkpoint_policies.nothing_saveable``).
 
-All three give the same gradient up to rounding (the same arithmetic, fused differently by XLA);
-the forward run does not depend on the policy.
+Without a prefix the whole sample (measurement, controller, plant) is rematerialised. With
+``"plant-"`` only the plant step is, under that policy, and the residuals of the measurement and
+the controller step are stored as they are (a few per sample for the PID).
+
+All give the same gradient up to rounding (the same arithmetic, fused differently by XLA); the
+forward run does not depend on the policy.
 """
 
 
 def checkpoint_policy(name: str):
-    """The ``jax.checkpoint`` policy of a :data:`CHECKPOINT_POLICIES` name.
+    """``(scope, policy)`` of a :data:`CHECKPOINT_POLICIES` name: ``scope`` is ``"sample"`` or
+    ``"plant"`` (what ``jax.checkpoint`` wraps) and ``policy`` its ``jax.checkpoint`` policy.
 
     Raises:
         ValueError: ``name`` is not one of :data:`CHECKPOINT_POLICIES`.
     """
-    if name == "valve":
-        return jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
-    if name == "rates":
-        return jax.checkpoint_policies.save_only_these_names(VALVE_RATES)
-    if name == "nothing":
-        return jax.checkpoint_policies.nothing_saveable
-    raise ValueError(f"unknown checkpoint_policy {name!r}; valid: {list(CHECKPOINT_POLICIES)}")
+    if name not in CHECKPOINT_POLICIES:
+        raise ValueError(f"unknown checkpoint_policy {name!r}; valid: {list(CHECKPOINT_POLICIES)}")
+    scope, _, kind = name.rpartition("-")
+    policies = jax.checkpoint_policies
+    if kind == "valve":
+        policy = policies.save_only_these_names(VALVE_PARTIALS)
+    elif kind == "rates":
+        policy = policies.save_only_these_names(VALVE_RATES)
+    else:
+        policy = policies.nothing_saveable
+    return scope or "sample", policy
 
 
 def _all_finite(tree) -> jax.Array:
@@ -261,6 +272,13 @@ def _loop(
     cs0 = ctrl.init(gains, measure(state0, params, p_xi[0], n0), ref_samples[0], dt)
     spool = spool_discretisation(params, dt / substeps)
     zero = jnp.zeros((), dtype)
+    scope, policy = checkpoint_policy(ctrl.checkpoint_policy)
+    step_plant = plant_step
+    if options.checkpoint and scope == "plant":
+        # Rematerialise the plant step only: the controller's (few) residuals are stored.
+        step_plant = jax.checkpoint(
+            plant_step, prevent_cse=False, policy=policy, static_argnums=(4, 5)
+        )
 
     def body(carry, inp):
         x, cs, sq, sq_du, u_prev, bad, hit = carry
@@ -270,7 +288,7 @@ def _loop(
         meas = measure(x, params, xi_k, extra_k)
         y_hat = x.y if ctrl.y_hat is None else ctrl.y_hat(cs)
         u, cs_new = ctrl.step(gains, cs, meas, ref_k, dt, smoothing)
-        x_new = plant_step(x, u, params, dt, substeps, integrator, spool)
+        x_new = step_plant(x, u, params, dt, substeps, integrator, spool)
         e = x.y - ref_k[0]
         du = jnp.where(started, u - u_prev, 0.0)  # no change before the first command
         now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
@@ -286,12 +304,11 @@ def _loop(
     carry0 = (state0, cs0, zero, zero, (zero, false), false, false)
     # Rematerialise each sample in reverse mode: storing every residual of the body costs ~10
     # forward runs on CPU (memory traffic), recomputing them ~4 (benchmarks/gradient_cost.py).
-    if options.checkpoint:
+    if options.checkpoint and scope == "sample":
         # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
         # it XLA can fuse the recomputation with the backward pass.
         # What each sample stores for the backward pass is the controller's choice
         # (Controller.checkpoint_policy, measured per controller: docs/gradient_cost.md).
-        policy = checkpoint_policy(ctrl.checkpoint_policy)
         body = jax.checkpoint(body, prevent_cse=False, policy=policy)
     if options.grad_guard != "none":
         # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound

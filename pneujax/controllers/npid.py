@@ -291,7 +291,7 @@ NPID = Controller(
     y_hat=npid_y_hat,
     equations="(3.9)-(3.25)",
     at_bound=npid_at_bound,
-    # The valve's conductance function per call, not its 10 partials: -10 % on the NPID's
+    # The valve's conductance function per call, not its 10 partials: -8 to -10 % on the NPID's
     # value_and_grad (docs/gradient_cost.md; the PID and SMC keep "valve").
     checkpoint_policy="rates",
 )

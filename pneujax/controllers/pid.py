@@ -127,6 +127,9 @@ def make_pid(anti_windup: bool = False) -> Controller:
         y_hat=None,
         equations="(3.1)",
         at_bound=pid_at_bound,
+        # Rematerialise only the plant step, storing the valve's conductance function: -6 to
+        # -16 % on the PID's value_and_grad (docs/gradient_cost.md); "pid_aw" is unmeasured.
+        checkpoint_policy="valve" if anti_windup else "plant-rates",
     )
 
 

@@ -8,7 +8,9 @@ variant is built ahead of time (``jit(...).lower(...).compile()``, after ``jax.c
 so that the nested jits are traced again). A variant is ``POLICY[+EXTRA]``:
 
 * ``POLICY``: a :data:`pneujax._simulate.CHECKPOINT_POLICIES` name (``valve``, ``rates``,
-  ``nothing``), run as the controller with that ``checkpoint_policy`` (``Controller._replace``),
+  ``nothing``, and ``plant-valve`` / ``plant-rates`` / ``plant-nothing``, which rematerialise
+  the plant step only), run as the controller with that ``checkpoint_policy``
+  (``Controller._replace``),
   or ``own`` (the controller's own), or ``off``: no ``jax.checkpoint`` at all (every residual
   stored);
 * ``+split``: ``lax.scan(..., _split_transpose=True)``; ``+noguard``: ``grad_guard="none"``;
@@ -25,7 +27,8 @@ Each variant prints its value and first gradient row (bits to compare), then the
 ratio to ``simulate``'s forward and to the faster of it and ``tracking_rmse``'s.
 
 Run: ``python benchmarks/checkpoint_policies.py [--controllers pid,npid] [--trajs 2]
-[--variants valve,rates,nothing,off,valve+split,valve+noguard,valve+chunk199] [--repeats 9]``
+[--variants valve,rates,nothing,plant-rates,off,valve+split,valve+noguard,valve+chunk199]
+[--repeats 9]``
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import types
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controllers", default="pid,npid")
-    ap.add_argument("--variants", default="valve,rates,nothing")
+    ap.add_argument("--variants", default="valve,rates,nothing,plant-rates")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--trajs", type=int, default=2, help="first N thesis trajectories")

@@ -20,9 +20,11 @@ for the one-time :class:`pneujax.CompiledLoopsHint` (the program is their ``__wr
 * :func:`tracking_rmse` — only the RMSE, accumulated in the scan carry (no traces stored): the cheap
   objective for tuners and grids.
 
-Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and the
-valve-law partials are stored, the rest is recomputed in the backward pass), and the plant's
-state equations and reservoir limiter have hand-written derivative rules. On CPU (with
+Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and what the
+controller's ``checkpoint_policy`` names are stored, :data:`CHECKPOINT_POLICIES`: the valve-law
+partials, or for the NPID the valve's conductance function; the rest is recomputed in the
+backward pass), and the plant's state equations and reservoir limiter have hand-written
+derivative rules. On CPU (with
 :func:`pneujax.enable_compiled_cpu_loops`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9
 forward runs at 1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and
 costs ~10.
@@ -81,6 +83,7 @@ from .plant import (
 )
 from .references import Reference, get_reference
 from .status import RESULTS
+from .valve import VALVE_RATES
 
 STATUS_OK = int(RESULTS.successful)
 """Status of a run that stayed finite (:data:`pneujax.status.RESULTS.successful`)."""
@@ -184,6 +187,49 @@ class SimResult(NamedTuple):
         return self.status != STATUS_NONFINITE
 
 
+CHECKPOINT_POLICIES = ("valve", "rates", "nothing", "plant-valve", "plant-rates", "plant-nothing")
+"""Valid :attr:`pneujax.controllers.Controller.checkpoint_policy` values: what the closed-loop
+scan rematerialises in reverse mode, and what it stores per sample for the backward pass.
+
+What is stored besides the carry:
+
+* ``"valve"``: the valve-law partials of every call of the state equations
+  (:data:`pneujax.dynamics.VALVE_PARTIALS`: ``ṁ_i``, ``∂ṁ_i/∂p_i`` and their derivatives in
+  ``p_i`` and ``u``, 10 per call, 40 per sample at 2 substeps);
+* ``"rates"``: only the conductance function and its two derivatives per chamber
+  (:data:`pneujax.valve.VALVE_RATES`: ``φ``, ``∂φ/∂p``, ``∂²φ/∂p²``, 6 per call); the ports,
+  flows and slopes are recomputed from them (a few multiplications);
+* ``"nothing"``: the carry only (``jax.checkpoint_policies.nothing_saveable``).
+
+Without a prefix the whole sample (measurement, controller, plant) is rematerialised. With
+``"plant-"`` only the plant step is, under that policy, and the residuals of the measurement and
+the controller step are stored as they are (a few per sample for the PID).
+
+All give the same gradient up to rounding (the same arithmetic, fused differently by XLA); the
+forward run does not depend on the policy.
+"""
+
+
+def checkpoint_policy(name: str):
+    """``(scope, policy)`` of a :data:`CHECKPOINT_POLICIES` name: ``scope`` is ``"sample"`` or
+    ``"plant"`` (what ``jax.checkpoint`` wraps) and ``policy`` its ``jax.checkpoint`` policy.
+
+    Raises:
+        ValueError: ``name`` is not one of :data:`CHECKPOINT_POLICIES`.
+    """
+    if name not in CHECKPOINT_POLICIES:
+        raise ValueError(f"unknown checkpoint_policy {name!r}; valid: {list(CHECKPOINT_POLICIES)}")
+    scope, _, kind = name.rpartition("-")
+    policies = jax.checkpoint_policies
+    if kind == "valve":
+        policy = policies.save_only_these_names(VALVE_PARTIALS)
+    elif kind == "rates":
+        policy = policies.save_only_these_names(VALVE_RATES)
+    else:
+        policy = policies.nothing_saveable
+    return scope or "sample", policy
+
+
 def _all_finite(tree) -> jax.Array:
     leaves = jax.tree_util.tree_leaves(tree)
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
@@ -226,6 +272,13 @@ def _loop(
     cs0 = ctrl.init(gains, measure(state0, params, p_xi[0], n0), ref_samples[0], dt)
     spool = spool_discretisation(params, dt / substeps)
     zero = jnp.zeros((), dtype)
+    scope, policy = checkpoint_policy(ctrl.checkpoint_policy)
+    step_plant = plant_step
+    if options.checkpoint and scope == "plant":
+        # Rematerialise the plant step only: the controller's (few) residuals are stored.
+        step_plant = jax.checkpoint(
+            plant_step, prevent_cse=False, policy=policy, static_argnums=(4, 5)
+        )
 
     def body(carry, inp):
         x, cs, sq, sq_du, u_prev, bad, hit = carry
@@ -235,7 +288,7 @@ def _loop(
         meas = measure(x, params, xi_k, extra_k)
         y_hat = x.y if ctrl.y_hat is None else ctrl.y_hat(cs)
         u, cs_new = ctrl.step(gains, cs, meas, ref_k, dt, smoothing)
-        x_new = plant_step(x, u, params, dt, substeps, integrator, spool)
+        x_new = step_plant(x, u, params, dt, substeps, integrator, spool)
         e = x.y - ref_k[0]
         du = jnp.where(started, u - u_prev, 0.0)  # no change before the first command
         now_bad = bad | ~(jnp.isfinite(u) & _all_finite((x_new, cs_new)))
@@ -251,12 +304,11 @@ def _loop(
     carry0 = (state0, cs0, zero, zero, (zero, false), false, false)
     # Rematerialise each sample in reverse mode: storing every residual of the body costs ~10
     # forward runs on CPU (memory traffic), recomputing them ~4 (benchmarks/gradient_cost.py).
-    if options.checkpoint:
+    if options.checkpoint and scope == "sample":
         # prevent_cse=False: inside a scan the CSE barrier is not needed (JAX docs), and without
         # it XLA can fuse the recomputation with the backward pass.
-        # The policy keeps the valve-law partials of each sample (10 arrays) instead of
-        # recomputing them: -10 % on the PID gradient.
-        policy = jax.checkpoint_policies.save_only_these_names(VALVE_PARTIALS)
+        # What each sample stores for the backward pass is the controller's choice
+        # (Controller.checkpoint_policy, measured per controller: docs/gradient_cost.md).
         body = jax.checkpoint(body, prevent_cse=False, policy=policy)
     if options.grad_guard != "none":
         # Identity forward; in reverse mode λ_k of the carry is rescaled if it exceeds the bound
@@ -396,6 +448,7 @@ def _prepare(controller, gains, ref_samples, options: LoopOptions):
     ctrl = get_controller(controller)
     check_integrator(options.integrator, options.substeps)
     check_guard(options.grad_guard)
+    checkpoint_policy(ctrl.checkpoint_policy)
     ref_samples = jnp.asarray(ref_samples)
     _check_inputs(ctrl, gains, ref_samples)
     return ctrl, ref_samples

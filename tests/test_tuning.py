@@ -275,7 +275,9 @@ def test_a_run_gives_the_same_bits_whatever_its_dispatch_split(tmp_path):
 
 def test_one_steps_program_serves_every_learning_rate_and_step_count():
     ph = _grad_phase(steps=2)
-    p, fn = ph.problem, steps_fn(ph.problem.spec)
+    # the phase's own method (its cap groups too): the program the autotune calls of this file
+    # build, not another one of the same computation
+    p, fn = ph.problem, steps_fn(ph.problem.spec, ph.method)
     theta = initial_theta(p, seed=0)
     n_m = theta.shape[0]
     none = (np.arange(n_m), np.zeros(n_m, bool), np.zeros(n_m))
@@ -283,7 +285,9 @@ def test_one_steps_program_serves_every_learning_rate_and_step_count():
     for lr, n, eps0 in ((0.05, 1, 0.2), (0.2, 1, 0.0), (0.2, 3, 0.0)):
         eps = np.zeros(MAX_STEPS)
         eps[0] = eps0  # smoothed: the step's loss is not exact; an exact evaluation before it
-        carry = jax.device_get(init_carry(make_optimizer(lr), theta))
+        carry = jax.device_get(
+            init_carry(make_optimizer(ph.method._replace(learning_rate=lr)), theta)
+        )
         new, info = fn(carry, np.asarray(n, np.int64), eps, eps > 0, none, p.data, ph.box)
         sizes.add(fn._cache_size())
         if eps0 > 0:  # a smoothed step leaves the best (inf) alone; the exact evaluation

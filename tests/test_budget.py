@@ -334,14 +334,13 @@ def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searche
     import tuning
 
     product = importlib.import_module("tuning.product")
-    budget_plan = importlib.import_module("tuning.budget_plan")
     plan = tuning.plan_robust(["pid"], ["yd3"], params=pj.PlantParams.test_bed(), duration=0.3,
                               ensemble=2, n_heldout=2, n_validation=3, time_budget=5.0)  # fmt: skip
     release, budgets = threading.Event(), []
-    monkeypatch.setattr(budget_plan, "_post_reserve", lambda plan: release.wait(30))
+    monkeypatch.setattr(product, "_post_reserve", lambda plan: release.wait(30))
     monkeypatch.setattr(product, "WRITE_RESERVE", 4.9)  # the post waited for 0.1 s at most
 
-    def jobs(plan, ckpt, resume, progress, budget, ahead, **_):
+    def jobs(plan, ckpt, resume, progress, budget, ahead):
         budgets.append(budget)
         gains = {"yd3": {"kp": 1.0}}
         ran = types.SimpleNamespace(per_trajectory=gains, shared=None, note="")
@@ -355,12 +354,11 @@ def test_a_budgeted_robust_run_whose_pick_is_not_built_in_time_keeps_the_searche
         release.set()
     assert res.front is None and res.heldout is None
     assert res.gains == {"pid": {"per_trajectory": {"yd3": {"kp": 1.0}}, "shared": None}}
-    assert res.notes == (budget_plan.POST_NOTE, "pid (w = constrained): budget spent x")
+    assert res.notes == (product.POST_NOTE, "pid (w = constrained): budget spent x")
     assert res.status == RESULTS.time_budget and budgets[0] < 0.1
     # in time: its seconds are kept for it
-    monkeypatch.setattr(budget_plan, "_post_reserve", lambda plan: 1.5)
-    reserve = budget_plan._PostReserve(plan, time.perf_counter() + 30.0)
-    assert reserve.measured(time.perf_counter() + 30.0) == 1.5
+    monkeypatch.setattr(product, "_post_reserve", lambda plan: 1.5)
+    assert product._budgeted_post_reserve(plan, time.perf_counter() + 30.0) == 1.5
 
 
 def test_a_background_thread_starts_no_program_once_the_process_ends(monkeypatch):

@@ -112,6 +112,63 @@ def test_background_compile_builds_what_the_run_calls_and_changes_nothing(pid_cl
     assert [[r["gains"], r["p90"]] for r in res.heldout] == fresh["heldout"]
 
 
+class _Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+class _Ahead:
+    """A background builder whose items up to ``ready`` are built; waiting for a later one
+    takes the whole timeout (on the injected clock)."""
+
+    def __init__(self, clock, ready):
+        self.clock, self.ready, self.asked = clock, ready, []
+
+    def wait(self, index, timeout=None):
+        self.asked.append((index, timeout))
+        if index <= self.ready:
+            self.clock.t += 0.5  # the rest of its build
+            return True
+        self.clock.t += timeout
+        return False
+
+
+def test_a_budgeted_run_starts_no_later_job_whose_programs_are_not_built_within_its_share():
+    """Compilation counts in the budget: a job after the w = 1 searches waits for its programs
+    at most its share of what is left, and is not started (nor any after it) when they are
+    not built in time: status ``time_budget``, and the clock does not pass the budget. The
+    w = 1 searches always run (they make gains.json). Injected clock and search."""
+    from tuning.product import _run_jobs
+
+    plan = tuning.plan_robust(["pid", "smc"], ["yd3"], time_budget=100.0, duration=0.3)
+    assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_constrained", "smc_constrained"]
+    clock = _Clock()
+    shares = []
+
+    def search(controller, trajectories, config, **_):
+        shares.append(config.time_budget)
+        clock.t += config.time_budget  # a budgeted search uses its share
+        return type("R", (), {"status": RESULTS.time_budget})()
+
+    for ready, n_run in ((2, 2), (3, 3), (4, 4)):  # item 0: the pick and report, 1-4: jobs
+        clock.t, shares[:] = 100.0, []
+        ahead = _Ahead(clock, ready)
+        jobs, status = _run_jobs(plan, None, {}, None, budget=40.0, ahead=ahead, clock=clock,
+                                 search=search)  # fmt: skip
+        assert status == RESULTS.time_budget and len(jobs) == n_run
+        assert [j for j, _ in jobs] == ["pid", "smc", "pid", "smc"][:n_run]
+        assert [i for i, _ in ahead.asked] == [3, 4][: n_run - 1]  # the later jobs wait
+        assert shares[:2] == [10.0, 10.0] and clock.t - 100.0 <= 40.0 + 1e-9
+    assert ahead.asked[0][1] == pytest.approx(20.0 / 2)  # waited at most its share
+    # Without a builder (background_compile off) every job runs on its share, as before.
+    clock.t, shares[:] = 100.0, []
+    jobs, status = _run_jobs(plan, None, {}, None, budget=40.0, clock=clock, search=search)
+    assert len(jobs) == 4 and shares == [10.0, 10.0, 10.0, 10.0]
+
+
 def test_plan_decides_the_jobs_and_checks_inputs():
     plan = tuning.plan_robust(["pid", "smc"], ["yd1"], front_weights=[0.5])
     assert [j.name for j in plan.jobs] == ["pid", "smc", "pid_w0.5", "smc_w0.5",

@@ -527,11 +527,6 @@ def autotune(
                 res.build_s = float(sum(r.total_s for r in built.records))
                 return res
             phases, final, deadlines = setup
-            if not _report_fits(config, deadlines, t_call, time.perf_counter()):
-                res = _unbuilt_result(problem, t_call, stages)
-                res.note = REPORT_NOTE
-                res.build_s = float(sum(r.total_s for r in built.records))
-                return res
             ready = _warm_up(phases, deadlines, stages)
         state = initial_state(phases) if resume is None else _checked(resume, phases)
         state, status = run_phases(
@@ -568,8 +563,7 @@ def _deadlines(config: TuneConfig, phases, final: Problem, t_call: float):
     if config.time_budget is None:
         return [None] * len(phases)
     probe = initial_theta(final, config.seed, config.start_spread)
-    # the normalisers ran the one metrics program (both substep counts): no run to compile
-    reserve = 2.0 * final.time_report(probe, config.report_substeps, built=True) + 0.1
+    reserve = 2.0 * final.time_report(probe, config.report_substeps) + 0.1
     end = t_call + config.time_budget - reserve
     if len(phases) == 1 or config.method != "hybrid":
         return [end] * len(phases)
@@ -736,24 +730,6 @@ def _one_device() -> bool:
     return jax.process_count() == 1 and jax.device_count() == 1
 
 
-REPORT_NOTE = ("budget spent setting up: no time left for the final report; the start's "
-               "gains, not simulated")  # fmt: skip
-
-
-def _report_fits(config: TuneConfig, deadlines, t_call: float, now: float) -> bool:
-    """Whether a budgeted call set up by ``now`` still has one final report's time (its
-    last deadline keeps two and 0.1 s, :func:`_deadlines`) before its budget ends; else it
-    returns the start's gains unsimulated (:data:`REPORT_NOTE`) rather than end a report's
-    time past its budget (a cold call under load: the set-up's report timing ran beside
-    compilations). Always True in a ``jax.distributed`` run (every process must run the same
-    programs)."""
-    if jax.process_count() > 1 or not deadlines or deadlines[-1] is None:
-        return True
-    end = t_call + config.time_budget
-    report = (end - deadlines[-1] - 0.1) / 2.0
-    return end - now >= report
-
-
 def _build_note(stages) -> str:
     """``""`` when every program of ``stages`` was built in time, else ``"budget spent
     building: N of M programs built (not: ...)"``."""
@@ -797,27 +773,10 @@ def _unbuilt_result(problem, t_call: float, stages) -> TuneResult:
     )
 
 
-class _Built:
-    """The warm-up of a phase with nothing to build (:func:`_warm_phase`): done at once."""
-
-    @staticmethod
-    def wait(end: float) -> bool:
-        return True
-
-    @staticmethod
-    def result():
-        return None
-
-
 def _warm_phase(ph, s):
     """``ph``'s warm-up from state ``s`` (one step and the finish, on throwaway states) as a
     :class:`_Warming` job; a later call of a problem whose warm-up is still in flight shares
-    it (:data:`_WARMING`). An explore or CMA-ES phase has none (:class:`_Built`): its one
-    program is the forward metrics program (its populations go through it in the chunks of
-    the normalisers' rows), which the budgeted set-up has run; warming it up ran one
-    throwaway generation (about a quarter of a 60 s cold run's share) before its first."""
-    if isinstance(ph, (CMAES, Explore)):
-        return _Built()
+    it (:data:`_WARMING`)."""
     key = getattr(ph, "warm_key", None)
     pending = _WARMING.get(key) if key is not None else None
     if pending is not None:
@@ -831,10 +790,8 @@ def _warm_phase(ph, s):
 def _warm_up(phases, deadlines, stages: list):
     """Start building (and running once, on throwaway states) every program a budgeted run may
     call, so that what is compiled does not depend on where its clock stops: one step and the
-    finish of each gradient phase, each on its own :class:`_Warming` thread, all started at
-    once (a later phase's programs build while an earlier phase searches; an explore or
-    CMA-ES phase calls only the forward metrics program, which the set-up ran,
-    :func:`_warm_phase`). For the gradient phase
+    finish of each phase, each on its own :class:`_Warming` thread, all started at once (a
+    later phase's programs build while an earlier phase searches). For the gradient phase
     that is every program it has: its one :func:`tuning.phases.steps_fn` program serves any
     number of steps per dispatch and holds the reseed's restart, and the reseed's
     ``cross_rmse`` runs the forward metrics program its exact evaluations use. The time this

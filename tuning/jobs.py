@@ -159,10 +159,20 @@ def warm_job(job: Job, trajectories, params=None) -> None:
     ``params``: the run's nominal plant (None: :func:`tuning.robust.nominal_plant`)."""
     import numpy as np
 
-    from .phases import CMAES, Gradient
+    from pneujax.controllers import get_controller
 
-    cfg = job.config
-    phases, final = _job_phases(job, trajectories, params)
+    from .autotune import build_phases
+    from .phases import CMAES, Gradient
+    from .robust import draw_ensemble, nominal_plant
+    from .space import make_space
+
+    cfg, trajectories = job.config, tuple(trajectories)
+    space = make_space(get_controller(job.controller).name, trajectories, cfg.band)
+    ensemble = None
+    if cfg.ensemble:
+        params = nominal_plant() if params is None else params
+        ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, cfg.uncertainty, params)
+    phases, final = build_phases(space, trajectories, job.mode, cfg, params, ensemble)
     prev = None
     for ph in phases:
         s = ph.init(prev)
@@ -177,38 +187,6 @@ def warm_job(job: Job, trajectories, params=None) -> None:
             s = ph.finish(s)
         prev = ph.best(s)
     final.report_metrics(np.asarray(prev[0]), cfg.report_substeps)
-
-
-def warm_metrics(job: Job, trajectories, params=None) -> None:
-    """Walk only the set-up of ``job``'s search (:func:`warm_job`'s first part): its problems'
-    normalisers and the report, which call the job's forward metrics program (one program at
-    both substep counts). That program is the first a job needs, and the pick and the held-out
-    report use it too, so a budgeted run builds every ``w = 1`` job's before any steps
-    program (:func:`tuning.product.prefetch_items`). Meant for
-    :func:`pneujax.programs.building`, like :func:`warm_job`."""
-    import numpy as np
-
-    _, final = _job_phases(job, trajectories, params)
-    final.report_metrics(np.zeros((final.layout.n_members, final.space.size)),
-                         job.config.report_substeps)  # fmt: skip
-
-
-def _job_phases(job: Job, trajectories, params=None):
-    """``(phases, final problem)`` of ``job``'s search as :func:`tuning.autotune` builds them
-    (its normalisers call the forward metrics program)."""
-    from pneujax.controllers import get_controller
-
-    from .autotune import build_phases
-    from .robust import draw_ensemble, nominal_plant
-    from .space import make_space
-
-    cfg, trajectories = job.config, tuple(trajectories)
-    space = make_space(get_controller(job.controller).name, trajectories, cfg.band)
-    ensemble = None
-    if cfg.ensemble:
-        params = nominal_plant() if params is None else params
-        ensemble = draw_ensemble(cfg.ensemble, cfg.ensemble_seed, cfg.uncertainty, params)
-    return build_phases(space, trajectories, job.mode, cfg, params, ensemble)
 
 
 def load_checkpoints(jobs: list[Job], trajectories, plant, folder) -> dict:

@@ -1014,15 +1014,13 @@ class Problem:
         s = lay.sim_traj.shape[0]
         return r[:s], du[:s], r[s:], du[s:]
 
-    def time_report(self, theta, substeps: int, built: bool = False) -> float:
+    def time_report(self, theta, substeps: int) -> float:
         """Wall seconds of one run of :meth:`report_metrics` at ``substeps``, compilation
         excluded: what a time-budgeted tuner keeps for its final evaluation. Measured once
-        per process and problem shape (the first call compiles, then times a second run;
-        ``built``: the metrics program has run already, and the first run is timed)."""
+        per process and problem shape (the first call compiles, then times a second run)."""
         key = (self.spec, substeps, self.report_data[0].shape)
         if key not in _REPORT_SECONDS:
-            if not built:
-                self.report_metrics(theta, substeps)
+            self.report_metrics(theta, substeps)
             t0 = time.perf_counter()
             self.report_metrics(theta, substeps)
             _REPORT_SECONDS[key] = time.perf_counter() - t0

@@ -6,9 +6,8 @@
 1. **the jobs** (:mod:`tuning.jobs`), each one :func:`tuning.autotune` (the single search):
    every controller's risk-only search (``w = 1``), its other front weights, and its
    constrained search; checkpointed per job (``checkpoint_dir``) and resumable (``resume``),
-   ``time_budget`` (optional, on the whole call) shared by the jobs still to run (the budget
-   plan, :mod:`tuning.budget_plan`), less what the pick and the held-out report are measured
-   to need;
+   ``time_budget`` (optional, on the whole call) shared equally by the jobs still to run,
+   less what the pick and the held-out report are measured to need;
 2. **the front and the pick** (robust runs, :mod:`tuning.candidates`, :mod:`tuning.front`):
    the candidates of each trajectory judged on ``n_validation`` validation plants, and the pick
    per trajectory (what ``gains.json`` holds);
@@ -22,9 +21,8 @@ anything; :func:`run_plan` runs a plan (``tune_robust`` is the two in turn).
 
 **Background compilation** (``background_compile``, on by default): while the jobs run, a
 background thread builds the programs of the jobs, the pick and the held-out report in the
-order the run will need them (:func:`pneujax.programs.prefetch` of :func:`prefetch_items`:
-:func:`tuning.jobs.warm_job` and :func:`_warm_post`; under a budget every ``w = 1`` job's metrics
-program first), so that their XLA compilations use a core the search leaves idle. It
+order the run will need them (:func:`pneujax.programs.prefetch` of :func:`tuning.jobs.warm_job`
+and :func:`_warm_post`), so that their XLA compilations use a core the search leaves idle. It
 changes no result (an executable is the same whichever thread builds it, and the walk writes
 nothing a run reads), only when each program is built.
 
@@ -46,22 +44,6 @@ from pneujax.references import THESIS_TRAJECTORIES, get_reference
 from pneujax.status import RESULTS
 
 from .autotune import MODES, TuneConfig
-from .budget_plan import (
-    BUILDERS,
-    COLD_HYBRID_FRACTION,
-    COLD_NOTE,
-    POST_NOTE,
-    W1_FLOOR,
-    WRITE_RESERVE,
-    _first_ready,
-    _job_item,
-    _n_first,
-    _Pace,
-    _post_item,
-    _PostReserve,
-    _sharers,
-    _steps_late,
-)
 from .jobs import DEFAULT_CONSTRAINT_WEIGHT, DEFAULT_FRONT, Job, plan_jobs
 from .presets import DEFAULT_EFFORT, constrained_overrides, effort_split, preset
 
@@ -83,6 +65,12 @@ with a metrics program per substep count, 33 before the pick, the held-out repor
 nominal caps went through the metrics program and the restart into the steps program. A
 ceiling, checked by the suite, so that a new shape cannot creep in unseen; with one steps
 program for both jobs it becomes 3, the target (3 per controller plus 3 shared)."""
+
+
+BUILDERS = 2
+"""Background builder threads of a run (``background_compile``): on a 2-core CPU the search
+uses one core and the XLA compilations the other, and when the search waits for a program
+both cores compile. Each compilation holds a few hundred MB while it runs."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,9 +150,8 @@ class RobustResult:
             used).
         notes: What a ``time_budget`` left out, one line each: a job's
             :attr:`tuning.TuneResult.note` (``"budget spent building: ..."``), and
-            :data:`tuning.budget_plan.POST_NOTE` when the pick and the held-out report were
-            not built in time (``gains`` is then the ``w = 1`` searches' own, ``front`` and
-            ``heldout`` None).
+            :data:`POST_NOTE` when the pick and the held-out report were not built in time
+            (``gains`` is then the ``w = 1`` searches' own, ``front`` and ``heldout`` None).
     """
 
     controllers: tuple
@@ -359,16 +346,14 @@ def tune_robust(
             held-out report.
         time_budget: Optional wall-clock cap, s, on the whole call (machine-dependent; None:
             the run stops by its counts). Compilation counts in it: the call returns within
-            about ``time_budget`` + 1 s, whatever is built by then. The budget plan
-            (:mod:`tuning.budget_plan`): it keeps :data:`~tuning.budget_plan.WRITE_RESERVE` for
-            the writers; a robust run then keeps what its pick and held-out report need (run
-            on stand-in gains beside the jobs to compile and time them; when they are not
-            measured by the end of the jobs, or do not fit in what is left, no pick is made
-            and ``gains`` holds the ``w = 1`` searches' gains); the rest is shared by the jobs
-            still to run (the ``w = 1`` jobs' programs first, the later jobs dropped first
-            under a tight cold budget), each job uses its share (:func:`tuning.autotune`'s
-            open-ended phases) and says in its ``note`` what it could not build in time, and a
-            job not run says so (:attr:`RobustResult.notes`).
+            about ``time_budget`` + 1 s, whatever is built by then. It keeps
+            :data:`WRITE_RESERVE` for the writers; a robust run then keeps what its pick and
+            held-out report need (run once on stand-in gains to compile and time them,
+            :func:`_post_reserve`, waited for at most until the writers' share: when they are
+            not built by then, no pick is made and ``gains`` holds the ``w = 1`` searches'
+            gains); the rest is shared equally by the jobs still to run, each of which uses
+            its share (:func:`tuning.autotune`'s open-ended gradient phase) and says in its
+            ``note`` what it could not build in time (:attr:`RobustResult.notes`).
         checkpoint_dir: Folder of the per-job checkpoints (written after every step; None:
             none). In a ``jax.distributed`` run give it in one process only.
         resume: True: continue every job from its checkpoint in ``checkpoint_dir``
@@ -415,35 +400,32 @@ def run_plan(plan: RobustPlan, checkpoint_dir=None, resume: bool | dict = False,
         from .jobs import load_checkpoints
 
         resume = load_checkpoints(plan.jobs, plan.trajectories, plan.params, checkpoint_dir)
-    ahead = pace = None
+    ahead = None
     if background_compile and _one_device():
         from pneujax import programs
 
-        items = prefetch_items(plan)
-        pace = _Pace(time.perf_counter(), items, _post_item(plan))
-        ahead = programs.prefetch(pace.items + list(prefetch_extra), BUILDERS)
-    notes, post, skipped = [], True, []
+        ahead = programs.prefetch(prefetch_items(plan) + list(prefetch_extra), BUILDERS)
+    notes, post = [], True
     try:
-        budget = end = reserve = None
+        budget = end = None
         if plan.time_budget is not None:
             end = t_call + plan.time_budget - WRITE_RESERVE
+            reserve = 0.0
             if plan.robust:
-                reserve = _PostReserve(plan, end, ahead, pace, _post_item(plan))
-            budget = end - time.perf_counter()
-        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead,
-                                 reserve=reserve, pace=pace, skipped=skipped)  # fmt: skip
+                reserve = _budgeted_post_reserve(plan, end)
+                post = reserve is not None
+                if not post:
+                    notes.append(POST_NOTE)
+            budget = end - time.perf_counter() - (reserve or 0.0)
+        jobs, status = _run_jobs(plan, checkpoint_dir, resume or {}, progress, budget, ahead)
         tune_s = time.perf_counter() - t_call
         results = {c: r for (c, w), r in jobs.items() if w == 1.0}
-        job_notes = [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
-        if reserve is not None:
-            # the pick and report take about ``kept`` s (None: not measured by the end: their
-            # programs were not built in time); the jobs may have run late (a cold w = 1
-            # search may compile past its share)
-            kept = reserve.measured(end)
-            post = kept is not None and time.perf_counter() + kept <= end
-            if not post:
-                notes.append(POST_NOTE)
-        notes += job_notes + skipped
+        notes += [f"{c} (w = {w}): {r.note}" for (c, w), r in jobs.items() if r.note]
+        if post and end is not None and plan.robust and time.perf_counter() + reserve > end:
+            # the jobs ran late (a cold w = 1 search may compile past its share): the pick and
+            # report, which take about ``reserve`` s, would end past the budget
+            post = False
+            notes.append(POST_NOTE)
         if post:
             front, held, picks = _pick_and_report(plan, jobs, results)
         else:  # the w = 1 searches' own gains
@@ -512,31 +494,26 @@ def _one_device() -> bool:
 
 
 def prefetch_items(plan: RobustPlan) -> list:
-    """The background builder's items for ``plan``, in the order the run needs them, each a
-    callable for :func:`pneujax.programs.prefetch`:
-
-    - without a ``time_budget``: each job's search (:func:`tuning.jobs.warm_job`), then the
-      pick and the held-out report (:func:`_warm_post`; robust runs);
-    - with one (the budget plan, :mod:`tuning.budget_plan`): first every ``w = 1`` job's forward
-      metrics program (:func:`tuning.jobs.warm_metrics`), which its search needs first and
-      the pick and the report use too, so that every controller can search (CMA-ES needs
-      nothing else) before any steps program is built; then each ``w = 1`` job's whole walk
-      (its gradient steps program); then the pick and the report; then the later jobs (front
-      weights, the constrained searches), which a tight budget drops first.
-
-    Job ``i``'s whole walk is item :func:`tuning.budget_plan._job_item`; under a budget,
-    ``w = 1`` job ``i``'s metrics program is item ``i``."""
+    """The background builder's items for ``plan``, in the order the run needs them: each
+    job's search (:func:`tuning.jobs.warm_job`), then the pick and the held-out report
+    (:func:`_warm_post`); a budgeted robust run needs the pick and the report first (it
+    measures them before the jobs, :func:`_post_reserve`). Each is a callable for
+    :func:`pneujax.programs.prefetch`; job ``i``'s is item ``i + _post_first(plan)``."""
     from functools import partial
 
-    from .jobs import warm_job, warm_metrics
+    from .jobs import warm_job
 
-    walks = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
-    post = [partial(_warm_post, plan)] if plan.robust else []
-    if plan.time_budget is None:
-        return walks + post
-    m = _n_first(plan)
-    first = [partial(warm_metrics, job, plan.trajectories, plan.params) for job in plan.jobs[:m]]
-    return first + walks[:m] + post + walks[m:]
+    items = [partial(warm_job, job, plan.trajectories, plan.params) for job in plan.jobs]
+    if plan.robust:
+        post = partial(_warm_post, plan)
+        items = [post, *items] if _post_first(plan) else [*items, post]
+    return items
+
+
+def _post_first(plan: RobustPlan) -> int:
+    """1 if the background builder walks the pick and the report before the jobs (a budgeted
+    robust run), else 0."""
+    return int(plan.robust and plan.time_budget is not None)
 
 
 def _stand_ins(plan: RobustPlan):
@@ -561,67 +538,73 @@ def _warm_post(plan: RobustPlan) -> None:
     _pick_and_report(plan, jobs, results)
 
 
+def _post_reserve(plan: RobustPlan) -> float:
+    """Seconds a budgeted robust run keeps for its pick and held-out report: they are run once
+    before the jobs on stand-in results (every job's gains the thesis', so the same candidates
+    and programs as the run's), which compiles their programs inside the budget, then timed
+    on a second run; the reserve is twice that, plus 0.5 s for the writers."""
+    jobs, results = _stand_ins(plan)
+    _pick_and_report(plan, jobs, results)
+    t0 = time.perf_counter()
+    _pick_and_report(plan, jobs, results)
+    return 2.0 * (time.perf_counter() - t0) + 0.5
+
+
+WRITE_RESERVE = 1.0
+"""Seconds a budgeted run keeps at the end of its budget for its writers (``gains.json``, the
+tables, the histories; the command decides on its figures by what is left,
+:mod:`pneujax.cli.autotune`)."""
+
+POST_NOTE = ("budget spent building: the pick and the held-out report were not built in time; "
+             "gains.json holds the w = 1 searches' gains")  # fmt: skip
+
+
+def _budgeted_post_reserve(plan: RobustPlan, end: float) -> float | None:
+    """:func:`_post_reserve` on a daemon thread that a budgeted run stops waiting for at
+    ``end`` (a ``time.perf_counter()`` value; in a ``jax.distributed`` run it is always waited
+    for): its seconds, or None when its programs (the forward metrics programs at the report's
+    substeps, which the ``w = 1`` searches' reports use too) were not built by then. Its builds
+    then go on (daemon threads), and the searches find what they have built."""
+    import jax
+
+    from .autotune import _Warming
+
+    job = _Warming(lambda: _post_reserve(plan))
+    if not job.wait(float("inf") if jax.process_count() > 1 else end):
+        return None
+    return job.result()
+
+
 def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
               budget: float | None = None, ahead=None, clock=time.perf_counter,
-              search=None, reserve=None, pace=None,
-              skipped: list | None = None) -> tuple[dict, RESULTS]:  # fmt: skip
-    """Tune the jobs in turn. A Ctrl-C keeps the jobs done and the best so far of the one in
-    progress, and runs no more. Returns ``({(controller, w): TuneResult}, overall status)``.
+              search=None) -> tuple[dict, RESULTS]:  # fmt: skip
+    """Tune the jobs in turn (``budget`` s, if given, shared equally by the jobs still to run:
+    ``time_budget`` less what was spent and kept before them). A Ctrl-C keeps the jobs done and
+    the best so far of the one in progress, and runs no more. Returns ``({(controller, w):
+    TuneResult}, overall status)``.
 
-    Under a budget (``budget`` s, if given: ``time_budget`` less what was spent before the
-    jobs; ``reserve()``, if given, the seconds still kept for the pick and the report,
-    :class:`tuning.budget_plan._PostReserve`) the jobs follow the budget plan
-    (:mod:`tuning.budget_plan`): each job's share is what is left divided among the jobs still
-    to run (:func:`~tuning.budget_plan._sharers`); with a background builder (``ahead``,
-    :func:`pneujax.programs.prefetch` of :func:`prefetch_items`; ``pace``, its
-    :class:`~tuning.budget_plan._Pace`) the ``w = 1`` jobs run as their metrics programs come
-    (:func:`~tuning.budget_plan._first_ready`; the results keep the plan's order), a cold
-    ``w = 1`` hybrid may keep CMA-ES on its share (:func:`~tuning.budget_plan._steps_late`), and
-    a later job whose programs are not built within its share is not started, nor are the ones
-    after it: each says so in ``skipped`` (``"<controller> (w = <weight>): not run: ..."``
-    lines) and the status is ``time_budget``. The ``w = 1`` searches always run (they make
-    ``gains.json``). A job that ends early hands what it left on to the jobs after it.
+    With a budget and a background builder (``ahead``, :func:`pneujax.programs.prefetch` of
+    :func:`prefetch_items`), a job after the ``w = 1`` ones (a front weight, the constrained
+    search) starts only once its programs are built, waiting for them at most its share:
+    compilation counts in the budget, and such a job whose programs are not built within its
+    share is not started (it would compile past the budget), nor are the ones after it (their
+    programs come later); the status is then ``time_budget``. The ``w = 1`` searches always
+    run (they make ``gains.json``; a cold one may compile past its share).
     ``clock`` and ``search`` (:func:`tuning.autotune`) are injectable for tests."""
     if search is None:
         from .autotune import autotune as search
 
-    results, status, late = {}, RESULTS.successful, False
-    t_all, n, m = clock(), len(plan.jobs), _n_first(plan)
-    kept = (lambda: 0.0) if reserve is None else reserve
-    order = list(range(n))  # under a budget the w = 1 jobs run as their programs come
-
-    def left():
-        return budget - (clock() - t_all) - kept()
-
-    def in_order(st):
-        return {j.key: results[j.key] for j in plan.jobs if j.key in results}, st
-
-    for p in range(n):
-        i = order[p]
-        after = None
-        if budget is not None:
-            if i < m and ahead is not None and plan.time_budget is not None:
-                rest = order[p:m]  # its metrics program, or the first w = 1 one built
-                until = clock() + left() - (len(rest) - 1) * W1_FLOOR
-                i = _first_ready(rest, ahead, pace, clock, until)
-                order[p:m] = [i] + [k for k in rest if k != i]
-                after = order[p + 1 : m]
-            elif i >= m and ahead is not None:
-                k = n - p
-                if left() <= 0 or not ahead.wait(_job_item(plan, i), left() / k):
-                    if skipped is not None:
-                        why = "its programs were not built within its share of the budget"
-                        skipped += [f"{j.controller} (w = {j.weight}): not run: {why}"
-                                    for j in plan.jobs[i:]]  # fmt: skip
-                    return in_order(RESULTS.time_budget)
-        job = plan.jobs[i]
+    results, status = {}, RESULTS.successful
+    t_all, n = clock(), len(plan.jobs)
+    for i, job in enumerate(plan.jobs):
         cfg = job.config
         if budget is not None:
-            share = left() / _sharers(plan, i, ahead, pace, left(), clock(), after)
-            cfg = dataclasses.replace(cfg, time_budget=max(share, 1e-3))
-            late = job.key not in resume and _steps_late(plan, i, cfg, ahead, pace, clock())
-            if late:
-                cfg = dataclasses.replace(cfg, hybrid_fraction=COLD_HYBRID_FRACTION)
+            left = budget - (clock() - t_all)
+            if ahead is not None and job.weight != 1.0:  # a w = 1 job always runs
+                if left <= 0 or not ahead.wait(i + _post_first(plan), left / (n - i)):
+                    return results, RESULTS.time_budget
+                left = budget - (clock() - t_all)
+            cfg = dataclasses.replace(cfg, time_budget=max(left, 1e-3) / (n - i))
         t0 = time.perf_counter()
         show, keep = _callbacks(plan, job, checkpoint_dir, progress, t0)
         try:
@@ -630,18 +613,16 @@ def _run_jobs(plan: RobustPlan, checkpoint_dir, resume: dict, progress,
                 resume=resume.get(job.key), callback=show, on_state=keep,
             )  # fmt: skip
         except KeyboardInterrupt:  # outside the search (e.g. while compiling): nothing to keep
-            return in_order(RESULTS.interrupted)
+            return results, RESULTS.interrupted
         finally:
             if progress is not None:
                 progress(job, None, time.perf_counter() - t0)
-        if budget is not None and late:
-            res.note = "; ".join(filter(None, [res.note, COLD_NOTE]))
         results[job.key] = res
         if res.status == RESULTS.interrupted:
-            return in_order(res.status)
+            return results, res.status
         if res.status != RESULTS.successful:
             status = res.status
-    return in_order(status)
+    return results, status
 
 
 def _callbacks(plan: RobustPlan, job: Job, checkpoint_dir, progress, t0: float):

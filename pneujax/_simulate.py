@@ -22,8 +22,8 @@ for the one-time :class:`pneujax.CompiledLoopsHint` (the program is their ``__wr
 
 Gradients: the scan body is wrapped in ``jax.checkpoint`` (per sample only the carry and what the
 controller's ``checkpoint_policy`` names are stored, :data:`CHECKPOINT_POLICIES`: the valve-law
-partials, or for the NPID the valve's conductance function; the rest is recomputed in the
-backward pass), and the plant's state equations and reservoir limiter have hand-written
+partials, or for the PID and the NPID the valve's conductance function; the rest is recomputed in
+the backward pass), and the plant's state equations and reservoir limiter have hand-written
 derivative rules. On CPU (with
 :func:`pneujax.enable_compiled_cpu_loops`) ``jax.value_and_grad`` of the RMSE costs 2.7–3.9
 forward runs at 1 substep (benchmarks/gradient_cost.py); the plain scan stores every residual and

@@ -199,7 +199,9 @@ class Controller(NamedTuple):
             controller without bounded states.
         checkpoint_policy: What the simulation's rematerialised scan stores per sample for
             reverse mode (:data:`pneujax._simulate.CHECKPOINT_POLICIES`: ``"valve"``,
-            ``"rates"`` or ``"nothing"``); speed only, the gradient is the same up to rounding.
+            ``"rates"`` or ``"nothing"``, each also with a ``"plant-"`` prefix that
+            rematerialises only the plant step); speed only, the gradient is the same up to
+            rounding.
             Chosen per controller by measurement (docs/gradient_cost.md).
     """
 

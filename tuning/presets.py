@@ -101,18 +101,28 @@ def scale_counts(config: TuneConfig, effort: float) -> TuneConfig:
     Raises:
         ValueError: ``effort`` is not a finite number > 0.
     """
-    if isinstance(effort, bool) or not (
-        isinstance(effort, int | float) and math.isfinite(effort) and effort > 0
-    ):
-        raise ValueError(f"effort must be a finite number > 0, got {effort!r}")
+    _check_effort(effort)
     if effort == 1:
         return config
     changes = {}
     for name in EFFORT_COUNTS:
         n = getattr(config, name)
         if n > 0:
-            changes[name] = max(1, int(math.floor(n * effort + 0.5)))
+            changes[name] = _scaled_count(n, effort)
     return dataclasses.replace(config, **changes)
+
+
+def _check_effort(effort) -> None:
+    """ValueError unless ``effort`` is a finite number > 0 (not a bool)."""
+    if isinstance(effort, bool) or not (
+        isinstance(effort, int | float) and math.isfinite(effort) and effort > 0
+    ):
+        raise ValueError(f"effort must be a finite number > 0, got {effort!r}")
+
+
+def _scaled_count(n: int, factor: float) -> int:
+    """``n · factor`` rounded to the nearest integer (halves up), at least 1."""
+    return max(1, int(math.floor(n * factor + 0.5)))
 
 
 # The constrained job (tuning.jobs.CONSTRAINED: the risk with the nominal RMSE and chatter held
@@ -170,13 +180,13 @@ def effort_split(controller: str, effort: float) -> tuple[float, dict]:
     Raises:
         ValueError: ``effort`` is not a finite number > 0.
     """
-    scale_counts(_PRESETS["pid"], effort)  # checks effort
+    _check_effort(effort)
     split = EFFORT_SPLIT.get(controller)
     if split is None or effort <= 1:
         return effort, {}
     base, extra = preset(controller), effort - 1
     counts = {
-        f: max(1, int(math.floor(getattr(base, f) * (1 + extra * k) + 0.5)))
+        f: _scaled_count(getattr(base, f), 1 + extra * k)
         for f, k in split.items()
         if f != "w1" and getattr(base, f) > 0
     }

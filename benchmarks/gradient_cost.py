@@ -115,7 +115,8 @@ PUBLIC_EXTRA = (
     "simulate-grad-unroll2", "simulate-grad-unroll4", "simulate-jacfwd",
     "simulate-jacfwd-unguarded",
 )  # fmt: skip
-"""``--public-api`` methods run only when named: the scan unrolled 2 or 4 samples per step."""
+"""``--public-api`` methods run only when named: the scan unrolled 2 or 4 samples per step, and
+forward mode (``jax.jacfwd`` per trajectory, guarded or not)."""
 
 
 def measure(args) -> dict:
